@@ -37,6 +37,7 @@ setup(
             'sim = requbis_sim.sim_node:main',
             'driver = requbis_ros.driver_node:main',
             'gait = requbis_ros.gait_node:main',
+            'mode_manager = requbis_ros.mode_manager:main',
             'bringup = requbis_ros.bringup:main',
             'virtual_bus = requbis_sim.virtual_bus:main',
             'attachment_board = requbis_sim.attachment_board:main',

@@ -1,4 +1,5 @@
-"""Launch the simulated ReQuBiS suite: sim, a driver per snake, and the gait node.
+"""Launch the simulated ReQuBiS suite: sim, a driver per snake, the gait node and the mode
+manager.
 
     ros2 launch requbis_ros requbis.launch.py [gui:=true] [real_time_factor:=1.0]
         [shm_key:=12347] [gait:=false]

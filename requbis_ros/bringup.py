@@ -4,7 +4,8 @@
                                  [--sim-param NAME:=VALUE ...]
     python -m requbis_ros.bringup ...
 
-Starts ``sim``, one ``driver`` per snake (namespace /<snake>) and ``gait`` (the list is
+Starts ``sim``, one ``driver`` per snake (namespace /<snake>), ``gait`` and
+``mode_manager`` (the list is
 requbis_ros.nodes.node_specs, shared with launch/requbis.launch.py), each with
 ``--ros-args``, the installed config/<node>.yaml as ``--params-file`` when it exists, and
 ``-p`` overrides. Executables come from <prefix of requbis_ros>/lib/requbis_ros; when the
@@ -188,7 +189,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sim-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="another sim parameter, e.g. anisotropic_friction:=[0.1,1.0,1.0]")
     ap.add_argument("--only", nargs="+", metavar="NODE",
-                    help="start only these nodes (labels: sim, driver_<snake>, gait)")
+                    help="start only these nodes (labels: sim, driver_<snake>, gait, "
+                         "mode_manager)")
     ap.add_argument("--stop-timeout", type=float, default=10.0, metavar="S",
                     help="seconds to wait after SIGINT before SIGKILL (default 10)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands and exit")

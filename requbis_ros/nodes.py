@@ -26,10 +26,11 @@ class NodeSpec:
 
 
 def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None,
-               shm_key: int | None = None, gait: bool = True,
+               shm_key: int | None = None, gait: bool = True, mode_manager: bool = True,
                snakes: tuple[str, ...] = SNAKES,
                sim_overrides: dict | None = None) -> list[NodeSpec]:
-    """sim, a driver per snake, and the gait node; None leaves a parameter to its file.
+    """sim, a driver per snake, the gait node and the mode manager; None leaves a parameter
+    to its file.
 
     ``sim_overrides``: more sim parameters (name to value), e.g. friction or recording.
     """
@@ -54,6 +55,9 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
     if gait:
         specs.append(NodeSpec("gait", "gait", "requbis_ros.gait_node", "", "gaits.yaml",
                               {"use_sim_time": True}))
+    if mode_manager:
+        specs.append(NodeSpec("mode_manager", "mode_manager", "requbis_ros.mode_manager", "",
+                              "mode_manager.yaml", {"use_sim_time": True}))
     return specs
 
 

@@ -52,6 +52,7 @@ MODULES = {
     "sim": "requbis_sim.sim_node",
     "driver": "requbis_ros.driver_node",
     "gait": "requbis_ros.gait_node",
+    "mode_manager": "requbis_ros.mode_manager",
     "bringup": "requbis_ros.bringup",
 }
 

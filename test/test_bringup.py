@@ -1,6 +1,6 @@
-"""bringup: starts sim, both drivers and gait as processes; SIGINT stops them all; a child
-that dies takes bringup down with a non-zero exit. Also the node list shared with the
-launch file (requbis_ros.nodes)."""
+"""bringup: starts sim, both drivers, gait and the mode manager as processes; SIGINT stops
+them all; a child that dies takes bringup down with a non-zero exit. Also the node list
+shared with the launch file (requbis_ros.nodes)."""
 
 import os
 import re
@@ -55,7 +55,7 @@ def kill_all(proc: rosproc.NodeProcess) -> None:
     proc.stop(timeout=5.0)
 
 
-EXPECTED = ["sim", "driver_snake_a", "driver_snake_b", "gait"]
+EXPECTED = ["sim", "driver_snake_a", "driver_snake_b", "gait", "mode_manager"]
 
 
 # --- the node list ------------------------------------------------------------------------
@@ -71,7 +71,8 @@ def test_node_specs():
         assert d.parameters == {"snake": snake, "use_sim_time": True, "shm_key": 123}
     assert by["gait"].parameters == {"use_sim_time": True}
     assert by["gait"].namespace == ""
-    assert [s.label for s in nodes.node_specs(gait=False)] == EXPECTED[:3]
+    assert by["mode_manager"].parameters == {"use_sim_time": True}
+    assert [s.label for s in nodes.node_specs(gait=False)] == EXPECTED[:3] + EXPECTED[4:]
     assert nodes.node_specs()[0].parameters == {}  # nothing forced over sim.yaml
 
 
@@ -79,7 +80,7 @@ def test_dry_run_commands():
     out = run_bringup("--dry-run", "--shm-key", "4242", "--real-time-factor", "2")
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
-    assert len(lines) == 4
+    assert len(lines) == 5
     for line in lines:
         assert "--ros-args" in line
     assert "-p shm_key:=4242" in lines[0] and "-p real_time_factor:=2.0" in lines[0]
@@ -87,6 +88,7 @@ def test_dry_run_commands():
     assert "-p use_sim_time:=true" in lines[1] and "-p shm_key:=4242" in lines[1]
     assert "-r __ns:=/snake_b" in lines[2]
     assert "gaits.yaml" in lines[3] and "-p use_sim_time:=true" in lines[3]
+    assert "mode_manager.yaml" in lines[4] and "-p use_sim_time:=true" in lines[4]
     for line, spec in zip(lines, nodes.node_specs()):
         words = line.split()
         if "--params-file" in words:
@@ -137,7 +139,7 @@ def suite(tmp_path_factory):
 def test_bringup_starts_everything(suite):
     proc, ros, clock, states = suite
     rosproc.wait_until(lambda: set(children(proc)) == set(EXPECTED), 20.0,
-                       message="four start lines", procs=[proc])
+                       message="a start line per node", procs=[proc])
 
     def sim_time(m):
         return m.clock.sec + m.clock.nanosec * 1e-9
@@ -170,7 +172,7 @@ def test_a_dying_child_stops_bringup(tmp_path):
     proc = start_bringup(tmp_path, "--shm-key", str(rosproc.unique_shm_key()))
     try:
         rosproc.wait_until(lambda: set(children(proc)) == set(EXPECTED), 20.0,
-                           message="four start lines", procs=[proc])
+                           message="a start line per node", procs=[proc])
         pids = children(proc)
         os.kill(pids["driver_snake_b"], signal.SIGKILL)
         code = proc.wait_exit(30)
@@ -239,4 +241,4 @@ def test_launch_file_builds_the_nodes_with_stub_launch(monkeypatch, tmp_path):
         assert files == ([str(share / "config" / "gaits.yaml")] if s.label == "gait" else [])
         assert dicts == [s.parameters]
     context["gait"] = "false"
-    assert len(opaque.kwargs["function"](context)) == 3
+    assert len(opaque.kwargs["function"](context)) == 4

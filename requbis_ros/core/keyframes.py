@@ -143,6 +143,32 @@ def profile(s: float, kind: str = "linear") -> float:
     raise KeyframeError(f"unknown interpolation {kind!r}; use one of {list(INTERPOLATIONS)}")
 
 
+def sampled(seq: KeyframeSequence, start: np.ndarray | None = None,
+            snake: str = DEFAULT_SNAKE, period: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """(times, positions) of ``seq`` every ``period`` s from the start pose, ending exactly
+    at the last keyframe: the points of a JointTrajectory that plays it (the first point
+    at ``period``; the driver interpolates from the pose it holds)."""
+    if period <= 0:
+        raise ValueError(f"period must be > 0, got {period}")
+    n = max(1, int(math.ceil(seq.duration / period - 1e-9)))
+    times = np.minimum(np.arange(1, n + 1) * period, seq.duration)
+    return times, np.array([seq.sample(t, start, snake) for t in times])
+
+
+def stance_tilt(q, candidates: Sequence[str | None], link: int,
+                measured_rotation: np.ndarray) -> float | None:
+    """Angle (rad) between the vertical seen from link ``link`` as measured (its world
+    rotation, 3x3) and as the model gives it for joint angles q resting in one of the
+    standing ``candidates`` (the body's roll/pitch off the stance; yaw does not count), or
+    None when the model has no standing pose for q among them."""
+    _, pose = resolve_stance(q, candidates)
+    if pose is None:
+        return None
+    model_r = m.link_frames(q, pose.base)[link][:3, :3]
+    up_model, up_meas = model_r[2, :], np.asarray(measured_rotation, dtype=float)[2, :]
+    return math.acos(min(1.0, max(-1.0, float(up_model @ up_meas))))
+
+
 # --- parsing ---------------------------------------------------------------------------
 
 _JOINT_KEYS = tuple(f"joint_{i}" for i in range(m.N_JOINTS))

@@ -1,0 +1,526 @@
+"""The mode manager: guarded mode switching by service, and the model's stability live.
+
+    ros2 run requbis_ros mode_manager [--ros-args -p use_sim_time:=true]
+
+Service ``/set_mode`` (requbis_msgs/srv/SetMode) checks a request against the mode graph
+(requbis_ros.core.modes) and answers at once: accepted, or refused with the reason (unknown
+mode or snake, not allowed from the present state, a transition already running on that
+snake, a fault to recover from first). An accepted transition then runs in the node's
+timer, step by step (stop the gait through ``/set_gait``, keyframes from config/keyframes
+published as one JointTrajectory per snake on ``/<snake>/joint_trajectory``, the rack
+through ``/<snake>/set_attachment``). Before a keyframe step it checks the sequence from the
+present pose on the model (joint limits, speed, static margin, torques); during it, it
+watches for a fall (the centre link's ground truth, in simulation, against the model's
+stance: past ``fall_tilt_deg``), a driver fault (an ERROR on ``/diagnostics`` from the
+snake's driver) and a driver gone (no ``/<snake>/joint_states`` for
+``joint_state_timeout`` s); at its end it checks that the joints reached the last keyframe.
+A failure before anything moved (a refused attachment, a sequence that fails its check)
+leaves the snakes in their mode, with the reason in ``last_result``; a failure after it
+stops the snakes' gaits, holds their present pose and reports ``fault`` with the reason,
+until a request for ``snake`` lays them down (the ``recover`` transition). Falls and driver
+faults are also watched outside transitions (falls while standing).
+
+``/mode_state`` (requbis_msgs/msg/ModeState, transient local: a late ``ros2 topic echo``
+gets the present state) on every change and every second. ``/<snake>/stability``
+(requbis_msgs/msg/Stability) at ``stability_rate``: the model's CoM, support polygon and
+margin for the stance the joint angles rest in.
+
+Parameters: ``snakes`` ([snake_a, snake_b]), ``initial_mode`` (snake), ``settle_time``
+(0.5 s after a keyframe sequence), ``tracking_tolerance_deg`` (10), ``fall_tilt_deg`` (45),
+``joint_state_timeout`` (1.0 s, wall clock), ``service_timeout`` (10 s, wall clock),
+``point_period`` (0.05 s between trajectory points), ``lead_time`` (0.1 s from the
+publication to the trajectory's start), ``stability_rate`` (5 Hz, 0 = off),
+``keyframe_dir`` ('' = the installed share/requbis_ros/config/keyframes, else the
+repository's), and the standard ``use_sim_time``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Point32, PoseStamped
+from rclpy.duration import Duration as RosDuration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from requbis_msgs.msg import ModeState, Stability
+from requbis_msgs.srv import SetAttachment, SetGait, SetMode
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from requbis_ros.core import keyframes as kf
+from requbis_ros.core import model
+from requbis_ros.core import modes as mg
+from requbis_ros.core import stability as stab
+from requbis_ros.nodes import as_number
+
+NODE_NAME = "mode_manager"
+DIAG_ERROR = 2
+FALL_PERIOD = 0.2  # s (wall) between two fall checks of a snake: the model costs ~6 ms
+# the stance a snake rests in, per mode: where a sequence starts, what stability evaluates
+MODE_STANCES = {"snake": ("lying",), "biped": ("foot_a", "foot_b", "both_feet"),
+                mg.TRANSITION: ("foot_a", "foot_b", "both_feet", "lying"),
+                mg.FAULT: ("foot_a", "foot_b", "both_feet", "lying")}
+START_STANCE = {"snake": "lying", "biped": "both_feet"}
+PARAMS = {  # name: (default, number?)
+    "snakes": (["snake_a", "snake_b"], False),
+    "initial_mode": ("snake", False),
+    "settle_time": (0.5, True),
+    "tracking_tolerance_deg": (10.0, True),
+    "fall_tilt_deg": (45.0, True),
+    "joint_state_timeout": (1.0, True),
+    "service_timeout": (10.0, True),
+    "point_period": (0.05, True),
+    "lead_time": (0.1, True),
+    "stability_rate": (5.0, True),
+    "keyframe_dir": ("", False),
+}
+
+
+def default_keyframe_dir() -> Path:
+    """The installed share/requbis_ros/config/keyframes, else the repository's."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        path = Path(get_package_share_directory("requbis_ros")) / "config" / "keyframes"
+        if path.is_dir():
+            return path
+    except (ImportError, LookupError, ValueError, OSError):
+        pass
+    return kf.KEYFRAME_DIR
+
+
+class ConfigError(Exception):
+    """The node's parameters are unusable; the message says why."""
+
+
+class StepFailed(Exception):
+    """A transition step failed; the message says why."""
+
+
+def _duration(seconds: float) -> Duration:
+    ns = int(round(seconds * 1e9))
+    return Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def _rotation(q) -> np.ndarray:
+    x, y, z, w = q.x, q.y, q.z, q.w
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@dataclass
+class _Snake:
+    name: str
+    joints: list[str]
+    traj_pub: object
+    stability_pub: object
+    attach_client: object
+    q: np.ndarray | None = None  # last joint_states, joint order
+    q_wall: float | None = None  # time.monotonic() it arrived
+    truth: np.ndarray | None = None  # centre link's world rotation (sim ground truth)
+    truth_wall: float | None = None
+    driver_error: str = ""  # the driver's latest ERROR on /diagnostics, '' when none
+    fall_checked: float = 0.0  # time.monotonic() of the last fall check (5 Hz at most)
+
+
+@dataclass
+class _Run:
+    """A transition being played: the step index and what that step waits for."""
+
+    t: mg.Transition
+    from_modes: dict
+    step: int = -1
+    moved: bool = False
+    futures: list = field(default_factory=list)
+    deadline: float = 0.0  # wall clock, for service calls
+    seq: kf.KeyframeSequence | None = None
+    seq_start: float | None = None  # node clock s at which the keyframes start
+    check: object = None  # concurrent.futures.Future of the sequence's model check
+    targets: dict = field(default_factory=dict)  # snake -> last keyframe q
+
+    def describe(self) -> str:
+        n = len(self.t.steps)
+        where = f"step {self.step + 1}/{n} {self.t.steps[self.step]}" if self.step >= 0 else ""
+        return f"{self.t.name} [{', '.join(self.t.snakes)}] {where}".strip()
+
+
+class ModeManager(Node):
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        p = {}
+        for name, (default, number) in PARAMS.items():
+            v = self.declare_parameter(name, default).value
+            p[name] = as_number(name, v) if number else v
+        try:
+            self.state = mg.RobotState.initial(tuple(p["snakes"]), str(p["initial_mode"]))
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        for name in ("service_timeout", "point_period", "joint_state_timeout"):
+            if not p[name] > 0:
+                raise ConfigError(f"parameter {name} must be > 0, got {p[name]}")
+        self.p = p
+        self._keyframe_dir = Path(p["keyframe_dir"]) if p["keyframe_dir"] else \
+            default_keyframe_dir()
+        self._tol = math.radians(p["tracking_tolerance_deg"])
+        self._fall = math.radians(p["fall_tilt_deg"])
+        self._runs: list[_Run] = []
+        self._checker = ThreadPoolExecutor(max_workers=2, thread_name_prefix="check")
+        self._sequences: dict[str, kf.KeyframeSequence] = {}
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._state_pub = self.create_publisher(ModeState, "/mode_state", latched)
+        self._gait_client = self.create_client(SetGait, "/set_gait")
+        self.snakes: dict[str, _Snake] = {}
+        for name in self.state.snakes:
+            s = _Snake(name, model.joint_names(name),
+                       self.create_publisher(JointTrajectory, f"/{name}/joint_trajectory", 10),
+                       self.create_publisher(Stability, f"/{name}/stability", 10),
+                       self.create_client(SetAttachment, f"/{name}/set_attachment"))
+            self.create_subscription(JointState, f"/{name}/joint_states",
+                                     self._on_joint_states(s), qos_profile_sensor_data)
+            self.create_subscription(PoseStamped, f"/{name}/ground_truth",
+                                     self._on_truth(s), qos_profile_sensor_data)
+            self.snakes[name] = s
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
+        self.create_service(SetMode, "/set_mode", self._on_set_mode)
+        self.create_timer(0.05, self._tick)
+        self.create_timer(1.0, self._publish_state)
+        if p["stability_rate"] > 0:
+            self.create_timer(1.0 / p["stability_rate"], self._publish_stability)
+        self._publish_state()
+        self.get_logger().info(f"ready: {self._modes_text()}; /set_mode to switch")
+
+    # -- inputs --
+
+    def _on_joint_states(self, s: _Snake):
+        index = {n: i for i, n in enumerate(s.joints)}
+
+        def cb(msg: JointState):
+            if len(msg.position) != len(msg.name):
+                return
+            q = np.full(len(s.joints), np.nan)
+            for n, v in zip(msg.name, msg.position):
+                if n in index:
+                    q[index[n]] = v
+            if np.isfinite(q).all():
+                s.q, s.q_wall = q, time.monotonic()
+        return cb
+
+    def _on_truth(self, s: _Snake):
+        def cb(msg: PoseStamped):
+            r = _rotation(msg.pose.orientation)
+            if np.isfinite(r).all():
+                s.truth, s.truth_wall = r, time.monotonic()
+        return cb
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for s in self.snakes.values():
+            mine = [d for d in msg.status if d.name.startswith(f"/{s.name}/")]
+            if not mine:
+                continue
+            errors = [f"{d.name.split(': ', 1)[-1]}: {d.message}" for d in mine
+                      if d.level[0] >= DIAG_ERROR]
+            s.driver_error = errors[0] if errors else ""
+
+    # -- the service --
+
+    def _on_set_mode(self, req: SetMode.Request, res: SetMode.Response) -> SetMode.Response:
+        try:
+            transitions = mg.plan(self.state, req.mode, list(req.snakes))
+        except mg.ModeRefused as e:
+            res.accepted, res.message = False, f"refused: {e}"
+            self.get_logger().warning(f"set_mode {req.mode} {list(req.snakes)}: {res.message}")
+            return res
+        if not transitions:
+            res.accepted, res.message = True, f"already {req.mode}"
+            return res
+        for t in transitions:
+            self._runs.append(_Run(t, {s: self.state.mode(s) for s in t.snakes}))
+        mg.begin(self.state, transitions)
+        names = "; ".join(f"{t.name} [{', '.join(t.snakes)}]" for t in transitions)
+        res.accepted, res.message = True, f"accepted: {names}"
+        self.get_logger().info(f"set_mode {req.mode} {list(req.snakes)}: {res.message}")
+        self._publish_state()
+        return res
+
+    # -- running transitions --
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _tick(self) -> None:
+        for run in list(self._runs):
+            try:
+                self._advance(run)
+            except StepFailed as e:
+                self._failed(run, str(e))
+        self._watch()
+
+    def _advance(self, run: _Run) -> None:
+        if run.step >= 0 and not self._step_done(run):
+            return
+        run.step += 1
+        if run.step == len(run.t.steps):
+            self._runs.remove(run)
+            mg.finish(self.state, run.t)
+            self.get_logger().info(f"{run.t.name} [{', '.join(run.t.snakes)}] done")
+            self._publish_state()
+            return
+        step = run.t.steps[run.step]
+        self.get_logger().info(f"{run.describe()}")
+        self._start_step(run, step)
+        self._publish_state()
+
+    def _start_step(self, run: _Run, step: mg.Step) -> None:
+        run.futures, run.deadline = [], time.monotonic() + self.p["service_timeout"]
+        if step.kind == "stop_gait":
+            if self._gait_client.service_is_ready():
+                run.futures = [self._gait_client.call_async(SetGait.Request(
+                    snake=s, gait="stop", speed=1.0)) for s in step.snakes]
+        elif step.kind in ("attach", "detach"):
+            client = self.snakes[step.snakes[0]].attach_client
+            if not client.service_is_ready():
+                raise StepFailed(f"no driver serves {client.srv_name}")
+            run.futures = [client.call_async(SetAttachment.Request(
+                engage=(step.kind == "attach")))]
+        elif step.kind == "keyframes":
+            self._start_keyframes(run, step)
+        else:  # a step kind the graph has and this node does not: a programming error
+            raise StepFailed(f"unknown step {step.kind!r}")
+
+    def _sequence(self, name: str) -> kf.KeyframeSequence:
+        if name not in self._sequences:
+            try:
+                self._sequences[name] = kf.load_sequence(self._keyframe_dir / f"{name}.yaml")
+            except (OSError, kf.KeyframeError) as e:
+                raise StepFailed(f"keyframes {name!r}: {e}") from None
+        return self._sequences[name]
+
+    def _fresh_q(self, s: _Snake) -> np.ndarray:
+        if s.q is None or time.monotonic() - s.q_wall > self.p["joint_state_timeout"]:
+            raise StepFailed(f"no joint states from {s.name} (is its driver running?)")
+        return s.q.copy()
+
+    def _start_keyframes(self, run: _Run, step: mg.Step) -> None:
+        """Check the sequence from the present poses on the model, in a worker thread (it
+        takes a second or two: the node keeps serving meanwhile); :meth:`_play` sends it."""
+        seq = self._sequence(step.sequence)
+        starts = {name: self._fresh_q(self.snakes[name]) for name in step.snakes}
+        stances = {name: START_STANCE.get(run.from_modes.get(name, "")) for name in starts}
+        run.seq, run.seq_start, run.targets = seq, None, {}
+        run.check = self._checker.submit(self._check_sequence, seq, starts, stances)
+
+    @staticmethod
+    def _check_sequence(seq: kf.KeyframeSequence, starts: dict, stances: dict) -> dict:
+        for name, q0 in starts.items():
+            key = name if name in seq.snakes else kf.DEFAULT_SNAKE
+            try:
+                kf.check_sequence(seq, start=q0, snake=key, start_stance=stances[name])
+            except (kf.KeyframeCheckError, KeyError) as e:
+                raise StepFailed(f"keyframes {seq.name} from {name}'s present pose: {e}") \
+                    from None
+        return starts
+
+    def _play(self, run: _Run, starts: dict) -> None:
+        """Publish the checked sequence, one trajectory per snake, from the checked poses."""
+        seq, lead = run.seq, self.p["lead_time"]
+        now = self.get_clock().now()
+        stamp = (now + RosDuration(seconds=lead)).to_msg()
+        for name, q0 in starts.items():
+            if np.abs(self._fresh_q(self.snakes[name]) - q0).max() > self._tol:
+                raise StepFailed(f"{name} moved while its keyframes were checked")
+            key = name if name in seq.snakes else kf.DEFAULT_SNAKE
+            times, pos = kf.sampled(seq, q0, key, self.p["point_period"])
+            msg = JointTrajectory(joint_names=self.snakes[name].joints)
+            msg.header.stamp = stamp
+            msg.points = [JointTrajectoryPoint(positions=[float(v) for v in row],
+                                               time_from_start=_duration(t))
+                          for t, row in zip(times, pos)]
+            self.snakes[name].traj_pub.publish(msg)
+            run.targets[name] = pos[-1]
+        run.moved = True
+        run.seq_start = now.nanoseconds * 1e-9 + lead
+
+    def _step_done(self, run: _Run) -> bool:
+        step = run.t.steps[run.step]
+        if step.kind == "keyframes":
+            if run.seq_start is None:  # the model check is running
+                if not run.check.done():
+                    return False
+                self._play(run, run.check.result())  # raises the check's StepFailed
+                return False
+            elapsed = self._now() - run.seq_start
+            for name in step.snakes:
+                self._check_snake(self.snakes[name], run.seq, elapsed)
+            if elapsed < run.seq.duration + self.p["settle_time"]:
+                return False
+            for name, target in run.targets.items():
+                q = self._fresh_q(self.snakes[name])
+                err = np.abs(q - target)
+                j = int(np.argmax(err))
+                if err[j] > self._tol:
+                    raise StepFailed(
+                        f"{name} did not reach the end of {run.seq.name}: joint_{j} is "
+                        f"{math.degrees(err[j]):.0f} deg off (blocked, or a servo at its "
+                        f"torque limit)")
+            return True
+        if not all(f.done() for f in run.futures):
+            if time.monotonic() > run.deadline:
+                raise StepFailed(f"{step}: no answer within {self.p['service_timeout']:.0f} s")
+            return False
+        for f in run.futures:
+            r = f.result()
+            if r is not None and not r.success:
+                raise StepFailed(f"{step} refused: {r.message}")
+        if step.kind == "attach":
+            run.moved = True
+            self.state.attached = True
+        elif step.kind == "detach":
+            self.state.attached = False
+        return True
+
+    def _check_snake(self, s: _Snake, seq: kf.KeyframeSequence | None = None,
+                     elapsed: float = 0.0) -> None:
+        """Raise StepFailed on a driver fault, a driver gone, or a fall."""
+        if s.driver_error:
+            raise StepFailed(f"driver fault on {s.name}: {s.driver_error}")
+        self._fresh_q(s)
+        now = time.monotonic()
+        if s.truth is None or now - s.truth_wall > 1.0 or now - s.fall_checked < FALL_PERIOD:
+            return  # no ground truth (the real robot): no fall check
+        s.fall_checked = now
+        if seq is not None:
+            t = min(max(elapsed, 0.0), seq.duration)
+            i, phase = seq.locate(t)
+            stances = seq.stances()
+            before = stances[i - 1] if i > 0 else None
+            cands = tuple(c for c in {before, stances[i]} if c in kf.STANDING)
+            if phase < 1.0 and before not in kf.STANDING:
+                return  # rising from or lying down to the floor: no stance to compare
+        else:
+            cands = MODE_STANCES["biped"] if self.state.mode(s.name) == "biped" else ()
+        if not cands:
+            return
+        tilt = kf.stance_tilt(s.q, cands, model.CENTRE_LINK, s.truth)
+        if tilt is not None and tilt > self._fall:
+            raise StepFailed(f"{s.name} fell: its body is {math.degrees(tilt):.0f} deg off "
+                             f"the model's stance")
+
+    def _watch(self) -> None:
+        """Faults outside transitions: a driver fault, a driver gone, a biped that fell."""
+        busy = {s for r in self._runs for s in r.t.snakes}
+        for name, s in self.snakes.items():
+            if name in busy or self.state.mode(name) == mg.FAULT or s.q is None:
+                continue
+            try:
+                self._check_snake(s)
+            except StepFailed as e:
+                self._fault(None, [name], str(e))
+
+    def _failed(self, run: _Run, reason: str) -> None:
+        self._runs.remove(run)
+        if not run.moved:  # nothing moved: the snakes stay where they were
+            for s, mode in run.from_modes.items():
+                self.state.running.pop(s, None)
+                self.state.modes[s] = mode
+            self.state.last_result = f"{run.t.name} refused: {reason}"
+            self.get_logger().warning(self.state.last_result)
+            self._publish_state()
+            return
+        self._fault(run, list(run.t.snakes), reason)
+
+    def _fault(self, run: _Run | None, snakes: list[str], reason: str) -> None:
+        mg.fail(self.state, run.t if run else None, snakes, reason)
+        faulted = [s for s, m in self.state.modes.items() if m == mg.FAULT]
+        for other in [r for r in self._runs if set(r.t.snakes) & set(faulted)]:
+            self._runs.remove(other)  # a joined partner's transition stops too
+        for name in faulted:
+            self._hold(self.snakes[name])
+            if self._gait_client.service_is_ready():
+                self._gait_client.call_async(SetGait.Request(snake=name, gait="stop", speed=1.0))
+        self.get_logger().error(self.state.last_result)
+        self._publish_state()
+
+    def _hold(self, s: _Snake) -> None:
+        """Hold the present pose: replaces whatever trajectory the driver is playing."""
+        if s.q is None:
+            return
+        msg = JointTrajectory(joint_names=s.joints)
+        msg.points = [JointTrajectoryPoint(positions=[float(v) for v in s.q],
+                                           time_from_start=_duration(0.05))]
+        s.traj_pub.publish(msg)
+
+    def destroy_node(self) -> None:
+        self._checker.shutdown(wait=False, cancel_futures=True)
+        super().destroy_node()
+
+    # -- outputs --
+
+    def _modes_text(self) -> str:
+        return ", ".join(f"{s} {m}" for s, m in self.state.modes.items())
+
+    def _publish_state(self) -> None:
+        msg = ModeState()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.snakes = list(self.state.snakes)
+        msg.modes = [self.state.modes[s] for s in self.state.snakes]
+        msg.attached = self.state.attached
+        msg.transition = "; ".join(r.describe() for r in self._runs)
+        msg.last_result = self.state.last_result
+        self._state_pub.publish(msg)
+
+    def _publish_stability(self) -> None:
+        for name, s in self.snakes.items():
+            if s.q is None:
+                continue
+            msg = Stability()
+            msg.header.stamp = self.get_clock().now().to_msg()
+            msg.header.frame_id = f"{name}_support"
+            stance, pose = kf.resolve_stance(s.q, MODE_STANCES.get(self.state.mode(name),
+                                                                   MODE_STANCES[mg.FAULT]))
+            if stance == "lying":
+                pose = kf.base_for_stance(s.q, "lying")
+            if pose is None:
+                msg.stance, msg.margin = "", math.nan
+            else:
+                r = stab.evaluate(model.centre_of_mass(s.q, pose.base), pose.contacts)
+                msg.stance, msg.margin = stance, float(r.margin)
+                msg.com.x, msg.com.y, msg.com.z = (float(v) for v in r.com)
+                msg.support_polygon.points = [Point32(x=float(x), y=float(y), z=0.0)
+                                              for x, y in r.polygon]
+            s.stability_pub.publish(msg)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = ModeManager()
+        rclpy.spin(node)
+    except ConfigError as e:
+        print(f"mode_manager: bad configuration: {e}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,289 @@
+"""The mode manager as a process, against a fake robot played by this test.
+
+The test is the whole world of the node: it publishes /clock (the node runs on sim time, so
+a 6 s keyframe sequence plays in a fraction of a second), the drivers' joint states (the
+joints follow the trajectories the node publishes, interpolated), /diagnostics and the
+centre links' ground truth, and it serves /set_gait and /<snake>/set_attachment. So every
+transition, refusal and fault can be played exactly, and fast.
+"""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+import rosproc  # noqa: E402  (test/rosproc.py)
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from requbis_msgs.msg import ModeState, Stability  # noqa: E402
+from requbis_msgs.srv import SetAttachment, SetGait, SetMode  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory  # noqa: E402
+
+from requbis_ros.core import keyframes as kf  # noqa: E402
+from requbis_ros.core import model  # noqa: E402
+
+SNAKES = ("snake_a", "snake_b")
+DT = 0.05  # sim s per step of the fake world
+STAND = kf.load_sequence("snake_to_biped").keyframes[-1].q()
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def _quat(r):
+    """(x, y, z, w) of a rotation matrix, robust at 180 deg (Shepperd's method)."""
+    t = np.trace(r)
+    cands = [t, r[0, 0], r[1, 1], r[2, 2]]
+    k = int(np.argmax(cands))
+    if k == 0:
+        w = math.sqrt(1.0 + t) / 2.0
+        return ((r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w),
+                (r[1, 0] - r[0, 1]) / (4 * w), w)
+    i, j, m = (k - 1, k % 3, (k + 1) % 3)
+    v = [0.0, 0.0, 0.0]
+    v[i] = math.sqrt(max(0.0, 1.0 + 2 * r[i, i] - t)) / 2.0
+    v[j] = (r[j, i] + r[i, j]) / (4 * v[i])
+    v[m] = (r[m, i] + r[i, m]) / (4 * v[i])
+    w = (r[m, j] - r[j, m]) / (4 * v[i])
+    return (v[0], v[1], v[2], w)
+
+
+class FakeRobot:
+    """Clock, joint states that follow the node's trajectories, services, faults."""
+
+    def __init__(self, ros: rosproc.RosClient):
+        self.ros, n = ros, ros.node
+        self.t = 100.0
+        self.q = {s: np.zeros(7) for s in SNAKES}
+        self.play: dict = {}  # snake -> (start, times, positions, q0)
+        self.silent: set = set()  # snakes whose joint states stop
+        self.gait_calls: list = []
+        self.attach_calls: list = []
+        self.attach_answer = (True, "attached")
+        self.truth: dict = {}  # snake -> quaternion to publish as ground truth
+        self.clock = n.create_publisher(Clock, "/clock", 10)
+        self.diag = n.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.js = {s: n.create_publisher(JointState, f"/{s}/joint_states", 10) for s in SNAKES}
+        self.gt = {s: n.create_publisher(PoseStamped, f"/{s}/ground_truth", 10) for s in SNAKES}
+        self.traj = {s: ros.subscribe(f"/{s}/joint_trajectory", JointTrajectory) for s in SNAKES}
+        self.stab = {s: ros.subscribe(f"/{s}/stability", Stability) for s in SNAKES}
+        self.seen = {s: 0 for s in SNAKES}
+        self.state = ros.subscribe("/mode_state", ModeState, LATCHED)
+        n.create_service(SetGait, "/set_gait", self._on_gait)
+        for s in SNAKES:
+            n.create_service(SetAttachment, f"/{s}/set_attachment", self._on_attach(s))
+        self.set_mode = n.create_client(SetMode, "/set_mode")
+
+    def _on_gait(self, req, res):
+        self.gait_calls.append((req.snake, req.gait))
+        res.success, res.message = True, "stopped"
+        return res
+
+    def _on_attach(self, snake):
+        def cb(req, res):
+            self.attach_calls.append((snake, req.engage))
+            res.success, res.message = self.attach_answer
+            return res
+        return cb
+
+    def _follow(self, s: str) -> None:
+        inbox = self.traj[s]
+        for msg in inbox.since(self.seen[s]):
+            st = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            times = np.array([p.time_from_start.sec + p.time_from_start.nanosec * 1e-9
+                              for p in msg.points])
+            self.play[s] = (st or self.t, times, np.array([list(p.positions)
+                                                             for p in msg.points]),
+                            self.q[s].copy())
+        self.seen[s] = inbox.count
+        if s not in self.play:
+            return
+        start, times, pos, q0 = self.play[s]
+        dt = self.t - start
+        if dt <= 0:
+            return
+        if dt >= times[-1]:
+            self.q[s] = pos[-1].copy()
+            return
+        i = int(np.searchsorted(times, dt, side="right"))
+        t0, p0 = (0.0, q0) if i == 0 else (times[i - 1], pos[i - 1])
+        self.q[s] = p0 + (dt - t0) / (times[i] - t0) * (pos[i] - p0)
+
+    def step(self) -> None:
+        self.t += DT
+        sec = int(self.t)
+        stamp = rclpy.time.Time(seconds=sec, nanoseconds=int((self.t - sec) * 1e9)).to_msg()
+        self.clock.publish(Clock(clock=stamp))
+        for s in SNAKES:
+            self._follow(s)
+            if s not in self.silent:
+                self.js[s].publish(JointState(name=model.joint_names(s),
+                                              position=[float(v) for v in self.q[s]]))
+            if s in self.truth:
+                msg = PoseStamped()
+                o = msg.pose.orientation
+                o.x, o.y, o.z, o.w = self.truth[s]
+                self.gt[s].publish(msg)
+        self.ros.spin_once(0.002)
+
+    def run_until(self, predicate, timeout: float = 30.0, message: str = "condition"):
+        return rosproc.wait_until(predicate, timeout, message=message, pause=self.step)
+
+    def mode_state(self):
+        return self.state.last
+
+    def modes(self) -> dict:
+        m = self.state.last
+        return dict(zip(m.snakes, m.modes)) if m else {}
+
+    def request(self, mode: str, snakes=()) -> SetMode.Response:
+        fut = self.set_mode.call_async(SetMode.Request(mode=mode, snakes=list(snakes)))
+        rosproc.wait_until(fut.done, 10, message=f"/set_mode {mode} answered",
+                           pause=lambda: self.ros.spin_once(0.01))  # the clock stands still
+        return fut.result()
+
+    def wait_modes(self, want: dict, timeout: float = 60.0) -> ModeState:
+        self.run_until(lambda: all(self.modes().get(k) == v for k, v in want.items()),
+                       timeout, f"modes {want} (now {self.modes()}, "
+                                f"{self.state.last.last_result if self.state.last else ''})")
+        return self.state.last
+
+    def publish_driver_error(self, snake: str, text: str, level: int = 2) -> None:
+        st = DiagnosticStatus(level=bytes([level]), name=f"/{snake}/driver: servo 3",
+                              message=text, hardware_id="3")
+        self.diag.publish(DiagnosticArray(status=[st]))
+
+
+@pytest.fixture
+def robot(tmp_path):
+    ros = rosproc.RosClient("fake_robot")
+    bot = FakeRobot(ros)
+    # the node asks for sim time: it must see the clock before its timers run
+    bot.step()
+    proc = rosproc.start_node("mode_manager", params={"use_sim_time": True}, log_dir=tmp_path)
+    try:
+        bot.run_until(lambda: bot.state.last is not None and bot.set_mode.service_is_ready(),
+                      30, "the mode manager up")
+        bot.proc = proc
+        yield bot
+    finally:
+        proc.stop()
+        ros.close()
+
+
+def test_initial_state_is_latched_and_refusals_change_nothing(robot):
+    m = robot.mode_state()
+    assert list(m.snakes) == list(SNAKES) and list(m.modes) == ["snake", "snake"]
+    assert not m.attached and m.transition == ""
+    cases = [("crab", [], "unknown mode 'crab'"),
+             ("biped", ["snake_c"], "unknown snake 'snake_c'"),
+             ("quadruped", ["snake_a"], "takes both snakes")]
+    for mode, snakes, why in cases:
+        r = robot.request(mode, snakes)
+        assert not r.accepted and why in r.message, r.message
+    assert robot.modes() == {"snake_a": "snake", "snake_b": "snake"}
+    assert robot.traj["snake_a"].count == robot.traj["snake_b"].count == 0
+    r = robot.request("snake")
+    assert r.accepted and "already snake" in r.message
+
+
+def test_two_agents_stand_up_in_parallel_and_lie_down(robot):
+    r = robot.request("biped", ["snake_a"])
+    assert r.accepted and "snake->biped [snake_a]" in r.message
+    robot.run_until(lambda: robot.modes().get("snake_a") == "transition", 10)
+    # while snake_a stands up: it is busy, snake_b is free
+    r = robot.request("snake", ["snake_a"])
+    assert not r.accepted and "snake_a is in the transition 'snake->biped'" in r.message
+    r = robot.request("quadruped")
+    assert not r.accepted and "in the transition" in r.message
+    r = robot.request("biped", ["snake_b"])
+    assert r.accepted
+    m = robot.wait_modes({"snake_a": "biped", "snake_b": "biped"})
+    assert "snake->biped done" in m.last_result
+    assert ("snake_a", "stop") in robot.gait_calls and ("snake_b", "stop") in robot.gait_calls
+    for s in SNAKES:  # the trajectory played the keyframes to their end, within the limits
+        msg = robot.traj[s].last
+        pos = np.array([list(p.positions) for p in msg.points])
+        assert np.degrees(pos[-1]) == pytest.approx(np.degrees(STAND), abs=1e-6)
+        lo, hi = model.joint_limits()
+        assert (pos >= lo).all() and (pos <= hi).all()
+    # the model's stability of a standing biped
+    robot.run_until(lambda: robot.stab["snake_a"].last is not None
+                    and robot.stab["snake_a"].last.stance == "both_feet", 10)
+    st = robot.stab["snake_a"].last
+    assert 0.0 < st.margin < 0.2 and len(st.support_polygon.points) >= 3 and st.com.z > 0.05
+    r = robot.request("quadruped")
+    assert not r.accepted and "not possible on this hardware" in r.message
+    r = robot.request("snake")
+    assert r.accepted and "biped->snake [snake_a]" in r.message and "[snake_b]" in r.message
+    robot.wait_modes({"snake_a": "snake", "snake_b": "snake"})
+    assert np.abs(robot.q["snake_a"]).max() < 1e-6  # straight again
+    robot.run_until(lambda: robot.stab["snake_a"].last.stance == "lying", 10)
+
+
+def test_a_refused_attachment_leaves_the_snakes_as_they_were(robot):
+    robot.attach_answer = (False, "not aligned (position error 212.0 mm, angle error 0.1 deg; "
+                                  "need < 5 mm, < 3 deg)")
+    r = robot.request("quadruped")
+    assert r.accepted and "snakes->quadruped" in r.message
+    m = robot.wait_modes({"snake_a": "snake", "snake_b": "snake"})
+    robot.run_until(lambda: "refused" in robot.mode_state().last_result, 10)
+    m = robot.mode_state()
+    assert "snakes->quadruped refused" in m.last_result and "not aligned" in m.last_result
+    assert robot.attach_calls == [("snake_a", True)] and not m.attached
+    assert robot.traj["snake_a"].count == 0  # nothing moved
+
+
+def test_a_driver_fault_mid_transition_holds_and_recovers(robot):
+    assert robot.request("biped", ["snake_a"]).accepted
+    # half way up, snake_a's driver reports an overload
+    robot.run_until(lambda: robot.play.get("snake_a") is not None
+                    and robot.t - robot.play["snake_a"][0] > 2.5, 20, "half way")
+    robot.publish_driver_error("snake_a", "overload: shut down, torque limit 0")
+    m = robot.wait_modes({"snake_a": "fault"}, 20)
+    assert "snake->biped failed: driver fault on snake_a" in m.last_result
+    assert "overload" in m.last_result
+    assert robot.modes()["snake_b"] == "snake"  # the other agent is unaffected
+    held = robot.traj["snake_a"].last  # the node holds the pose it had
+    assert len(held.points) == 1
+    assert np.abs(np.array(held.points[0].positions) - robot.q["snake_a"]).max() < 0.05
+    assert np.abs(robot.q["snake_a"] - STAND).max() > 0.3  # it stopped before the end
+    r = robot.request("biped", ["snake_a"])
+    assert not r.accepted and "snake_a is in fault" in r.message and "recover" in r.message
+    r = robot.request("snake", ["snake_a"])  # the error is still there: recovery fails
+    assert r.accepted and "recover" in r.message
+    robot.wait_modes({"snake_a": "fault"})
+    robot.publish_driver_error("snake_a", "ok", level=0)
+    r = robot.request("snake", ["snake_a"])
+    assert r.accepted
+    m = robot.wait_modes({"snake_a": "snake"})
+    assert "recover done" in m.last_result and np.abs(robot.q["snake_a"]).max() < 1e-6
+
+
+def test_a_fall_while_standing_is_a_fault(robot):
+    assert robot.request("biped", ["snake_b"]).accepted
+    robot.wait_modes({"snake_b": "biped"})
+    pose = kf.base_for_stance(STAND, "both_feet")
+    r = model.link_frames(STAND, pose.base)[model.CENTRE_LINK][:3, :3]
+    robot.truth["snake_b"] = _quat(r)  # upright, as the model says: no fault
+    t0 = robot.t
+    robot.run_until(lambda: robot.t - t0 > 2.0, 20)
+    assert robot.modes()["snake_b"] == "biped"
+    c, s = math.cos(math.radians(60)), math.sin(math.radians(60))
+    robot.truth["snake_b"] = _quat(np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ r)
+    m = robot.wait_modes({"snake_b": "fault"}, 20)
+    assert "snake_b fell" in m.last_result and "60 deg" in m.last_result
+
+
+def test_a_driver_gone_is_a_fault(robot):
+    robot.run_until(lambda: robot.stab["snake_b"].last is not None, 10)
+    robot.silent.add("snake_b")
+    t0 = time.monotonic()
+    m = robot.wait_modes({"snake_b": "fault"}, 20)
+    assert time.monotonic() - t0 >= 1.0  # joint_state_timeout, wall clock
+    assert "no joint states from snake_b" in m.last_result
+    assert robot.modes()["snake_a"] == "snake"
