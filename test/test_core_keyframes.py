@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from requbis_ros.core import gait_motion
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
 from requbis_ros.core import stability as st
@@ -251,3 +252,35 @@ def test_report_figures():
     assert rep.min_margin == pytest.approx(m.LINK_WIDTH / 2)
     assert 0.0 < rep.worst_torque_ratio < 0.2
     assert rep.worst_speed_ratio == 0.0
+
+
+def test_cycle_gait_repeats_a_sequence_and_differentiates_it():
+    seq = kf.parse_sequence({"interpolation": "smoothstep", "keyframes": [
+        {"duration": 1.0, "angles_deg": [10, 0, 0, 0, 0, 0, 0]},
+        {"duration": 2.0, "angles_deg": [0, 0, 0, 20, 0, 0, 0]},
+        {"duration": 1.0, "angles_deg": [0, 0, 0, 0, 0, 0, 0]}]})
+    g = kf.CycleGait(seq)
+    assert g.period() == 4.0
+    assert np.allclose(g.start_pose(), 0.0)
+    for tau in (0.0, 1.0, 3.0, 4.0, 8.0):  # keyframes, and the start pose every period
+        want = {0.0: 0, 1.0: 10, 3.0: 0, 4.0: 0, 8.0: 0}[tau]
+        assert np.degrees(g.angles(tau))[0] == pytest.approx(want, abs=1e-9)
+    assert np.degrees(g.angles(2.0))[3] == pytest.approx(10.0)  # half way, smoothstep
+    assert np.allclose(g.angles(5.5), g.angles(1.5))  # periodic
+    h = 1e-6
+    for tau in np.linspace(0.05, 3.95, 40):  # velocities are the derivative of the angles
+        num = (g.angles(tau + h) - g.angles(tau - h)) / (2 * h)
+        assert np.allclose(g.velocities(tau), num, atol=1e-5)
+    peak = gait_motion.peak_velocities(g)
+    assert peak[0] == pytest.approx(math.radians(10) * 1.5, rel=1e-3)  # smoothstep peak 1.5
+    with pytest.raises(kf.KeyframeError, match="two keyframes"):
+        kf.CycleGait(kf.parse_sequence({"keyframes": [{"duration": 1.0, "angles_deg": [0] * 7}]}))
+
+
+def test_sampled_points_end_on_the_last_keyframe():
+    seq = kf.load_sequence("snake_to_biped")
+    times, pos = kf.sampled(seq, np.zeros(7), period=0.05)
+    assert times[0] == pytest.approx(0.05) and times[-1] == pytest.approx(seq.duration)
+    assert np.all(np.diff(times) > 0)
+    assert np.allclose(pos[-1], seq.keyframes[-1].q())
+    assert np.allclose(pos[19], seq.sample(1.0, np.zeros(7)))

@@ -38,8 +38,11 @@ def modifier_derivative(phi):
     return (tm(np.asarray(phi, dtype=float) + h) - tm(np.asarray(phi, dtype=float) - h)) / (2 * h)
 
 
-def gait_velocities(gait: SinusoidGait, tau: float) -> np.ndarray:
-    """d angles / d tau (rad per s of gait time) at gait time tau; analytic."""
+def gait_velocities(gait, tau: float) -> np.ndarray:
+    """d angles / d tau (rad per s of gait time) at gait time tau; analytic. A gait other
+    than a SinusoidGait (a keyframes.CycleGait) gives its own ``velocities``."""
+    if not isinstance(gait, SinusoidGait):
+        return gait.velocities(tau)
     dq = np.zeros(N_JOINTS)
     s = gait.direction
     for n in range(1, N_JOINTS - 1):
@@ -58,8 +61,12 @@ def peak_velocities(gait: SinusoidGait, samples: int = 4096) -> np.ndarray:
 
     Each joint's motion depends on one phase variable x (its sinusoid's argument), so the
     peak is a maximum over x in [0, 2 pi), independent of the gait's other frequency.
-    Unmodified joints peak at |A w|; modified joints are sampled densely.
+    Unmodified joints peak at |A w|; modified joints are sampled densely. Another gait (a
+    keyframes.CycleGait) is sampled densely over its period.
     """
+    if not isinstance(gait, SinusoidGait):
+        taus = np.linspace(0.0, gait.period(), samples, endpoint=False)
+        return np.max(np.abs([gait.velocities(t) for t in taus]), axis=0)
     peak = np.zeros(N_JOINTS)
     x = np.linspace(0.0, 2.0 * math.pi, samples, endpoint=False)
     for n in range(1, N_JOINTS - 1):

@@ -143,6 +143,53 @@ def profile(s: float, kind: str = "linear") -> float:
     raise KeyframeError(f"unknown interpolation {kind!r}; use one of {list(INTERPOLATIONS)}")
 
 
+def profile_rate(s: float, kind: str = "linear") -> float:
+    """d profile / d s: the speed of the time-scaling at phase s (0 outside 0..1)."""
+    if not 0.0 <= s <= 1.0:
+        return 0.0
+    if kind == "linear":
+        return 1.0
+    if kind == "smoothstep":
+        return 6.0 * s * (1.0 - s)
+    if kind == "minimum_jerk":
+        return 30.0 * s * s * (1.0 - s) ** 2
+    raise KeyframeError(f"unknown interpolation {kind!r}; use one of {list(INTERPOLATIONS)}")
+
+
+@dataclass(frozen=True)
+class CycleGait:
+    """A keyframe sequence played over and over as a gait (biped walking, quadruped
+    creep): gait time tau runs through the sequence modulo its duration, each period
+    moving from the last keyframe (the pose the cycle starts and ends in) through the
+    others. Duck-types :class:`requbis_ros.core.gaits.SinusoidGait` for
+    :class:`requbis_ros.core.gait_motion.SnakeMotion`: ``angles``, ``velocities``,
+    ``period``. ``snake`` picks that snake's angles in a two-snake sequence."""
+
+    seq: KeyframeSequence
+    snake: str = DEFAULT_SNAKE
+
+    def __post_init__(self):
+        first = self.seq.keyframes[0]
+        if len(self.seq.keyframes) < 2 or first.duration <= 0:
+            raise KeyframeError(f"{self.seq.name}: a cycle needs two keyframes or more")
+
+    def start_pose(self) -> np.ndarray:
+        return self.seq.keyframes[-1].q(self.snake)
+
+    def period(self) -> float:
+        return self.seq.duration
+
+    def angles(self, tau: float) -> np.ndarray:
+        return self.seq.sample(float(tau) % self.period(), self.start_pose(), self.snake)
+
+    def velocities(self, tau: float) -> np.ndarray:
+        i, s = self.seq.locate(float(tau) % self.period())
+        k = self.seq.keyframes
+        q0 = self.start_pose() if i == 0 else k[i - 1].q(self.snake)
+        rate = profile_rate(s, self.seq.interpolation) / k[i].duration
+        return rate * (k[i].q(self.snake) - q0)
+
+
 def sampled(seq: KeyframeSequence, start: np.ndarray | None = None,
             snake: str = DEFAULT_SNAKE, period: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """(times, positions) of ``seq`` every ``period`` s from the start pose, ending exactly
