@@ -43,6 +43,9 @@ from . import stability as st
 
 STANCES = ("lying", "foot_a", "foot_b", "both_feet")
 STANDING = ("foot_a", "foot_b", "both_feet")
+# Two snakes joined into a quadruped (requbis_ros.core.quadruped, which checks them):
+# all four feet down, or the named leg lifted (front/rear, left/right).
+QUADRUPED_STANCES = ("four_feet", "lift_fl", "lift_fr", "lift_rl", "lift_rr")
 INTERPOLATIONS = ("linear", "minimum_jerk", "smoothstep")
 # Peak of d/ds of the time profile (the factor on |dq| / T for the peak joint speed).
 PEAK_RATE = {"linear": 1.0, "minimum_jerk": 1.875, "smoothstep": 1.5}
@@ -221,8 +224,9 @@ def parse_sequence(data: Mapping, name: str = "sequence") -> KeyframeSequence:
         if not math.isfinite(dur) or dur <= 0.0:
             raise KeyframeError(f"{where}: duration must be > 0 s, got {kf['duration']!r}")
         stance = kf.get("stance")
-        if stance is not None and stance not in STANCES:
-            raise KeyframeError(f"{where}: unknown stance {stance!r}; use one of {list(STANCES)}")
+        if stance is not None and stance not in STANCES + QUADRUPED_STANCES:
+            raise KeyframeError(f"{where}: unknown stance {stance!r}; "
+                                f"use one of {list(STANCES + QUADRUPED_STANCES)}")
         if "angles_deg" not in kf:
             raise KeyframeError(f"{where}: missing angles_deg")
         a = kf["angles_deg"]
@@ -541,6 +545,10 @@ def check_sequence(seq: KeyframeSequence, start: np.ndarray | None = None,
     effort = m.effort_limits() * torque_fraction
     rep = CheckReport()
     stances = seq.stances()
+    for i, s in enumerate(stances):
+        if s in QUADRUPED_STANCES:
+            raise KeyframeCheckError(i, f"stance {s} is a quadruped's: check the sequence with "
+                                        "requbis_ros.core.quadruped.check_sequence")
     prev = None if start is None else np.asarray(start, dtype=float)
     t_start = 0.0
     for i, kf in enumerate(seq.keyframes):
