@@ -18,7 +18,9 @@ during the motion from it to the next keyframe (so a keyframe that lands on the 
 says ``both_feet`` and the motion into it is still checked with the stance before it);
 without one the previous keyframe's stance carries on; before keyframe 0 it is
 ``start_stance`` (default ``lying``). ``lying`` is not checked for stability; the
-standing stances are.
+standing stances are. A two-snake (quadruped) sequence may also use the stances
+``four_feet`` and ``lift_<fl|fr|rl|rr>``; it is checked by
+:func:`requbis_ros.core.quadruped.check_sequence`, and :func:`check_sequence` refuses it.
 
 Before a sequence runs, :func:`check_sequence` samples it (every keyframe and the
 interpolated poses between them at a fine step) against the joint limits, the servos'

@@ -94,6 +94,14 @@ class QuadrupedError(ValueError):
     """A pose or parameter set the quadruped cannot take; the message says why."""
 
 
+def _cross(a, b) -> np.ndarray:
+    """np.cross for 3-vectors (rows), without its overhead on small arrays."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
@@ -273,7 +281,7 @@ class QuadStance:
 
 
 def _plane_through(points: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    n = np.cross(points[1] - points[0], points[2] - points[0])
+    n = _cross(points[1] - points[0], points[2] - points[0])
     k = float(np.linalg.norm(n))
     if k < 1e-12:
         return None
@@ -330,7 +338,8 @@ def base_for_stance(q_a, q_b, stance: str, xy_yaw: tuple[float, float, float] = 
     else:
         tri = tuple(x for x in LEGS if x != LIFT_STANCES[stance])
         candidates = [(_fit_plane(fr, tri, up0), tri)]
-    com_local = centre_of_mass(q_a, q_b)
+    masses, link_coms = _link_coms(fr)
+    com_local = (masses[:, None] * link_coms).sum(axis=0) / masses.sum()
     best, why = None, "no plane fits"
     for plane, tri in candidates:
         if plane is None:
@@ -351,7 +360,8 @@ def base_for_stance(q_a, q_b, stance: str, xy_yaw: tuple[float, float, float] = 
         else:
             below = [leg for leg, h in feet_low.items() if h < -tolerance]
             if below:
-                why = f"foot {below[0]} would be below the ground ({feet_low[below[0]] * 1000:.1f} mm)"
+                why = (f"foot {below[0]} would be below the ground "
+                       f"({feet_low[below[0]] * 1000:.1f} mm)")
                 continue
             stance_feet = [x for x in LEGS if stance == "four_feet" or x != LIFT_STANCES[stance]]
             touching = [(LEGS[x].snake, LEGS[x].foot) for x in stance_feet
@@ -378,11 +388,11 @@ def base_for_stance(q_a, q_b, stance: str, xy_yaw: tuple[float, float, float] = 
     cur = math.atan2(heading[1], heading[0]) if math.hypot(heading[0], heading[1]) > 1e-6 else 0
     t = m.rot_z(yaw - cur) @ t
     t[:2, 3] = (x, y)
-    wfr = frames(q_a, q_b, t)
+    wfr = {s: [t @ f for f in fr[s]] for s in SNAKES}
     sp = support_points(wfr, np.array([0.0, 0.0, 1.0]))
     pts = np.vstack([sp[k][sp[k][:, 2] < tolerance] for k in touching]) if touching else \
         np.zeros((0, 3))
-    com = centre_of_mass(q_a, q_b, t)
+    com = t[:3, :3] @ com_local + t[:3, 3]
     feet = tuple(sorted(FOOT_OF[k] for k in touching if k in FOOT_OF))
     return QuadStance(stance, t, pts, feet, float(gap), com, st.evaluate(com, pts))
 
@@ -465,11 +475,11 @@ def gravity_torques(q_a, q_b, stance: str, pose: QuadStance | None = None
             axis = f_child[:3, 1] if m.JOINT_AXES[j] == "y" else f_child[:3, 2]
             o = f_child[:3, 3]
             side = list(range(0, j + 1)) if j < SPINE else list(range(j + 1, m.N_LINKS))
-            mom = np.cross(masses[side, None] * (coms[side] - o), g).sum(axis=0)
+            mom = _cross(masses[side, None] * (coms[side] - o), g).sum(axis=0)
             for leg, fz in forces.items():
                 lg = LEGS[leg]
                 if lg.snake == s and lg.foot in side:
-                    mom += np.cross(feet_pts[leg].mean(axis=0) - o, np.array([0, 0, fz]))
+                    mom += _cross(feet_pts[leg].mean(axis=0) - o, np.array([0.0, 0.0, fz]))
             tau[j] = float(mom @ axis)
         out[s] = tau
     return out
