@@ -189,7 +189,16 @@ def test_every_lift_of_a_generated_stride_has_a_positive_margin():
         assert seq.keyframes[-1].q(s) == pytest.approx(home[s], abs=1e-9)
         assert np.abs(np.array([k.q(s)[qd.SPINE] for k in seq.keyframes])).max() == 0.0
     assert rep.stride == pytest.approx(0.12)
+    # the mirrored order (every second stride of creep_sequence) is the mirror image
+    mseq, mrep = qd.creep_cycle(qd.mirrored(p), check=False)
+    assert qd.mirrored(p).order == ("rl", "fl", "rr", "fr")
+    for leg, mg in rep.lift_margins.items():
+        other = leg[0] + {"l": "r", "r": "l"}[leg[1]]
+        assert mrep.lift_margins[other] == pytest.approx(mg, abs=1e-9)
     many, _ = qd.creep_sequence(p, strides=3, check=False)
-    assert len(many.keyframes) == 3 * len(seq.keyframes)
+    n = len(seq.keyframes)
+    assert len(many.keyframes) == 3 * n
+    assert many.keyframes[n + 1].q("snake_b") == pytest.approx(mseq.keyframes[1].q("snake_b"))
+    assert many.keyframes[2 * n + 1].q("snake_a") == pytest.approx(seq.keyframes[1].q("snake_a"))
     with pytest.raises(qd.QuadrupedError, match="strides must be >= 1"):
         qd.creep_sequence(p, strides=0)

@@ -51,11 +51,13 @@ def test_join_stand_walk_two_strides_lie_down_split(client):
     params = qd.CreepParams()
     seq, rep = qd.creep_cycle(params)
     assert rep.check.min_margin_three > 0.01
+    cycles = (seq, qd.creep_cycle(qd.mirrored(params), check=False)[0])
     heading = end.body[:3, 0] * [1, 1, 0]
     heading /= np.linalg.norm(heading)
     pos = [end.centre()]
-    stances = seq.stances()
     for stride in range(2):
+        seq = cycles[stride]  # as creep_sequence: the second stride mirrors the order
+        stances = seq.stances()
         r = qr.run_sequence(w, seq, settle=0.0, check=False, start_stance="four_feet",
                             start=qd.home_pose(params))
         assert not r.fell, f"stride {stride}: {r.fall_reason} at {r.fall_time:.1f} s"

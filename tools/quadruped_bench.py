@@ -43,6 +43,7 @@ def one_run(strides: int, params: qd.CreepParams, rng: np.random.Generator | Non
             out["why"] = f"stand up: {r.fall_reason or r.final.contacts}"
             return out
         seq, rep = qd.creep_cycle(params)
+        cycles = (seq, qd.creep_cycle(qd.mirrored(params))[0])  # alternate, as creep_sequence
         out["model_stride"] = rep.stride
         out["model_min_margin_mm"] = rep.check.min_margin_three * 1000
         out["stride_s"] = seq.duration
@@ -54,7 +55,8 @@ def one_run(strides: int, params: qd.CreepParams, rng: np.random.Generator | Non
         meas = []
         strides_m = []
         for k in range(strides):
-            r = qr.run_sequence(w, seq, settle=0.0, check=False, start_stance="four_feet",
+            r = qr.run_sequence(w, cycles[k % 2], settle=0.0, check=False,
+                                start_stance="four_feet",
                                 start=qd.home_pose(params))
             if measure_margin:
                 for o in r.observations[::5]:

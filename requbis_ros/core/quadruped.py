@@ -33,7 +33,7 @@ Stances (``keyframes.QUADRUPED_STANCES``): ``four_feet`` and ``lift_<leg>``, plu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -611,6 +611,23 @@ def check_sequence(seq: kf.KeyframeSequence, start: Mapping[str, np.ndarray] | N
     return rep
 
 
+def trajectory_points(seq: kf.KeyframeSequence, snake: str, start=None,
+                      dt: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """(time_from_start (n,), positions (n, 7)) of ``snake`` for a JointTrajectory that
+    plays ``seq`` from ``start`` (the setpoint the follower holds when it begins).
+
+    A linear sequence is exact with one point per keyframe (the trajectory follower
+    interpolates positions-only points linearly); other profiles are sampled every dt.
+    """
+    if seq.interpolation == "linear":
+        times = seq.times()
+    else:
+        times = np.arange(dt, seq.duration + 1e-9, dt)
+        times = np.unique(np.concatenate([times, seq.times()]))
+    pos = np.array([seq.sample(float(t), start, snake) for t in times])
+    return np.asarray(times, dtype=float), pos
+
+
 # --- the static creep gait --------------------------------------------------------------
 
 
@@ -754,12 +771,29 @@ def creep_cycle(p: CreepParams = CreepParams(), check: bool = True
     return seq, rep
 
 
-def creep_sequence(p: CreepParams = CreepParams(), strides: int = 1, check: bool = True
-                   ) -> tuple[kf.KeyframeSequence, CreepReport]:
-    """``strides`` creep cycles back to back (from and to :func:`home_pose`)."""
+def mirrored(p: CreepParams) -> CreepParams:
+    """The same gait with the legs' order mirrored left/right (rr, fr, rl, fl ->
+    rl, fl, rr, fr): the mirror image of the cycle, so its margins are the same."""
+    swap = {"l": "r", "r": "l"}
+    return replace(p, order=tuple(leg[0] + swap[leg[1]] for leg in p.order))
+
+
+def creep_sequence(p: CreepParams = CreepParams(), strides: int = 1, check: bool = True,
+                   alternate: bool = True) -> tuple[kf.KeyframeSequence, CreepReport]:
+    """``strides`` creep cycles back to back (from and to :func:`home_pose`).
+
+    ``alternate``: every second stride uses the mirrored order (:func:`mirrored`), so
+    that the sideways drift of a side-first order cancels (in the world: -13 mm a stride
+    with one order, about -2 mm a stride alternating). The report is the first cycle's
+    (the mirrored one's margins are its mirror image).
+    """
     if strides < 1:
         raise QuadrupedError(f"strides must be >= 1, got {strides}")
     cyc, rep = creep_cycle(p, check=check)
-    seq = kf.KeyframeSequence(f"creep_{strides}", cyc.keyframes * strides, cyc.interpolation,
-                              SNAKES)
+    frames_out = list(cyc.keyframes)
+    if strides > 1:
+        other = creep_cycle(mirrored(p), check=check)[0] if alternate else cyc
+        for k in range(1, strides):
+            frames_out += list(other.keyframes if k % 2 else cyc.keyframes)
+    seq = kf.KeyframeSequence(f"creep_{strides}", tuple(frames_out), cyc.interpolation, SNAKES)
     return seq, rep
