@@ -505,12 +505,12 @@ def _stance_for(before: str | None, after: str | None, end: bool) -> str | None:
     stances, the one with fewer feet (a lift is checked on three feet from its start)."""
     if end or before == after:
         return after
-    rank = {"lying": 0, "four_feet": 1}
     cands = [s for s in (before, after) if s is not None]
     lifts = [s for s in cands if s in LIFT_STANCES]
     if lifts:
         return lifts[0]
-    return min(cands, key=lambda s: rank.get(s, 2)) if cands else None
+    # between lying and four feet: standing wherever the feet carry the body
+    return "four_feet" if "four_feet" in cands else after
 
 
 def check_sequence(seq: kf.KeyframeSequence, start: Mapping[str, np.ndarray] | None = None,
