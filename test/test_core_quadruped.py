@@ -155,7 +155,7 @@ def test_checker_refuses_with_keyframe_and_reason():
                        match=rf"keyframe {lift_rl} .*static margin 3.\d mm < 10.0 mm in stance "
                              "lift_rl"):
         qd.check_sequence(seq, start=qd.home_pose(), start_stance="four_feet",
-                          min_margin=0.01, check_torque=False)
+                          min_margin=0.01, check_torque=False, dt=0.1)
     # a hip past its limit
     bad = a.copy()
     bad[2] = math.radians(-115)
