@@ -202,3 +202,20 @@ def test_every_lift_of_a_generated_stride_has_a_positive_margin():
     assert many.keyframes[2 * n + 1].q("snake_a") == pytest.approx(seq.keyframes[1].q("snake_a"))
     with pytest.raises(qd.QuadrupedError, match="strides must be >= 1"):
         qd.creep_sequence(p, strides=0)
+
+
+def test_trajectory_points_replay_the_sequence_per_snake():
+    seq, _ = qd.creep_sequence(qd.CreepParams(), strides=2, check=False)
+    home = qd.home_pose()
+    for s in qd.SNAKES:
+        t, pos = qd.trajectory_points(seq, s, start=home[s])
+        assert t == pytest.approx(seq.times())  # linear: one point per keyframe
+        assert pos[-1] == pytest.approx(home[s], abs=1e-9)
+        # linear interpolation between the points (the trajectory follower's) is the
+        # sequence itself, e.g. half-way through keyframe 4
+        mid = (t[3] + t[4]) / 2
+        assert (pos[3] + pos[4]) / 2 == pytest.approx(seq.sample(mid, home[s], s))
+    smooth = kf.KeyframeSequence("s", seq.keyframes[:3], "smoothstep", qd.SNAKES)
+    t, pos = qd.trajectory_points(smooth, "snake_a", start=home["snake_a"], dt=0.1)
+    assert len(t) > 3 and np.all(np.diff(t) > 0)
+    assert pos[5] == pytest.approx(smooth.sample(t[5], home["snake_a"], "snake_a"))
