@@ -13,10 +13,22 @@ stance foot's face by the model, and :func:`requbis_ros.core.keyframes.check_seq
 verifies it (margin at every 20 ms sample, torques, speed) on the generated keyframes
 before anything runs.
 
-Status: steps 0 and 1 are solved and pass the check (min margin 1.2 mm, worst static
-torque 56 % of the AX-12A's at the stance knee); from step 2 the periodic repetition
-(step 1 mirrored) does not join up, because the free yaw of the landed feet differs
-between the two, and the check refuses the sequence at step 2 (keyframe 11).
+Periodicity: step 0 (foot B swings) ends at a pose c0; the next step (foot A swings)
+is solved to land foot A exactly where mirror(c0) (the chain reversed, joint i <->
+joint 6 - i) puts it, and ends at mirror(c0); the step after is that step mirrored and
+ends at c0 again. So steps 1, 2 form a cycle (:func:`walk_cycle`) that repeats exactly
+and ``walk_sequence`` gives any number of steps; every keyframe and 20 ms sample passes
+``check_sequence`` (min margin 1.2 mm, worst static torque 56 % of the AX-12A's stall
+at the stance knee, speed well inside).
+
+Status, measured (DIRECT world, servo stall torque and no-load speed): 20 steps without
+a fall, also with friction and link masses x0.9 / x1.1. But it does NOT walk: after
+step 0 (foot B 10 mm forward by the model) the periodic steps march in place. The
+hips' yaw moves the swing foot forward only by turning it (5 deg at step 0), and
+mirror(c0) puts foot A back level with foot B: by the model foot A lands 0.4 mm
+behind where it started; in the world after 20 steps foot A moved -15 mm and foot B
++17 mm (y). Landing the swing foot parallel (yaw fixed: 8 conditions for 7 joints with
+the CoM) makes the IK diverge.
 
 The geometry leaves little room. The feet are 112 mm long with their toes inward; the
 closest they get without touching is tip to tip (ankles 225 mm apart). In the chain's
@@ -29,6 +41,7 @@ branch. The walking stance is the end of snake_to_biped.yaml, ankles 230 mm apar
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -139,76 +152,106 @@ class WalkParams:
     com_inset: float = 0.008  # m: the CoM target, this far inside the stance foot's toe edge
 
 
-def walk_sequence(params: WalkParams = WalkParams(), stance_deg=WALK_STANCE_DEG
-                  ) -> tuple[kf.KeyframeSequence, list[str]]:
-    """The keyframes of ``params.steps`` biped steps from the walking stance.
+def _plan(params: WalkParams, stance_deg=WALK_STANCE_DEG) -> tuple[list, list]:
+    """The planned poses (copies of a cached plan: the IK takes seconds)."""
+    step0, step1 = _plan_cached(params, tuple(float(v) for v in stance_deg))
+    return [p.copy() for p in step0], [p.copy() for p in step1]
 
-    Step k swings foot B (k even) or foot A (k odd); the swing foot lands
-    ``step_length / 2`` ahead of the stance foot (world +y), flat, so every step after
-    the first carries the swing foot ``step_length`` forward. Steps 0 and 1 are solved by
-    IK on the model; from then on the gait is periodic: the robot is symmetric end to
-    end, so step 2 is step 1 with the chain reversed (joint i <-> joint 6 - i: foot A and
-    B swap roles, the walking direction stays), step 3 is step 1 again, and so on.
-    Returns the sequence and a label per keyframe (phase names, for logs).
-    """
+
+@functools.lru_cache(maxsize=8)
+def _plan_cached(params: WalkParams, stance_deg: tuple) -> tuple[list, list]:
+    """IK of step 0 (foot B swings from the walking stance) and of the periodic step
+    (foot A swings), both on the model; see :func:`walk_sequence`."""
     q = np.radians(stance_deg)
     base = kf.base_for_stance(q, "both_feet").base
     fa, fb = world_feet(q, 0, base)
     down_a = -1.0 if fa[2, 2] > 0 else 1.0  # which face of a foot is down (link z sign)
     down_b = -1.0 if fb[2, 2] > 0 else 1.0
-    frames, labels = [], []
-    phases = ("shift", "lift", "swing", "down", "centre")
+    # step 0: foot A stands, foot B swings to step_length / 2 ahead (yaw left free)
+    com_goal = _foot_face_point(fa, 0, down_a, params.com_inset)[:2]
+    step0 = [solve(q, 0, fa, fb, com_goal)]  # shift the CoM over foot A
+    up = fb.copy()
+    up[2, 3] += params.lift
+    step0.append(solve(step0[-1], 0, fa, up, com_goal))  # lift
+    goal = fb.copy()
+    goal[1, 3] = fa[1, 3] + params.step_length / 2.0
+    lifted = goal.copy()
+    lifted[2, 3] += params.lift
+    step0.append(solve(step0[-1], 0, fa, lifted, com_goal))  # swing
+    step0.append(solve(step0[-1], 0, fa, goal, com_goal))  # down
+    fa, fb = world_feet(step0[-1], 0, fa)
+    mid = (_foot_face_point(fa, 0, down_a) + _foot_face_point(fb, 1, down_b)) / 2.0
+    c0 = solve(step0[-1], 0, fa, goal, mid[:2])  # CoM back to the middle
+    step0.append(c0)
+    # the periodic step: foot B stands, foot A swings and lands where the mirror of c0
+    # (the chain reversed) puts it, so that the step ends exactly at mirror(c0); the
+    # step after it is this one mirrored, which ends at c0 again
+    fa, fb = world_feet(c0, 1, fb)
+    end = c0[::-1].copy()
+    land = world_feet(end, 1, fb)[0]
+    com_goal = _foot_face_point(fb, 1, down_b, params.com_inset)[:2]
+    step1 = [solve(step0[0][::-1].copy(), 1, fb, fa, com_goal)]
+    up = fa.copy()
+    up[2, 3] += params.lift
+    step1.append(solve(step1[-1], 1, fb, up, com_goal))
+    lifted = land.copy()
+    lifted[2, 3] += params.lift
+    step1.append(solve(step1[-1], 1, fb, lifted, com_goal, w_yaw=1e3, w_com=0.3))
+    step1.append(solve(step1[-1], 1, fb, land, com_goal, w_yaw=1e3, w_com=0.3))
+    step1.append(end)
+    return step0, step1
 
-    def add(qq, dur, stance, label):
-        frames.append(kf.Keyframe({kf.DEFAULT_SNAKE: qq.copy()}, float(dur), stance))
-        labels.append(label)
 
-    add(q, 0.5, "both_feet", "stand")
-    planned: list[list[np.ndarray]] = []
-    for k in range(min(2, params.steps)):
-        stance_foot = 0 if k % 2 == 0 else 1
-        stance_world = fa if stance_foot == 0 else fb
-        swing_world = fb if stance_foot == 0 else fa
-        down = down_a if stance_foot == 0 else down_b
-        com_goal = _foot_face_point(stance_world, stance_foot, down, params.com_inset)[:2]
-        poses = []
-        # 1. shift the CoM over the stance foot, both feet down; the pose over foot B
-        # starts from the mirror of the one over foot A (the chain reversed)
-        seed = q if k == 0 else planned[0][0][::-1].copy()
-        q = solve(seed, stance_foot, stance_world, swing_world, com_goal)
-        poses.append(q)
-        # 2. lift the swing foot
-        up = swing_world.copy()
-        up[2, 3] += params.lift
-        q = solve(q, stance_foot, stance_world, up, com_goal)
-        poses.append(q)
-        # 3. swing it forward: it lands step_length / 2 ahead of the stance foot
-        goal = swing_world.copy()
-        goal[1, 3] = stance_world[1, 3] + params.step_length / 2.0
-        lifted = goal.copy()
-        lifted[2, 3] += params.lift
-        q = solve(q, stance_foot, stance_world, lifted, com_goal)
-        poses.append(q)
-        # 4. put it down
-        q = solve(q, stance_foot, stance_world, goal, com_goal)
-        poses.append(q)
-        fa, fb = world_feet(q, stance_foot, stance_world)  # where the swing foot landed
-        # 5. shift the CoM back to the middle of the feet
-        mid = (_foot_face_point(fa, 0, down_a) + _foot_face_point(fb, 1, down_b)) / 2.0
-        q = solve(q, stance_foot, stance_world, goal, mid[:2])
-        poses.append(q)
-        planned.append(poses)
+PHASES = ("shift", "lift", "swing", "down", "centre")
+
+
+def _add_step(frames, labels, poses, params, k, foot_a_stands):
     times = (params.shift_time, params.lift_time, params.swing_time, params.down_time,
              params.centre_time)
-    for k in range(params.steps):
-        if k < len(planned):
-            poses = planned[k]
-        elif k % 2 == 1:
-            poses = planned[1]
-        else:
-            poses = [p[::-1].copy() for p in planned[1]]  # step 1 mirrored: B swings
-        single = "foot_a" if k % 2 == 0 else "foot_b"
-        stances = ("both_feet", single, single, "both_feet", "both_feet")
-        for qq, dur, stance, phase in zip(poses, times, stances, phases):
-            add(qq, dur, stance, f"step {k}: {phase}")
+    single = "foot_a" if foot_a_stands else "foot_b"
+    stances = ("both_feet", single, single, "both_feet", "both_feet")
+    for qq, dur, stance, phase in zip(poses, times, stances, PHASES):
+        frames.append(kf.Keyframe({kf.DEFAULT_SNAKE: np.asarray(qq).copy()}, float(dur), stance))
+        labels.append(f"step {k}: {phase}")
+
+
+def walk_sequence(params: WalkParams = WalkParams(), stance_deg=WALK_STANCE_DEG
+                  ) -> tuple[kf.KeyframeSequence, list[str]]:
+    """The keyframes of ``params.steps`` biped steps from the walking stance.
+
+    Keyframe 0 is the walking stance; step 0 swings foot B (foot A stands) and ends at
+    the pose ``c0`` (both feet down, CoM between them); step 1 swings foot A and ends at
+    ``mirror(c0)`` (the chain reversed: joint i <-> joint 6 - i); step 2 is step 1
+    mirrored and ends at ``c0``; and so on, so steps 1 and 2 form the periodic cycle of
+    :func:`walk_cycle`. Returns the sequence and a label per keyframe (phase names).
+    """
+    if params.steps < 1:
+        raise ValueError(f"steps must be >= 1, got {params.steps}")
+    step0, step1 = _plan(params, stance_deg)
+    frames: list = []
+    labels: list[str] = []
+    frames.append(kf.Keyframe({kf.DEFAULT_SNAKE: np.radians(stance_deg)}, 0.5, "both_feet"))
+    labels.append("stand")
+    _add_step(frames, labels, step0, params, 0, True)
+    for k in range(1, params.steps):
+        poses = step1 if k % 2 == 1 else [p[::-1].copy() for p in step1]
+        _add_step(frames, labels, poses, params, k, k % 2 == 0)
     return kf.KeyframeSequence("biped_walk", tuple(frames), "smoothstep"), labels
+
+
+def walk_cycle(params: WalkParams = WalkParams(), stance_deg=WALK_STANCE_DEG
+               ) -> tuple[np.ndarray, kf.KeyframeSequence, list[str]]:
+    """One periodic cycle (2 steps) for streaming: ``(c0, cycle, labels)``.
+
+    ``c0`` is the cycle's start and end pose (both feet down, the end of step 0 of
+    :func:`walk_sequence`): a gait node enters it with step 0 (``walk_sequence`` with
+    ``steps=1``), then repeats ``cycle`` (foot A swings, then foot B) from ``c0`` as
+    often as it likes; its last keyframe is ``c0`` exactly.
+    """
+    step0, step1 = _plan(params, stance_deg)
+    frames: list = []
+    labels: list[str] = []
+    _add_step(frames, labels, step1, params, 1, False)
+    _add_step(frames, labels, [p[::-1].copy() for p in step1], params, 2, True)
+    return step0[-1].copy(), kf.KeyframeSequence("biped_walk_cycle", tuple(frames),
+                                                 "smoothstep"), labels
