@@ -27,6 +27,7 @@ import math
 import os
 import re
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,12 +45,19 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from requbis_ros.core import model
-from requbis_ros.core.gait_motion import SnakeMotion, check_within_limits, max_speed
+from requbis_msgs.msg import ModeState
+
+from requbis_ros.core import biped, model
+from requbis_ros.core import keyframes as kf
+from requbis_ros.core import quadruped as qd
+from requbis_ros.core.gait_motion import (LeggedGait, LeggedMotion, SnakeMotion,
+                                          check_within_limits, max_speed)
 from requbis_ros.core.gaits import GaitError, SinusoidGait, load_gaits
 
 NODE_NAME = "gait"
 STOP_WORDS = ("", "stop")
+# legged gaits: the mode their snakes must be in (when a mode manager publishes /mode_state)
+LEGGED = {"biped_walk": "biped", "quadruped_creep": "quadruped"}
 DEFAULTS = {
     "snakes": ["snake_a", "snake_b"],
     "publish_period": 0.1,
@@ -111,7 +119,8 @@ class _Snake:
     traj_pub: object
     gait_pub: object
     motion: SnakeMotion | None = None
-    gait: str = "stop"  # name of the gait of `motion`
+    legged: LeggedMotion | None = None  # a legged gait (shared by both snakes when joined)
+    gait: str = "stop"  # name of the gait of `motion` / `legged`
     pending: tuple[str, float] | None = None  # accepted start waiting for pose / clock
     measured: np.ndarray | None = None  # last joint_states positions, joint order
     commanded: np.ndarray | None = None  # last commanded positions
@@ -143,6 +152,10 @@ class GaitNode(Node):
             s.gait_pub.publish(String(data="stop"))
             self._snakes[name] = s
 
+        self._modes: dict[str, str] | None = None  # from /mode_state, once one arrives
+        self.create_subscription(ModeState, "/mode_state", self._on_mode_state, latched)
+        self._legged: dict[str, object] = {}  # gait -> its plan, or the Exception it raised
+        threading.Thread(target=self._plan_legged, name="plan_legged", daemon=True).start()
         self.create_service(SetGait, "/set_gait", self._on_set_gait)
         self.create_timer(self._publish_period, self._on_timer)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -261,6 +274,54 @@ class GaitNode(Node):
 
         return cb
 
+    def _plan_legged(self) -> None:
+        """Plan the legged gaits (seconds of inverse kinematics and model checks) in the
+        background; a request before its plan is ready is refused with the reason."""
+        plans = {
+            # (entry: step 0 from the stance, the 2-step cycle); steps=1 for both: one IK
+            "biped_walk": lambda: (biped.walk_sequence(biped.WalkParams(steps=1))[0],
+                                   biped.walk_cycle(biped.WalkParams(steps=1))[1]),
+            # two strides: the second mirrors the leg order (the drift cancels)
+            "quadruped_creep": lambda: qd.creep_sequence(qd.CreepParams(), strides=2)[0],
+        }
+        for name, plan in plans.items():
+            try:
+                self._legged[name] = plan()
+            except Exception as e:  # noqa: BLE001 - reported on every request for it
+                self._legged[name] = e
+                self.get_logger().error(f"{name} cannot be planned: {e}")
+
+    def _legged_gait(self, gait: str, snake: str) -> LeggedGait:
+        """The LeggedGait of ``gait`` for ``snake`` (raises ValueError with the reason)."""
+        plan = self._legged.get(gait)
+        if plan is None:
+            raise ValueError(f"{gait} is still being planned (model checks at start-up); "
+                             f"try again in a few seconds")
+        if isinstance(plan, Exception):
+            raise ValueError(f"{gait} could not be planned: {plan}")
+        if gait == "biped_walk":
+            entry, cycle = plan
+            return LeggedGait(gait, cycle, {snake: np.radians(biped.WALK_STANCE_DEG)},
+                              {snake: kf.DEFAULT_SNAKE}, entry)
+        if len(self._snake_names) != 2:
+            raise ValueError("quadruped_creep needs exactly two snakes in parameter snakes")
+        roles = dict(zip(self._snake_names, qd.SNAKES))  # the first snake plays snake_a
+        home = qd.home_pose(qd.CreepParams())
+        return LeggedGait(gait, plan, {s: home[r] for s, r in roles.items()}, roles)
+
+    def _on_mode_state(self, msg: ModeState) -> None:
+        self._modes = dict(zip(msg.snakes, msg.modes))
+
+    def _mode_refusal(self, snake: str, gait: str) -> str | None:
+        """Why ``gait`` may not start on ``snake`` in the mode the mode manager reports."""
+        if self._modes is None:
+            return None  # no mode manager: the user knows what the robot is doing
+        need = LEGGED.get(gait, "snake")
+        have = self._modes.get(snake)
+        if have is None or have == need:
+            return None
+        return f"{snake} is in mode {have!r}; {gait} needs mode {need!r} (/set_mode)"
+
     def _on_set_gait(self, req: SetGait.Request, res: SetGait.Response) -> SetGait.Response:
         res.success, res.message = self._set_gait(req.snake, req.gait, req.speed)
         text = f"/set_gait {req.snake!r} {req.gait!r} {req.speed:g}: {res.message}"
@@ -277,14 +338,25 @@ class GaitNode(Node):
             return False, f"unknown snake {snake_name!r}; known: {', '.join(self._snakes)}"
         if gait in STOP_WORDS:
             return True, self._stop(snake)
-        if gait not in self._gaits:
-            return False, (f"unknown gait {gait!r}; known: {', '.join(self._gaits)} "
+        if gait not in self._gaits and gait not in LEGGED:
+            known = list(self._gaits) + list(LEGGED)
+            return False, (f"unknown gait {gait!r}; known: {', '.join(known)} "
                            f"(or '' / 'stop' to stop)")
         speed = float(speed)
         if not math.isfinite(speed):
             return False, f"speed {speed} is not finite"
         if speed <= 0.0:
             return False, f"speed must be > 0, got {speed:g} (use gait 'stop' to stop)"
+        why = self._mode_refusal(snake.name, gait)
+        if why:
+            return False, why
+        if snake.legged is not None:
+            if snake.gait == gait and snake.legged.end is None:
+                return True, f"{snake.name} already plays {gait}"
+            return False, (f"{snake.name} plays {snake.gait}: stop it first (it stops at its "
+                           f"next double support)")
+        if gait in LEGGED:
+            return self._start_legged(snake, gait, speed)
         limit = self._max_speed[gait]
         if speed > limit:
             j = self._limiting_joint[gait]
@@ -310,6 +382,30 @@ class GaitNode(Node):
         wait = "/clock" if now is None else f"/{snake.name}/joint_states (start pose)"
         return True, f"{snake.name}: {gait} at speed {speed:g} accepted; starts on {wait}"
 
+    def _start_legged(self, snake: _Snake, gait: str, speed: float) -> tuple[bool, str]:
+        now = self._now()
+        if now is None:
+            return False, f"{gait} needs the clock (/clock under use_sim_time)"
+        try:
+            g = self._legged_gait(gait, snake.name)
+            snakes = [self._snakes[s] for s in g.snakes]
+            missing = [s.name for s in snakes if s.measured is None]
+            if missing:
+                raise ValueError(f"no joint states yet from {', '.join(missing)}")
+            busy = [s.name for s in snakes if s is not snake and (s.motion or s.legged)]
+            if busy:
+                raise ValueError(f"{', '.join(busy)} plays a gait: stop it first")
+            motion = LeggedMotion(g, speed, now[1], {s.name: s.measured for s in snakes})
+        except ValueError as e:
+            return False, str(e)
+        for s in snakes:
+            s.motion, s.pending, s.legged, s.gait = None, None, motion, gait
+            s.gait_pub.publish(String(data=gait))
+            self._publish(s, *now)
+        who = " and ".join(s.name for s in snakes)
+        return True, (f"{who}: starting {gait} at speed {speed:g} (period "
+                      f"{g.period() / speed:.1f} s)")
+
     def _on_timer(self) -> None:
         now = self._now()
         if now is None:
@@ -321,12 +417,22 @@ class GaitNode(Node):
             for s in self._snakes.values():
                 if s.motion is not None:
                     s.motion.shift(jump)
+            for legged in {id(s.legged): s.legged for s in self._snakes.values()
+                           if s.legged is not None}.values():
+                legged.shift(jump)
         self._last_t = t
         for s in self._snakes.values():
             if s.pending is not None:
                 self._try_start(s)
             elif s.motion is not None:
                 self._publish(s, ns, t)
+            elif s.legged is not None:
+                if s.legged.end is not None and t >= s.legged.end:
+                    s.legged, s.gait = None, "stop"  # it stands at its rest pose: holding
+                    s.gait_pub.publish(String(data="stop"))
+                    self.get_logger().info(f"{s.name}: stopped at a double support")
+                else:
+                    self._publish(s, ns, t)
 
     # --- motion --------------------------------------------------------------------------
 
@@ -351,6 +457,12 @@ class GaitNode(Node):
             f"{snake.name}: blending into {gait} over {snake.motion.blend.duration:.2f} s")
 
     def _stop(self, snake: _Snake) -> str:
+        if snake.legged is not None:
+            now = self._now()
+            end = snake.legged.stop_at_rest(now[1] if now else snake.legged.t0)
+            left = max(0.0, end - (now[1] if now else end))
+            who = " and ".join(s.name for s in self._snakes.values() if s.legged is snake.legged)
+            return f"{who}: {snake.gait} stops at its next double support, in {left:.1f} s"
         if snake.motion is None:
             if snake.pending is not None:
                 snake.pending = None
@@ -366,6 +478,11 @@ class GaitNode(Node):
         return f"{snake.name} stopped; holding its pose"
 
     def _publish(self, snake: _Snake, ns: int, t: float) -> None:
+        if snake.legged is not None:
+            times, pos, vel = snake.legged.points(snake.name, t, self._horizon,
+                                                  self._point_period)
+            self._send(snake, ns, times, pos, vel)
+            return
         times, pos, vel = snake.motion.points(t, self._horizon, self._point_period)
         self._send(snake, ns, times, pos, vel)
 
@@ -374,7 +491,7 @@ class GaitNode(Node):
             check_within_limits(pos)  # true by construction; never publish outside
         except ValueError as e:
             self.get_logger().error(f"{snake.name}: not publishing, {e}; stopping the gait")
-            snake.motion, snake.pending, snake.gait = None, None, "stop"
+            snake.motion, snake.pending, snake.legged, snake.gait = None, None, None, "stop"
             snake.gait_pub.publish(String(data="stop"))
             return
         msg = JointTrajectory()

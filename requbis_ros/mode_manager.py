@@ -55,11 +55,13 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from requbis_msgs.msg import ModeState, Stability
 from requbis_msgs.srv import SetAttachment, SetGait, SetMode
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model
 from requbis_ros.core import modes as mg
+from requbis_ros.core import quadruped as qd
 from requbis_ros.core import stability as stab
 from requbis_ros.nodes import as_number
 
@@ -70,7 +72,7 @@ FALL_PERIOD = 0.2  # s (wall) between two fall checks of a snake: the model cost
 MODE_STANCES = {"snake": ("lying",), "biped": ("foot_a", "foot_b", "both_feet"),
                 mg.TRANSITION: ("foot_a", "foot_b", "both_feet", "lying"),
                 mg.FAULT: ("foot_a", "foot_b", "both_feet", "lying")}
-START_STANCE = {"snake": "lying", "biped": "both_feet"}
+START_STANCE = {"snake": "lying", "biped": "both_feet", "quadruped": "four_feet"}
 PARAMS = {  # name: (default, number?)
     "snakes": (["snake_a", "snake_b"], False),
     "initial_mode": ("snake", False),
@@ -133,6 +135,7 @@ class _Snake:
     truth_wall: float | None = None
     driver_error: str = ""  # the driver's latest ERROR on /diagnostics, '' when none
     fall_checked: float = 0.0  # time.monotonic() of the last fall check (5 Hz at most)
+    gait: str | None = None  # /<snake>/gait from the gait node (None: never heard)
 
 
 @dataclass
@@ -192,7 +195,10 @@ class ModeManager(Node):
                                      self._on_joint_states(s), qos_profile_sensor_data)
             self.create_subscription(PoseStamped, f"/{name}/ground_truth",
                                      self._on_truth(s), qos_profile_sensor_data)
+            self.create_subscription(String, f"/{name}/gait", self._on_gait(s), latched)
             self.snakes[name] = s
+        self.roles = dict(zip(self.state.snakes, qd.SNAKES))  # who plays snake_a / snake_b
+        self._quad_pub = self.create_publisher(Stability, "/quadruped/stability", 10)
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         self.create_service(SetMode, "/set_mode", self._on_set_mode)
         self.create_timer(0.05, self._tick)
@@ -223,6 +229,11 @@ class ModeManager(Node):
             r = _rotation(msg.pose.orientation)
             if np.isfinite(r).all():
                 s.truth, s.truth_wall = r, time.monotonic()
+        return cb
+
+    def _on_gait(self, s: _Snake):
+        def cb(msg: String):
+            s.gait = msg.data
         return cb
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
@@ -322,15 +333,23 @@ class ModeManager(Node):
         run.seq, run.seq_start, run.targets = seq, None, {}
         run.check = self._checker.submit(self._check_sequence, seq, starts, stances)
 
-    @staticmethod
-    def _check_sequence(seq: kf.KeyframeSequence, starts: dict, stances: dict) -> dict:
-        for name, q0 in starts.items():
-            key = name if name in seq.snakes else kf.DEFAULT_SNAKE
-            try:
-                kf.check_sequence(seq, start=q0, snake=key, start_stance=stances[name])
-            except (kf.KeyframeCheckError, KeyError) as e:
-                raise StepFailed(f"keyframes {seq.name} from {name}'s present pose: {e}") \
-                    from None
+    def _key(self, seq: kf.KeyframeSequence, snake: str) -> str:
+        """The key of ``snake``'s angles in ``seq`` (its role in a two-snake sequence)."""
+        return self.roles[snake] if self.roles[snake] in seq.snakes else kf.DEFAULT_SNAKE
+
+    def _check_sequence(self, seq: kf.KeyframeSequence, starts: dict, stances: dict) -> dict:
+        try:
+            if set(seq.snakes) == set(qd.SNAKES):  # the two snakes joined
+                stance = next(iter(stances.values()))
+                qd.check_sequence(seq, start={self.roles[n]: q for n, q in starts.items()},
+                                  start_stance=stance)
+            else:
+                for name, q0 in starts.items():
+                    kf.check_sequence(seq, start=q0, snake=self._key(seq, name),
+                                      start_stance=stances[name])
+        except (kf.KeyframeCheckError, qd.QuadrupedError, KeyError, ValueError) as e:
+            raise StepFailed(f"keyframes {seq.name} from the present pose of "
+                             f"{', '.join(starts)}: {e}") from None
         return starts
 
     def _play(self, run: _Run, starts: dict) -> None:
@@ -341,8 +360,7 @@ class ModeManager(Node):
         for name, q0 in starts.items():
             if np.abs(self._fresh_q(self.snakes[name]) - q0).max() > self._tol:
                 raise StepFailed(f"{name} moved while its keyframes were checked")
-            key = name if name in seq.snakes else kf.DEFAULT_SNAKE
-            times, pos = kf.sampled(seq, q0, key, self.p["point_period"])
+            times, pos = kf.sampled(seq, q0, self._key(seq, name), self.p["point_period"])
             msg = JointTrajectory(joint_names=self.snakes[name].joints)
             msg.header.stamp = stamp
             msg.points = [JointTrajectoryPoint(positions=[float(v) for v in row],
@@ -376,9 +394,12 @@ class ModeManager(Node):
                         f"{math.degrees(err[j]):.0f} deg off (blocked, or a servo at its "
                         f"torque limit)")
             return True
-        if not all(f.done() for f in run.futures):
+        waiting = not all(f.done() for f in run.futures)
+        if step.kind == "stop_gait" and not waiting:  # legged gaits stop at a double support
+            waiting = any(self.snakes[n].gait not in (None, "stop") for n in step.snakes)
+        if waiting:
             if time.monotonic() > run.deadline:
-                raise StepFailed(f"{step}: no answer within {self.p['service_timeout']:.0f} s")
+                raise StepFailed(f"{step}: not done within {self.p['service_timeout']:.0f} s")
             return False
         for f in run.futures:
             r = f.result()
@@ -401,19 +422,28 @@ class ModeManager(Node):
         if s.truth is None or now - s.truth_wall > 1.0 or now - s.fall_checked < FALL_PERIOD:
             return  # no ground truth (the real robot): no fall check
         s.fall_checked = now
+        standing = set(kf.STANDING) | set(qd.STANDING)
         if seq is not None:
             t = min(max(elapsed, 0.0), seq.duration)
             i, phase = seq.locate(t)
             stances = seq.stances()
             before = stances[i - 1] if i > 0 else None
-            cands = tuple(c for c in {before, stances[i]} if c in kf.STANDING)
-            if phase < 1.0 and before not in kf.STANDING:
+            cands = tuple(c for c in {before, stances[i]} if c in standing)
+            if phase < 1.0 and before not in standing:
                 return  # rising from or lying down to the floor: no stance to compare
         else:
-            cands = MODE_STANCES["biped"] if self.state.mode(s.name) == "biped" else ()
+            mode = self.state.mode(s.name)
+            cands = MODE_STANCES["biped"] if mode == "biped" else (
+                ("four_feet",) if mode == "quadruped" else ())
         if not cands:
             return
-        tilt = kf.stance_tilt(s.q, cands, model.CENTRE_LINK, s.truth)
+        if any(c in qd.STANDING for c in cands):  # joined: the body is snake_a's link_3
+            pose = self._quad_pose() if s.name == self.state.snakes[0] else None
+            if pose is None:
+                return
+            tilt = math.acos(min(1.0, max(-1.0, float(pose.body[2, :3] @ s.truth[2, :3]))))
+        else:
+            tilt = kf.stance_tilt(s.q, cands, model.CENTRE_LINK, s.truth)
         if tilt is not None and tilt > self._fall:
             raise StepFailed(f"{s.name} fell: its body is {math.degrees(tilt):.0f} deg off "
                              f"the model's stance")
@@ -481,26 +511,45 @@ class ModeManager(Node):
         msg.last_result = self.state.last_result
         self._state_pub.publish(msg)
 
+    def _joined(self) -> bool:
+        return self.state.attached or all(m == "quadruped" for m in self.state.modes.values())
+
+    def _quad_pose(self) -> qd.QuadStance | None:
+        """The joined quadruped's resting stance by the model, from the present joint states."""
+        qs = [self.snakes[n].q for n in self.state.snakes]
+        if any(q is None for q in qs):
+            return None
+        return qd.resolve_stance(*qs)
+
     def _publish_stability(self) -> None:
+        stamp = self.get_clock().now().to_msg()
         for name, s in self.snakes.items():
             if s.q is None:
                 continue
-            msg = Stability()
-            msg.header.stamp = self.get_clock().now().to_msg()
-            msg.header.frame_id = f"{name}_support"
             stance, pose = kf.resolve_stance(s.q, MODE_STANCES.get(self.state.mode(name),
                                                                    MODE_STANCES[mg.FAULT]))
             if stance == "lying":
                 pose = kf.base_for_stance(s.q, "lying")
-            if pose is None:
-                msg.stance, msg.margin = "", math.nan
-            else:
-                r = stab.evaluate(model.centre_of_mass(s.q, pose.base), pose.contacts)
-                msg.stance, msg.margin = stance, float(r.margin)
-                msg.com.x, msg.com.y, msg.com.z = (float(v) for v in r.com)
-                msg.support_polygon.points = [Point32(x=float(x), y=float(y), z=0.0)
-                                              for x, y in r.polygon]
-            s.stability_pub.publish(msg)
+            r = None if pose is None else stab.evaluate(model.centre_of_mass(s.q, pose.base),
+                                                        pose.contacts)
+            s.stability_pub.publish(_stability_msg(stamp, f"{name}_support", stance, r))
+        if self._joined():
+            pose = self._quad_pose()
+            self._quad_pub.publish(_stability_msg(
+                stamp, "quadruped_support", pose.stance if pose else None,
+                pose.stability if pose else None))
+
+
+def _stability_msg(stamp, frame: str, stance: str | None, r) -> Stability:
+    msg = Stability()
+    msg.header.stamp, msg.header.frame_id = stamp, frame
+    if r is None:
+        msg.stance, msg.margin = "", math.nan
+        return msg
+    msg.stance, msg.margin = stance, float(r.margin)
+    msg.com.x, msg.com.y, msg.com.z = (float(v) for v in r.com)
+    msg.support_polygon.points = [Point32(x=float(x), y=float(y), z=0.0) for x, y in r.polygon]
+    return msg
 
 
 def main(args=None) -> int:

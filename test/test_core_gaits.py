@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from requbis_ros.core import model
+from requbis_ros.core import gait_motion, model
 from requbis_ros.core.gait_motion import (
     SnakeMotion,
     check_within_limits,
@@ -313,3 +313,55 @@ def test_nearest_phase_picks_the_closest_pose(gaits):
     target = g.angles(1.234)
     tau = nearest_phase(g, target, samples=400)
     assert np.max(np.abs(g.angles(tau) - target)) < 0.05
+
+
+# --- legged gaits on one clock ---------------------------------------------------------
+
+def _legged():
+    from requbis_ros.core import keyframes as kf
+
+    cycle = kf.parse_sequence({"interpolation": "linear", "keyframes": [
+        {"duration": 1.0, "stance": "foot_a", "angles_deg": [0, 20, 0, 0, 0, 0, 0]},
+        {"duration": 1.0, "stance": "both_feet", "angles_deg": [0, 20, 0, 20, 0, 0, 0]},
+        {"duration": 1.0, "stance": "both_feet", "angles_deg": [0, 0, 0, 0, 0, 0, 0]}]})
+    return gait_motion.LeggedGait("test_walk", cycle, {"a": np.zeros(7)},
+                                  {"a": "*"})
+
+
+def test_legged_gait_rest_times_and_angles():
+    g = _legged()
+    assert g.period() == 3.0
+    assert g.rest_times(7.0) == [0.0, 2.0, 3.0, 5.0, 6.0]
+    assert np.degrees(g.angles("a", 0.5))[1] == pytest.approx(10.0)
+    assert np.degrees(g.angles("a", 3.5))[1] == pytest.approx(10.0)  # periodic
+    assert np.degrees(g.velocities("a", 1.5))[3] == pytest.approx(20.0)
+    tau, d = g.nearest_rest({"a": np.radians([0, 20, 0, 19, 0, 0, 0])})
+    assert tau == 2.0 and math.degrees(d) == pytest.approx(1.0)
+
+
+def test_legged_motion_blends_plays_and_stops_at_a_rest_pose():
+    g = _legged()
+    start = np.radians([0, 0, 0, 2, 0, 0, 0])
+    m = gait_motion.LeggedMotion(g, 1.0, 10.0, {"a": start})
+    assert m.tau0 == 0.0 and m.blend_time > 0
+    p, _ = m.state("a", 10.0)
+    assert np.allclose(p, start)
+    t1 = 10.0 + m.blend_time
+    assert np.allclose(m.state("a", t1)[0], 0.0)
+    assert np.degrees(m.state("a", t1 + 0.5)[0])[1] == pytest.approx(10.0)
+    end = m.stop_at_rest(t1 + 0.5)  # moving into the one-foot keyframe: next rest at tau 2
+    assert end == pytest.approx(t1 + 2.0)
+    p_end, _ = m.state("a", end)
+    p_after, v_after = m.state("a", end + 5.0)
+    assert np.allclose(p_after, p_end) and np.allclose(v_after, 0.0)
+    assert m.stop_at_rest(end + 1) == end  # already stopping
+    half = gait_motion.LeggedMotion(g, 0.5, 0.0, {"a": np.zeros(7)})
+    assert half.tau(half.blend_time + 2.0) == pytest.approx(1.0)
+
+
+def test_legged_motion_refuses_a_far_pose_or_a_bad_speed():
+    g = _legged()
+    with pytest.raises(ValueError, match="not in a pose of test_walk: the nearest is 30.0 deg"):
+        gait_motion.LeggedMotion(g, 1.0, 0.0, {"a": np.radians([0, 0, 0, 0, 30, 0, 0])})
+    with pytest.raises(ValueError, match="speed of a legged gait"):
+        gait_motion.LeggedMotion(g, 1.5, 0.0, {"a": np.zeros(7)})

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
@@ -271,3 +272,167 @@ def check_within_limits(positions) -> None:
     if bad.size:
         p, j = (int(x) for x in bad[0])
         raise ValueError(f"point {p}: joint {j} = {pos[p, j]:.4f} rad outside the joint limits")
+
+
+# --- legged gaits: keyframe cycles on one clock for one or both snakes ----------------
+
+LEGGED_REST_STANCES = ("both_feet", "four_feet")  # double support: a gait may stop there
+LEGGED_START_TOLERANCE = math.radians(5.0)  # how far from a rest pose a legged gait starts
+LEGGED_BLEND_FRACTION = 0.25  # share of the velocity limit a legged gait's blend may use
+
+
+@dataclass(frozen=True)
+class LeggedGait:
+    """A legged gait for one or more snakes: an optional ``entry`` sequence played once
+    from ``start`` (the stance the gait starts in), then ``cycle`` over and over (its last
+    keyframe is where it starts and ends). Two-snake sequences are keyed by the roles in
+    ``roles`` (snake name -> key in the sequences; a single-snake one uses DEFAULT_SNAKE).
+    Gait time tau runs from 0 at ``start``. It may stop (and restart) only at the end of a
+    keyframe whose stance is double support (``rest_times``), where the model has checked
+    that it stands."""
+
+    name: str
+    cycle: "object"  # keyframes.KeyframeSequence
+    start: Mapping[str, np.ndarray]  # snake -> pose at tau = 0
+    roles: Mapping[str, str]  # snake -> key of its angles in the sequences
+    entry: "object" = None  # keyframes.KeyframeSequence | None
+
+    @property
+    def snakes(self) -> tuple[str, ...]:
+        return tuple(self.roles)
+
+    def _entry_duration(self) -> float:
+        return self.entry.duration if self.entry is not None else 0.0
+
+    def period(self) -> float:
+        return self.cycle.duration
+
+    def _locate(self, tau: float):
+        """(sequence, time in it, start pose of its first segment per snake)."""
+        e = self._entry_duration()
+        if tau < e:
+            return self.entry, tau, self.start
+        t = (tau - e) % self.period()
+        last = self.cycle.keyframes[-1]
+        return self.cycle, t, {s: last.q(k) for s, k in self.roles.items()}
+
+    def angles(self, snake: str, tau: float) -> np.ndarray:
+        seq, t, starts = self._locate(tau)
+        return seq.sample(t, starts[snake], self.roles[snake])
+
+    def velocities(self, snake: str, tau: float) -> np.ndarray:
+        from .keyframes import profile_rate
+
+        seq, t, starts = self._locate(tau)
+        i, s = seq.locate(t)
+        k = self.roles[snake]
+        q0 = starts[snake] if i == 0 else seq.keyframes[i - 1].q(k)
+        kfm = seq.keyframes[i]
+        return profile_rate(s, seq.interpolation) / kfm.duration * (kfm.q(k) - q0)
+
+    def rest_times(self, until: float) -> list[float]:
+        """Gait times in [0, until] at which it stands in double support."""
+        out = [0.0]
+        t = 0.0
+        if self.entry is not None:
+            for kfm in self.entry.keyframes:
+                t += kfm.duration
+                if kfm.stance in LEGGED_REST_STANCES:
+                    out.append(t)
+        base = t
+        ends = np.cumsum([k.duration for k in self.cycle.keyframes])
+        rest = [float(e) for e, k in zip(ends, self.cycle.keyframes)
+                if k.stance in LEGGED_REST_STANCES]
+        n = 0
+        while base + n * self.period() <= until:
+            out += [base + n * self.period() + r for r in rest if base + n * self.period() + r
+                    <= until]
+            n += 1
+        return sorted(set(out))
+
+    def nearest_rest(self, poses: Mapping[str, np.ndarray]) -> tuple[float, float]:
+        """(tau, worst joint distance in rad) of the rest pose nearest to ``poses``, over
+        the entry and one cycle."""
+        best = (0.0, math.inf)
+        for tau in self.rest_times(self._entry_duration() + self.period()):
+            d = max(float(np.max(np.abs(self.angles(s, tau) - np.asarray(poses[s], float))))
+                    for s in self.snakes)
+            if d < best[1] - 1e-9:
+                best = (tau, d)
+        return best
+
+
+class LeggedMotion:
+    """A LeggedGait played on one clock for all its snakes: a short rest-to-rest blend
+    from the present poses into the rest pose nearest to them, then the gait at
+    ``speed`` (at most 1: the keyframes' checked timing). :meth:`stop_at_rest` ends it at
+    the next rest pose; after ``end`` it holds there."""
+
+    def __init__(self, gait: LeggedGait, speed: float, now: float,
+                 poses: Mapping[str, np.ndarray], vlim=None):
+        if not 0.0 < speed <= 1.0:
+            raise ValueError(f"speed of a legged gait must be in (0, 1], got {speed:g}")
+        tau0, dist = gait.nearest_rest(poses)
+        if dist > LEGGED_START_TOLERANCE:
+            raise ValueError(f"{', '.join(gait.snakes)} not in a pose of {gait.name}: the "
+                             f"nearest is {math.degrees(dist):.1f} deg away (at most "
+                             f"{math.degrees(LEGGED_START_TOLERANCE):.0f})")
+        self.gait, self.speed = gait, float(speed)
+        vlim = velocity_limits() if vlim is None else np.asarray(vlim, dtype=float)
+        self.p0 = {s: np.asarray(poses[s], dtype=float).copy() for s in gait.snakes}
+        self.p1 = {s: gait.angles(s, tau0) for s in gait.snakes}
+        # rest to rest, linear in time: peak speed = distance / duration
+        self.blend_time = max(0.05, max(float(np.max(np.abs(self.p1[s] - self.p0[s]) /
+                                                     (LEGGED_BLEND_FRACTION * vlim)))
+                                        for s in gait.snakes))
+        self.t0, self.tau0 = float(now), tau0
+        self.end: float | None = None  # absolute time it stops (holds) at, once stopping
+
+    def tau(self, t: float) -> float:
+        return self.tau0 + self.speed * max(0.0, t - self.t0 - self.blend_time)
+
+    def state(self, snake: str, t: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.end is not None and t > self.end:
+            t = self.end
+            hold = True
+        else:
+            hold = False
+        dt = t - self.t0
+        if dt < self.blend_time:
+            s = max(0.0, dt) / self.blend_time
+            v = (self.p1[snake] - self.p0[snake]) / self.blend_time
+            return self.p0[snake] + s * (self.p1[snake] - self.p0[snake]), \
+                (np.zeros_like(v) if hold or dt < 0 else v)
+        tau = self.tau(t)
+        vel = self.speed * self.gait.velocities(snake, tau)
+        return self.gait.angles(snake, tau), (np.zeros_like(vel) if hold else vel)
+
+    def shift(self, dt: float) -> None:
+        """Move the plan by dt in time (after a clock jump)."""
+        self.t0 += dt
+        if self.end is not None:
+            self.end += dt
+
+    def stop_at_rest(self, now: float) -> float:
+        """Stop at the next rest pose at or after ``now``; returns that absolute time."""
+        if self.end is not None:
+            return self.end
+        start = self.t0 + self.blend_time
+        if now <= start:
+            self.end = start
+            return self.end
+        tau_now = self.tau(now)
+        horizon = tau_now + self.gait.period() + 1e-6
+        rest = [r for r in self.gait.rest_times(horizon) if r >= tau_now - 1e-9]
+        self.end = start + (rest[0] - self.tau0) / self.speed
+        return self.end
+
+    def points(self, snake: str, now: float, horizon: float, step: float):
+        """(times_from_start, positions, velocities) sampled from now to now + horizon."""
+        n = max(1, int(math.floor(horizon / step + 1e-9)))
+        times = np.arange(n + 1) * step
+        pos = np.empty((len(times), N_JOINTS))
+        vel = np.empty_like(pos)
+        for i, dt in enumerate(times):
+            pos[i], vel[i] = self.state(snake, now + float(dt))
+        return times, pos, vel

@@ -797,3 +797,22 @@ def creep_sequence(p: CreepParams = CreepParams(), strides: int = 1, check: bool
             frames_out += list(other.keyframes if k % 2 else cyc.keyframes)
     seq = kf.KeyframeSequence(f"creep_{strides}", tuple(frames_out), cyc.interpolation, SNAKES)
     return seq, rep
+
+
+def resolve_stance(q_a, q_b, tolerance: float = TOLERANCE) -> QuadStance | None:
+    """The stance the joined quadruped rests in at these joint angles (for a live
+    publisher that does not know which leg is up): among the standing stances whose
+    feet all reach the ground (gap within ``tolerance``), the one with the body most
+    level; None when none fits."""
+    best, best_tilt = None, math.inf
+    for stance in STANDING:
+        try:
+            pose = base_for_stance(q_a, q_b, stance)
+        except (QuadrupedError, ValueError):
+            continue
+        if pose.gap > tolerance:
+            continue
+        tilt = math.acos(min(1.0, max(-1.0, float(pose.body[2, 2]))))
+        if tilt < best_tilt - 1e-9:
+            best, best_tilt = pose, tilt
+    return best
