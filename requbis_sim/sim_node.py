@@ -58,6 +58,7 @@ import pybullet_data
 from requbis_ros.core import model, urdf
 from requbis_ros.nodes import as_number
 
+from . import attachment_sim
 from .pybullet_backend import ShmLock, release_stale_shm
 
 DEFAULT_SNAKES = urdf.SNAKES
@@ -86,6 +87,37 @@ def default_spawn(index: int) -> Spawn:
     """
     half_length = 3 * model.NORMAL_LINK  # link_0's frame to the middle of the body
     return Spawn(-half_length, SNAKE_SPACING / 2 - SNAKE_SPACING * index, model.LINK_HEIGHT / 2)
+
+
+def attached_spawns(first: str = "snake_a", second: str = "snake_b",
+                    at: Spawn | None = None, gap: float = 0.0,
+                    offset: Sequence[float] = (0.0, 0.0, 0.0),
+                    turn: float = 0.0) -> dict[str, Spawn]:
+    """Spawns that put ``second`` where ``first``'s rack joins it, lying straight.
+
+    ``at``: ``first``'s spawn (default: straight along +x centred on x = 0, y = 0). The
+    second's centre module is then in the attached pose (side by side, magnet faces
+    touching; see :func:`requbis_sim.attachment_sim.attached_relative`), moved by ``gap`` m
+    more between the faces, by ``offset`` (x, y, z in ``first``'s frame, m) and turned by
+    ``turn`` rad about z. ``World(client, spawn=attached_spawns())``.
+    """
+    if at is None:
+        at = Spawn(-3 * model.NORMAL_LINK, 0.0, model.LINK_HEIGHT / 2)
+    side_a, side_b = model.rack_side(first), model.rack_side(second)
+    rel_p, rel_r = attachment_sim.attached_relative(side_a, side_b)
+    rel_p = rel_p + np.array([0.0, side_a * gap, 0.0]) + np.asarray(offset, dtype=float)
+    rel_yaw = math.atan2(rel_r[1, 0], rel_r[0, 0]) + turn
+    # the centre link's middle in link_0's frame, straight pose
+    mid = model.link_frames(np.zeros(model.N_JOINTS))[model.CENTRE_LINK][:3, 3] + \
+        model.link_com(model.CENTRE_LINK)
+    c, s = math.cos(at.yaw), math.sin(at.yaw)
+    rot_a = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    centre_a = np.array([at.x, at.y, at.z]) + rot_a @ mid
+    yaw_b = at.yaw + rel_yaw
+    c, s = math.cos(yaw_b), math.sin(yaw_b)
+    rot_b = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    base_b = centre_a + rot_a @ rel_p - rot_b @ mid
+    return {first: at, second: Spawn(*map(float, base_b), yaw_b)}
 
 
 def _per_link(name: str, values, width: int) -> np.ndarray:
@@ -127,6 +159,7 @@ class World:
         self.bodies: dict[str, int] = {}
         self.plane: int | None = None
         self.steps = 0
+        self._pair_list: list | None = None  # the bodies' rack sides: fixed by their URDF
 
     @classmethod
     def create(cls, client_id: int, **kwargs) -> "World":
@@ -167,15 +200,46 @@ class World:
             p.setJointMotorControl2(body, j, p.POSITION_CONTROL, targetPosition=0.0,
                                     force=float(effort[j]), maxVelocity=float(speed[j]),
                                     physicsClientId=c)
+        if attachment_sim.has_rack(c, body):  # retracted, its SG-90 holding it there
+            p.resetJointState(body, attachment_sim.RACK_JOINT, 0.0, 0.0, physicsClientId=c)
+            attachment_sim.command_rack(c, body, deploy=False)
         for i in range(model.N_LINKS):  # URDF link_i is PyBullet link i - 1 (base = -1)
             p.changeDynamics(body, i - 1, lateralFriction=float(self.lateral_friction[i]),
                              anisotropicFriction=[float(v) for v in self.anisotropic_friction[i]],
                              physicsClientId=c)
 
     def step(self, n: int = 1) -> None:
+        """``n`` physics steps; before each the attachment mechanism acts (magnets, joint:
+        :func:`requbis_sim.attachment_sim.step_pair`) between every pair of snakes."""
+        pairs = self._pairs()
         for _ in range(n):
+            for a, b, side_a, side_b in pairs:
+                attachment_sim.step_pair(self.client_id, a, b, side_a, side_b)
             p.stepSimulation(physicsClientId=self.client_id)
             self.steps += 1
+
+    def _pairs(self) -> list[tuple[int, int, int, int]]:
+        """(body, body, rack side, rack side) of every pair of snakes with racks."""
+        if self._pair_list is None:
+            c = self.client_id
+            bodies = [self.bodies[s] for s in self.snakes
+                      if attachment_sim.has_rack(c, self.bodies[s])]
+            sides = {b: attachment_sim.rack_state(c, b).side for b in bodies}
+            self._pair_list = [(a, b, sides[a], sides[b])
+                               for i, a in enumerate(bodies) for b in bodies[i + 1:]]
+        return self._pair_list
+
+    def attachment_state(self, a: str | None = None,
+                         b: str | None = None) -> attachment_sim.PairState:
+        """The attachment of snakes ``a`` and ``b`` (default: the first two), read from the
+        world: racks, alignment both ways, the joint's constraint id (None: not joined)."""
+        a = self.snakes[0] if a is None else a
+        b = (self.snakes[1] if a != self.snakes[1] else self.snakes[0]) if b is None else b
+        return attachment_sim.pair_state(self.client_id, self.bodies[a], self.bodies[b])
+
+    def set_rack(self, snake: str, deploy: bool) -> None:
+        """Command ``snake``'s rack out or in (what its driver does through the backend)."""
+        attachment_sim.command_rack(self.client_id, self.bodies[snake], deploy)
 
     def render(self, width: int, height: int, distance: float = 1.6) -> np.ndarray:
         """RGB image (height, width, 3) from PyBullet's TinyRenderer (no display needed),

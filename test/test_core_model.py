@@ -108,7 +108,18 @@ def random_q(rng: np.random.Generator) -> np.ndarray:
 def test_pybullet_structure_matches_model(sim):
     client, body = sim
     assert p.getBodyInfo(body, physicsClientId=client)[1].decode() == PREFIX
-    assert p.getNumJoints(body, physicsClientId=client) == m.N_JOINTS
+    # the 7 servo joints keep PyBullet indices 0..6; the attachment rack comes after them
+    assert p.getNumJoints(body, physicsClientId=client) == m.N_JOINTS + 1
+    rack = p.getJointInfo(body, m.N_JOINTS, physicsClientId=client)
+    assert rack[1].decode() == f"{PREFIX}_rack"
+    assert rack[2] == p.JOINT_PRISMATIC
+    assert rack[16] == m.CENTRE_LINK - 1  # on link_3
+    assert (rack[8], rack[9]) == pytest.approx((0.0, m.RACK_TRAVEL), rel=1e-5)
+    assert rack[10] == pytest.approx(m.RACK_FORCE, rel=1e-5)
+    assert rack[11] == pytest.approx(m.RACK_SPEED, rel=1e-5)
+    assert rack[13] == pytest.approx((0, m.rack_side(PREFIX), 0))
+    # visual only: no collision shape, so it cannot touch the ground or the snake
+    assert p.getCollisionShapeData(body, m.N_JOINTS, physicsClientId=client) == ()
     lo, hi = m.joint_limits()
     for j in range(m.N_JOINTS):
         info = p.getJointInfo(body, j, physicsClientId=client)
@@ -202,13 +213,19 @@ def test_masses(sim):
     servo_total = sum(s.mass for s in m.SERVOS)
     assert servo_total == pytest.approx(2 * 0.072 + 5 * 0.0546)
     pb = [p.getDynamicsInfo(body, i - 1, physicsClientId=client)[0] for i in range(m.N_LINKS)]
+    # the model's link_3 includes the rack, which PyBullet has as a link of its own
+    rack = p.getDynamicsInfo(body, m.N_JOINTS, physicsClientId=client)[0]
+    assert rack == pytest.approx(m.RACK_MASS, rel=1e-5)
+    pb[m.CENTRE_LINK] += rack
     assert pb == pytest.approx(list(masses), rel=1e-5)
 
 
 def pybullet_com(client: int, body: int) -> np.ndarray:
-    masses = [p.getDynamicsInfo(body, i - 1, physicsClientId=client)[0] for i in range(m.N_LINKS)]
+    """All PyBullet links, the rack (retracted: its mass sits on link_3's) included."""
+    n = p.getNumJoints(body, physicsClientId=client)
+    masses = [p.getDynamicsInfo(body, i - 1, physicsClientId=client)[0] for i in range(n + 1)]
     points = [p.getBasePositionAndOrientation(body, physicsClientId=client)[0]]
-    for j in range(m.N_JOINTS):
+    for j in range(n):
         points.append(p.getLinkState(body, j, computeForwardKinematics=True,
                                      physicsClientId=client)[0])  # link CoM in the world
     return (np.array(masses)[:, None] * np.array(points)).sum(axis=0) / sum(masses)

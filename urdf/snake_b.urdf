@@ -36,12 +36,12 @@
   <link name="snake_b_link_3">
     <inertial>
       <origin xyz="0.0375 0 0" rpy="0 0 0"/>
-      <mass value="0.10135"/>
-      <inertia ixx="3.46279e-05" ixy="0" ixz="0" iyy="6.10211e-05" iyz="0" izz="6.86224e-05"/>
+      <mass value="0.09935"/>
+      <inertia ixx="3.39446e-05" ixy="0" ixz="0" iyy="5.9817e-05" iyz="0" izz="6.72682e-05"/>
     </inertial>
     <visual><origin xyz="0.0375 0 0" rpy="0 0 0"/><geometry><box size="0.075 0.05 0.04"/></geometry><material name="ax"/></visual>
     <collision><origin xyz="0.0375 0 0" rpy="0 0 0"/><geometry><box size="0.075 0.05 0.04"/></geometry></collision>
-    <visual><origin xyz="0.0375 0.025 0" rpy="0 0 0"/><geometry><box size="0.03 0.004 0.02"/></geometry><material name="attach"/></visual>
+    <visual><origin xyz="0.0375 -0.025 0" rpy="0 0 0"/><geometry><box size="0.03 0.004 0.02"/></geometry><material name="attach"/></visual>
   </link>
   <link name="snake_b_link_4">
     <inertial>
@@ -135,6 +135,22 @@
     <origin xyz="0.075 0 0" rpy="0 0 0"/>
     <axis xyz="0 1 0"/>
     <limit lower="-1.91986" upper="1.91986" effort="2.5" velocity="5.75959"/>
+    <dynamics damping="0.0" friction="0.0"/>
+  </joint>
+  <link name="snake_b_rack_link">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <mass value="0.002"/>
+      <inertia ixx="1.10167e-07" ixy="0" ixz="0" iyy="1.10167e-07" iyz="0" izz="1.10167e-07"/>
+    </inertial>
+    <visual><origin xyz="0.01 -0.0125 0" rpy="0 0 0"/><geometry><box size="0.008 0.025 0.006"/></geometry><material name="attach"/></visual>
+  </link>
+  <joint name="snake_b_rack" type="prismatic">
+    <parent link="snake_b_link_3"/>
+    <child link="snake_b_rack_link"/>
+    <origin xyz="0.0375 0 0" rpy="0 0 0"/>
+    <axis xyz="0 -1 0"/>
+    <limit lower="0" upper="0.025" effort="11.0911" velocity="0.0833333"/>
     <dynamics damping="0.0" friction="0.0"/>
   </joint>
 </robot>

@@ -64,6 +64,29 @@ JOINT_LIMIT = math.radians(110.0)
 CENTRE_LINK = 3  # carries servo 3's housing and the attachment module (rack + magnets)
 ATTACHMENT_MASS = 0.0215  # kg, half of the 43 g mechanism pair (paper: 43 g, 3.21 %)
 
+# --- the attachment mechanism (rack and pinion on an SG-90, neodymium magnets) ----------
+#
+# Each snake's centre link carries a rack that slides out of one side face (y of the link
+# frame) into the other snake's centre module when the two lie side by side, faces touching.
+# RACK_SIDES: the side (+1 = +y, -1 = -y of link_3) per snake. snake_a's rack points +y and
+# snake_b's -y, so with snake_b at snake_a's +y (parallel, faces touching) both racks face
+# the other module and either snake can deploy. Other names get +1.
+RACK_SIDES = {"snake_a": +1, "snake_b": -1}
+RACK_TRAVEL = LINK_WIDTH / 2.0  # m: from inside its own module to halfway into the other's
+RACK_HORN_TRAVEL = math.radians(90.0)  # the board's deploy angle (firmware config.h: 90.0)
+PINION_RADIUS = RACK_TRAVEL / RACK_HORN_TRAVEL  # m, 15.9 mm: 90 deg of horn = full travel
+SG90_STALL_TORQUE = 1.8 * 9.80665 / 100.0  # N m (1.8 kg cm at 4.8 V, datasheet)
+SG90_SPEED = math.radians(60.0) / 0.1  # rad/s no-load (0.1 s / 60 deg at 4.8 V)
+RACK_HORN_SPEED = math.radians(300.0)  # rad/s: the board ramps the horn at 300 deg/s
+RACK_SPEED = RACK_HORN_SPEED * PINION_RADIUS  # m/s, 83 mm/s: the full travel in 0.30 s
+RACK_FORCE = SG90_STALL_TORQUE / PINION_RADIUS  # N, 11.1 N: stall torque at the pinion
+RACK_MASS = 0.002  # kg of ATTACHMENT_MASS that moves (printed rack); the rest stays on link_3
+
+
+def rack_side(prefix: str) -> int:
+    """+1 if ``prefix``'s rack slides out of link_3's +y face, -1 for the -y face."""
+    return RACK_SIDES.get(prefix, +1)
+
 # Masses. The paper gives 43 g = 3.21 % of the total, i.e. 1.34 kg for the two snakes,
 # 0.670 kg a snake. Servos are 2 x 72 + 5 x 54.6 = 417 g. The rest (brackets, feet,
 # cables, attachment) is spread as below; each servo's mass is split evenly between the

@@ -1,0 +1,340 @@
+"""The ReQuBiS attachment mechanism in PyBullet: rack, magnets and the joint they make.
+
+Every function here takes a PyBullet client id and works on any client: the sim's own
+(:class:`requbis_sim.sim_node.World`, which runs :func:`step_pair` before every physics
+step), a ``DIRECT`` client in tests, or a driver's shared-memory client in another process
+(:class:`requbis_sim.pybullet_backend.PyBulletBackend`, ``sync=True``). Nothing is kept in
+Python objects: the rack is a joint of each snake, the joint between the snakes a PyBullet
+constraint with a user-data tag, and everything else is computed from the bodies' poses.
+
+The mechanism (numbers in :mod:`requbis_ros.core.model` and below):
+
+- **Rack**: the prismatic joint ``<snake>_rack`` (PyBullet joint 7, after the 7 servos) on
+  the centre link, sliding out of link_3's side face ``model.rack_side(snake)`` * y:
+  travel 25 mm (halfway into the other snake's 50 mm wide module, as the paper has it),
+  driven by the SG-90 through a pinion of 15.9 mm (90 deg of horn = 25 mm, the board's
+  deploy angle): position control at 83 mm/s (the board ramps the horn at 300 deg/s: the
+  full travel in 0.30 s) with 11.1 N (1.8 kg cm stall torque / pinion radius). Visual only.
+- **Magnets**: one magnet face on each centre link's rack side, centred on the face. Between
+  two snakes whose magnet faces face each other (normals within 60 deg of opposite), with
+  ``g`` the distance between the two face centres: F(g) = MAGNET_MAX_FORCE (1 - g / R)^2
+  for g < R = CAPTURE_RANGE, 0 beyond; 6 N at contact, 3.4 N at 2.5 mm, 1.5 N at 5 mm,
+  0.06 N at 9 mm. (Four 6 x 3 mm N35 discs behind 1 mm of printed wall each, about 1.5 N a
+  pair at contact; the paper gives no figure.) Applied with ``applyExternalForce`` at the
+  face centres, opposite and equal, towards each other: they close the gap and pull the
+  faces into line (self-alignment).
+- **Joint**: a ``JOINT_FIXED`` constraint between the two centre links in the attached pose
+  (side by side, parallel, magnet faces touching: the other centre link's middle at
+  ``side * LINK_WIDTH`` along y of this one's), made when a rack is deployed (within
+  DEPLOYED_TOL of its full travel) while the other centre module is within 5 mm and 3 deg
+  of that pose; removed when no rack of the pair is deployed any more. Its max force is the
+  rack's plus the magnets' (11.1 + 6 = 17.1 N), so it pulls the last millimetres of
+  misalignment in like the rack entering its slot, and cannot hold more than they could.
+  Tagged with user data ``requbis_attachment`` = the constraint id on both bodies: other
+  processes find it after ``syncUserData`` (``getNumConstraints`` of a shared-memory client
+  never forgets a removed constraint; measured with pybullet 3.2.7).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from requbis_ros.core import model
+
+RACK_JOINT = model.N_JOINTS  # PyBullet index of <snake>_rack, after the servo joints
+CENTRE = model.CENTRE_LINK - 1  # PyBullet link index of link_3
+CAPTURE_RANGE = 0.010  # m between the magnet face centres where the magnets start to pull
+MAGNET_MAX_FORCE = 6.0  # N at contact
+FACING_COS = -0.5  # the faces' normals must be within 60 deg of opposite for the magnets
+ALIGN_POSITION_TOL = 0.005  # m: the paper's "below 5 mm"
+ALIGN_ANGLE_TOL = math.radians(3.0)
+DEPLOYED_TOL = 0.001  # m short of the full travel that still counts as deployed
+RETRACTED_TOL = 0.001  # m from 0 that counts as retracted
+MOVING_SPEED = 0.002  # m/s of rack speed above which the rack counts as moving
+JOINT_MAX_FORCE = model.RACK_FORCE + MAGNET_MAX_FORCE  # N, 17.1
+TAG = "requbis_attachment"
+
+
+# --- small frame helpers ------------------------------------------------------------------
+
+def _matrix(quat) -> np.ndarray:
+    return np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
+
+
+def _rz(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_angle(r: np.ndarray) -> float:
+    return math.acos(max(-1.0, min(1.0, (float(np.trace(r)) - 1.0) / 2.0)))
+
+
+def magnet_force(gap: float) -> float:
+    """The magnets' pull (N) at ``gap`` m between the face centres: 0 from CAPTURE_RANGE on."""
+    if not math.isfinite(gap) or gap >= CAPTURE_RANGE:
+        return 0.0
+    return MAGNET_MAX_FORCE * (1.0 - max(0.0, gap) / CAPTURE_RANGE) ** 2
+
+
+def attached_relative(side_x: int, side_y: int) -> tuple[np.ndarray, np.ndarray]:
+    """(position, rotation) of Y's centre-link middle in X's when they are attached.
+
+    Side by side, magnet faces touching: Y's middle LINK_WIDTH along X's rack side. With
+    mirrored racks (snake_a +y, snake_b -y) the two are parallel; two snakes with their
+    racks on the same side would face each other turned by 180 deg about z.
+    """
+    pos = np.array([0.0, side_x * model.LINK_WIDTH, 0.0])
+    rot = np.eye(3) if side_x != side_y else _rz(math.pi)
+    return pos, rot
+
+
+# --- reading the world --------------------------------------------------------------------
+
+def body_name(client: int, body: int) -> str:
+    return p.getBodyInfo(body, physicsClientId=client)[1].decode()
+
+
+def has_rack(client: int, body: int) -> bool:
+    if p.getNumJoints(body, physicsClientId=client) <= RACK_JOINT:
+        return False
+    info = p.getJointInfo(body, RACK_JOINT, physicsClientId=client)
+    return info[1].decode() == f"{body_name(client, body)}_rack"
+
+
+def snakes(client: int, sync: bool = False) -> dict[str, int]:
+    """Name -> body id of every body with an attachment rack (``sync``: other clients'
+    bodies too, for a shared-memory client)."""
+    if sync:
+        p.syncBodyInfo(physicsClientId=client)
+    out = {}
+    for i in range(p.getNumBodies(physicsClientId=client)):
+        b = p.getBodyUniqueId(i, physicsClientId=client)
+        if has_rack(client, b):
+            out[body_name(client, b)] = b
+    return out
+
+
+@dataclass(frozen=True)
+class RackState:
+    position: float  # m, 0 = retracted
+    velocity: float  # m/s
+    side: int  # +1: out of link_3's +y face, -1: -y
+
+    @property
+    def deployed(self) -> bool:
+        return self.position >= model.RACK_TRAVEL - DEPLOYED_TOL
+
+    @property
+    def retracted(self) -> bool:
+        return self.position <= RETRACTED_TOL
+
+    @property
+    def moving(self) -> bool:
+        return abs(self.velocity) > MOVING_SPEED or not (self.deployed or self.retracted)
+
+    def describe(self) -> str:
+        what = "deployed" if self.deployed else "retracted" if self.retracted else "moving"
+        return f"{what} ({1e3 * self.position:.1f} of {1e3 * model.RACK_TRAVEL:.0f} mm)"
+
+
+def rack_state(client: int, body: int) -> RackState:
+    pos, vel = p.getJointState(body, RACK_JOINT, physicsClientId=client)[:2]
+    axis = p.getJointInfo(body, RACK_JOINT, physicsClientId=client)[13]
+    return RackState(float(pos), float(vel), 1 if axis[1] > 0 else -1)
+
+
+def centre_pose(client: int, body: int) -> tuple[np.ndarray, np.ndarray]:
+    """World (position, rotation) of the middle of ``body``'s centre link (its CoM frame)."""
+    state = p.getLinkState(body, CENTRE, computeForwardKinematics=True,
+                           physicsClientId=client)
+    return np.array(state[0]), _matrix(state[1])
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """Where Y's centre module is relative to where X's rack would join it."""
+
+    offset: np.ndarray  # m, in X's centre-link frame: x along the body, y the gap, z up
+    angle: float  # rad
+
+    @property
+    def position_error(self) -> float:
+        return float(np.linalg.norm(self.offset))
+
+    @property
+    def aligned(self) -> bool:
+        return self.position_error < ALIGN_POSITION_TOL and self.angle < ALIGN_ANGLE_TOL
+
+    def describe(self) -> str:
+        return (f"position error {1e3 * self.position_error:.1f} mm, angle error "
+                f"{math.degrees(self.angle):.1f} deg")
+
+
+def alignment(client: int, x: int, y: int) -> Alignment:
+    """Alignment of body ``y``'s centre module to the attached pose of ``x``'s rack."""
+    px, rx = centre_pose(client, x)
+    py, ry = centre_pose(client, y)
+    want_p, want_r = attached_relative(rack_state(client, x).side, rack_state(client, y).side)
+    rel_p = rx.T @ (py - px)
+    rel_r = rx.T @ ry
+    return Alignment(rel_p - want_p, rotation_angle(want_r.T @ rel_r))
+
+
+def find_joint(client: int, a: int, b: int, sync: bool = False) -> int | None:
+    """Id of the attachment constraint between bodies ``a`` and ``b``, or None.
+
+    ``sync``: first fetch the server's user data and bodies (a shared-memory client of a
+    world another process changes); the sim's own client and DIRECT clients need not.
+    """
+    if sync:
+        p.syncUserData(physicsClientId=client)
+    tag = p.getUserDataId(a, TAG, physicsClientId=client)
+    if tag < 0:
+        return None
+    uid = int(p.getUserData(tag, physicsClientId=client).decode())
+    try:
+        info = p.getConstraintInfo(uid, physicsClientId=client)
+    except p.error:
+        if not sync:
+            return None
+        p.syncBodyInfo(physicsClientId=client)  # a constraint made since this client looked
+        try:
+            info = p.getConstraintInfo(uid, physicsClientId=client)
+        except p.error:
+            return None
+    return uid if {info[0], info[2]} == {a, b} else None
+
+
+@dataclass(frozen=True)
+class PairState:
+    """The attachment of two snakes as the world has it now."""
+
+    names: tuple[str, str]
+    racks: tuple[RackState, RackState]
+    alignments: tuple[Alignment, Alignment]  # [0]: b to a's rack, [1]: a to b's rack
+    joint: int | None  # constraint id
+
+    @property
+    def attached(self) -> bool:
+        return self.joint is not None
+
+
+def pair_state(client: int, a: int, b: int, sync: bool = False) -> PairState:
+    joint = find_joint(client, a, b, sync)
+    return PairState((body_name(client, a), body_name(client, b)),
+                     (rack_state(client, a), rack_state(client, b)),
+                     (alignment(client, a, b), alignment(client, b, a)), joint)
+
+
+# --- acting on the world ------------------------------------------------------------------
+
+def command_rack(client: int, body: int, deploy: bool) -> None:
+    """The SG-90's goal: the rack out (full travel) or in (0), at its speed and force."""
+    p.setJointMotorControl2(body, RACK_JOINT, p.POSITION_CONTROL,
+                            targetPosition=model.RACK_TRAVEL if deploy else 0.0,
+                            force=model.RACK_FORCE, maxVelocity=model.RACK_SPEED,
+                            physicsClientId=client)
+
+
+def _face(pos, orn, side: int) -> tuple[tuple[float, float, float], tuple[float, ...]]:
+    """(centre, outward normal) of the magnet face of a centre link at (pos, orn)."""
+    x, y, z, w = orn  # the link's y axis: 2nd column of the rotation matrix
+    ny = (2 * (x * y - w * z) * side, (1 - 2 * (x * x + z * z)) * side,
+          2 * (y * z + w * x) * side)
+    h = model.LINK_WIDTH / 2.0
+    return (pos[0] + h * ny[0], pos[1] + h * ny[1], pos[2] + h * ny[2]), ny
+
+
+def apply_magnets(client: int, a: int, b: int, side_a: int | None = None,
+                  side_b: int | None = None) -> float:
+    """Apply this physics step's magnet forces between ``a``'s and ``b``'s centre links.
+
+    Returns the force (N) applied to each (0 when out of range or not facing). Plain floats
+    and the link states of the last step: it runs before every physics step of the sim.
+    ``side_a`` / ``side_b``: the rack sides if known (else read from the bodies).
+    """
+    la = p.getLinkState(a, CENTRE, physicsClientId=client)
+    lb = p.getLinkState(b, CENTRE, physicsClientId=client)
+    pa, pb = la[0], lb[0]
+    reach = model.LINK_WIDTH + CAPTURE_RANGE
+    if (pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2 >= reach * reach:
+        return 0.0  # the faces are at least their distance minus LINK_WIDTH apart
+    side_a = rack_state(client, a).side if side_a is None else side_a
+    side_b = rack_state(client, b).side if side_b is None else side_b
+    fa, na = _face(pa, la[1], side_a)
+    fb, nb = _face(pb, lb[1], side_b)
+    if na[0] * nb[0] + na[1] * nb[1] + na[2] * nb[2] > FACING_COS:
+        return 0.0
+    d = [fb[i] - fa[i] for i in range(3)]
+    force = magnet_force(math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2))
+    if force <= 0.0:
+        return 0.0
+    d = [d[i] + 0.001 * na[i] for i in range(3)]  # along a's normal when the faces touch
+    k = force / math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+    f = [k * v for v in d]
+    p.applyExternalForce(a, CENTRE, f, fa, p.WORLD_FRAME, physicsClientId=client)
+    p.applyExternalForce(b, CENTRE, [-v for v in f], fb, p.WORLD_FRAME, physicsClientId=client)
+    return force
+
+
+def _create_joint(client: int, a: int, b: int) -> int:
+    sa, sb = rack_state(client, a).side, rack_state(client, b).side
+    # the joint frame: the middle of a's magnet face; b's face turned as attached_relative
+    parent_orn = p.getQuaternionFromEuler([0, 0, math.pi]) if sa == sb else (0, 0, 0, 1)
+    uid = p.createConstraint(a, CENTRE, b, CENTRE, p.JOINT_FIXED, [0, 0, 0],
+                             [0, sa * model.LINK_WIDTH / 2.0, 0],
+                             [0, sb * model.LINK_WIDTH / 2.0, 0],
+                             parentFrameOrientation=parent_orn, physicsClientId=client)
+    p.changeConstraint(uid, maxForce=JOINT_MAX_FORCE, physicsClientId=client)
+    for body in (a, b):
+        p.addUserData(body, TAG, str(uid), physicsClientId=client)
+    return uid
+
+
+def _remove_joint(client: int, a: int, b: int, uid: int) -> None:
+    p.removeConstraint(uid, physicsClientId=client)
+    for body in (a, b):
+        tag = p.getUserDataId(body, TAG, physicsClientId=client)
+        if tag >= 0:
+            p.removeUserData(tag, physicsClientId=client)
+
+
+def update_joint(client: int, a: int, b: int) -> int | None:
+    """Make or remove the joint of ``a`` and ``b`` as the racks and alignment say.
+
+    Made when a rack is deployed while the other module is aligned to it; removed when
+    neither rack is deployed. Only the client that steps the world calls it (the sim).
+    Returns the joint's constraint id or None.
+    """
+    deployed = model.RACK_TRAVEL - DEPLOYED_TOL
+    out_a = p.getJointState(a, RACK_JOINT, physicsClientId=client)[0] >= deployed
+    out_b = p.getJointState(b, RACK_JOINT, physicsClientId=client)[0] >= deployed
+    if p.getUserDataId(a, TAG, physicsClientId=client) < 0 and not (out_a or out_b):
+        return None  # the common case, in three calls
+    uid = find_joint(client, a, b)
+    if uid is not None:
+        if not (out_a or out_b):
+            _remove_joint(client, a, b, uid)
+            return None
+        return uid
+    if not (out_a or out_b):
+        return None
+    ra, rb = rack_state(client, a), rack_state(client, b)
+    if any(p.getUserDataId(x, TAG, physicsClientId=client) >= 0 for x in (a, b)):
+        return None  # one of them is joined to a third snake already
+    if (ra.deployed and alignment(client, a, b).aligned) or (
+            rb.deployed and alignment(client, b, a).aligned):
+        return _create_joint(client, a, b)
+    return None
+
+
+def step_pair(client: int, a: int, b: int, side_a: int | None = None,
+              side_b: int | None = None) -> None:
+    """What the mechanism does before one physics step: magnets, then the joint."""
+    apply_magnets(client, a, b, side_a, side_b)
+    update_joint(client, a, b)
