@@ -32,7 +32,14 @@ Topics and services (relative names, see below for the namespace):
   tick (sim time under ``use_sim_time``), or with the dynamixel backend the time of the
   bus reads (the middle of the read phase) on the node clock.
 - ``set_attachment`` (requbis_msgs/srv/SetAttachment): deploy / retract the attachment
-  rack through the backend (dynamixel: the board on ``attachment_port``).
+  rack through the backend (dynamixel: the board on ``attachment_port``; pybullet: the
+  simulated rack, which refuses to deploy unless the other snake is aligned and answers
+  when the sim has made or removed the joint, see :mod:`requbis_sim.attachment_sim`).
+- ``attached`` (out, std_msgs/Bool, latched: transient local, depth 1): whether the snake
+  is joined to the other (pybullet: the joint exists in the world, so both snakes' drivers
+  say so whoever deployed; dynamixel: the board's last known rack state, deployed = true).
+  Published when it changes: after ``set_attachment`` and from a 2 Hz poll of the backend
+  (steady clock); nothing while the backend cannot tell.
 - ``rearm`` (std_srvs/srv/Trigger): write the torque limit back to servos that shut
   themselves down (overload / overheat), holding their present position.
 - ``/diagnostics`` (out, diagnostic_msgs/DiagnosticArray): the driver's state and the
@@ -55,7 +62,8 @@ differ), ``ping_retries`` (3), ``read_retries`` (1), ``drop_after`` (3 cycles),
 ``reprobe_period`` (1 s), ``reconnect_max_backoff`` (2 s), ``busy_wait`` (0 = wait in
 select only; N = poll the port from N us before a reply is due: a few % more loop rate on
 a machine with a spare core, less on a loaded one), ``attachment_port`` ("" = no board),
-``attachment_timeout`` (3 s); and the standard ``use_sim_time``.
+``attachment_timeout`` (3 s; also pybullet's: wall s for the joint to form or go); and the
+standard ``use_sim_time``.
 
 Every tick: read the backend, publish the joint states, sample the trajectory, write the
 setpoint. A sampled setpoint outside the joint limits (possible only through cubic Hermite
@@ -78,14 +86,13 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
-from rclpy.executors import (
-    ExternalShutdownException,
-    MultiThreadedExecutor,
-    SingleThreadedExecutor,
-)
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.clock import Clock, ClockType
 from rclpy.logging import get_logger
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
@@ -104,6 +111,9 @@ from requbis_ros.nodes import as_number
 from requbis_ros.core.trajectory import TrajectoryError, TrajectoryFollower, parse_trajectory
 
 THROTTLE_S = 2.0  # s between repeats of the same backend error in the log
+ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachment state
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
 
@@ -123,7 +133,7 @@ DYNAMIXEL_PARAMETERS = {
     "reconnect_max_backoff": (2.0, "dynamixel: longest wait between reconnects (s)", True),
     "busy_wait": (0.0, "dynamixel: us of polling before a reply is due (0 = off)", True),
     "attachment_port": ("", "dynamixel: attachment board port ('' = none)", False),
-    "attachment_timeout": (3.0, "dynamixel: s for a rack motion", True),
+    "attachment_timeout": (3.0, "s for a rack motion (pybullet: wall s for the joint)", True),
 }
 
 
@@ -212,6 +222,11 @@ class DriverNode(LifecycleNode):
         self._attach_srv = self.create_service(
             SetAttachment, f"{prefix}set_attachment", self._on_set_attachment,
             callback_group=self._attach_group)
+        self._attached_pub = self.create_publisher(Bool, f"{prefix}attached", LATCHED)
+        self._attached: bool | None = None  # last published
+        self._attached_timer = self.create_timer(
+            ATTACHED_POLL_S, self._poll_attached, callback_group=self._attach_group,
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._rearm_srv = self.create_service(Trigger, f"{prefix}rearm", self._on_rearm)
         self._diag_timer = self.create_timer(1.0 / diag_rate, self._publish_diagnostics)
 
@@ -412,7 +427,24 @@ class DriverNode(LifecycleNode):
             self.get_logger().info(text)
         else:
             self.get_logger().warning(text)
+        self._poll_attached()
         return res
+
+    def _poll_attached(self) -> None:
+        """Publish ``attached`` when the backend's answer changes (None: cannot tell)."""
+        backend = self.backend
+        if backend is None:
+            return
+        try:
+            value = backend.attached()
+        except Exception as e:  # noqa: BLE001 - a poll must never stop the node
+            self.get_logger().warn(f"attachment state: {e}", throttle_duration_sec=THROTTLE_S)
+            return
+        if value is None or value == self._attached:
+            return
+        self._attached = bool(value)
+        self._publish(self._attached_pub, Bool(data=self._attached))
+        self.get_logger().info(f"{self.snake}: attached = {self._attached}")
 
     def _on_rearm(self, req: Trigger.Request, res: Trigger.Response):
         if self.backend is None:
@@ -475,11 +507,10 @@ def main(args=None) -> int:
     executor = None
     try:
         node = DriverNode()
-        # set_attachment on the real robot blocks for the rack's motion (up to seconds): a
-        # second thread keeps the control ticks going meanwhile (its own callback group).
-        # The simulated backend answers at once: one thread, as light as before.
-        executor = (MultiThreadedExecutor(num_threads=2) if node.backend_name == "dynamixel"
-                    else SingleThreadedExecutor())
+        # set_attachment blocks for the rack's motion (up to seconds; in the sim until the
+        # world has made the joint): a second thread keeps the control ticks going
+        # meanwhile (its own callback group). Both backends' calls are thread-safe.
+        executor = MultiThreadedExecutor(num_threads=2)
         if node.autostart:
             if node.trigger_configure() != SUCCESS:
                 raise StartupError(node.last_error or "configure failed")

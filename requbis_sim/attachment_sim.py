@@ -25,7 +25,8 @@ The mechanism (numbers in :mod:`requbis_ros.core.model` and below):
   faces into line (self-alignment).
 - **Joint**: a ``JOINT_FIXED`` constraint between the two centre links in the attached pose
   (side by side, parallel, magnet faces touching: the other centre link's middle at
-  ``side * LINK_WIDTH`` along y of this one's), made when a rack is deployed (within
+  ``side * (LINK_WIDTH + FACE_GAP)`` along y of this one's; FACE_GAP = 2 mm is a PyBullet
+  artefact, see there), made when a rack is deployed (within
   DEPLOYED_TOL of its full travel) while the other centre module is within 5 mm and 3 deg
   of that pose; removed when no rack of the pair is deployed any more. Its max force is the
   rack's plus the magnets' (11.1 + 6 = 17.1 N), so it pulls the last millimetres of
@@ -56,6 +57,12 @@ DEPLOYED_TOL = 0.001  # m short of the full travel that still counts as deployed
 RETRACTED_TOL = 0.001  # m from 0 that counts as retracted
 MOVING_SPEED = 0.002  # m/s of rack speed above which the rack counts as moving
 JOINT_MAX_FORCE = model.RACK_FORCE + MAGNET_MAX_FORCE  # N, 17.1
+# m left between the centre links' faces in the attached pose. PyBullet makes the foot
+# posts (URDF cylinders) convex hulls with a 1 mm collision margin, so they stand out of
+# the 50 mm width by about 1 mm on each side: two straight snakes side by side touch at
+# their feet with their centre faces 1.9 mm apart (measured). A joint pulling the faces
+# closer would fight those contacts.
+FACE_GAP = 0.002
 TAG = "requbis_attachment"
 
 
@@ -84,11 +91,12 @@ def magnet_force(gap: float) -> float:
 def attached_relative(side_x: int, side_y: int) -> tuple[np.ndarray, np.ndarray]:
     """(position, rotation) of Y's centre-link middle in X's when they are attached.
 
-    Side by side, magnet faces touching: Y's middle LINK_WIDTH along X's rack side. With
-    mirrored racks (snake_a +y, snake_b -y) the two are parallel; two snakes with their
-    racks on the same side would face each other turned by 180 deg about z.
+    Side by side, magnet faces touching (but for FACE_GAP): Y's middle LINK_WIDTH +
+    FACE_GAP along X's rack side. With mirrored racks (snake_a +y, snake_b -y) the two are
+    parallel; two snakes with their racks on the same side would face each other turned by
+    180 deg about z.
     """
-    pos = np.array([0.0, side_x * model.LINK_WIDTH, 0.0])
+    pos = np.array([0.0, side_x * (model.LINK_WIDTH + FACE_GAP), 0.0])
     rot = np.eye(3) if side_x != side_y else _rz(math.pi)
     return pos, rot
 
@@ -135,10 +143,11 @@ class RackState:
 
     @property
     def moving(self) -> bool:
-        return abs(self.velocity) > MOVING_SPEED or not (self.deployed or self.retracted)
+        return abs(self.velocity) > MOVING_SPEED
 
     def describe(self) -> str:
-        what = "deployed" if self.deployed else "retracted" if self.retracted else "moving"
+        what = "deployed" if self.deployed else "retracted" if self.retracted else \
+            "moving" if self.moving else "stopped"
         return f"{what} ({1e3 * self.position:.1f} of {1e3 * model.RACK_TRAVEL:.0f} mm)"
 
 
@@ -185,15 +194,15 @@ def alignment(client: int, x: int, y: int) -> Alignment:
     return Alignment(rel_p - want_p, rotation_angle(want_r.T @ rel_r))
 
 
-def find_joint(client: int, a: int, b: int, sync: bool = False) -> int | None:
-    """Id of the attachment constraint between bodies ``a`` and ``b``, or None.
+def joint_of(client: int, body: int, sync: bool = False) -> tuple[int, int] | None:
+    """(constraint id, other body) of the attachment joint ``body`` is in, or None.
 
     ``sync``: first fetch the server's user data and bodies (a shared-memory client of a
     world another process changes); the sim's own client and DIRECT clients need not.
     """
     if sync:
         p.syncUserData(physicsClientId=client)
-    tag = p.getUserDataId(a, TAG, physicsClientId=client)
+    tag = p.getUserDataId(body, TAG, physicsClientId=client)
     if tag < 0:
         return None
     uid = int(p.getUserData(tag, physicsClientId=client).decode())
@@ -207,7 +216,15 @@ def find_joint(client: int, a: int, b: int, sync: bool = False) -> int | None:
             info = p.getConstraintInfo(uid, physicsClientId=client)
         except p.error:
             return None
-    return uid if {info[0], info[2]} == {a, b} else None
+    if body not in (info[0], info[2]):
+        return None
+    return uid, info[2] if info[0] == body else info[0]
+
+
+def find_joint(client: int, a: int, b: int, sync: bool = False) -> int | None:
+    """Id of the attachment constraint between bodies ``a`` and ``b``, or None."""
+    found = joint_of(client, a, sync)
+    return found[0] if found is not None and found[1] == b else None
 
 
 @dataclass(frozen=True)
@@ -286,9 +303,9 @@ def _create_joint(client: int, a: int, b: int) -> int:
     sa, sb = rack_state(client, a).side, rack_state(client, b).side
     # the joint frame: the middle of a's magnet face; b's face turned as attached_relative
     parent_orn = p.getQuaternionFromEuler([0, 0, math.pi]) if sa == sb else (0, 0, 0, 1)
+    h = (model.LINK_WIDTH + FACE_GAP) / 2.0
     uid = p.createConstraint(a, CENTRE, b, CENTRE, p.JOINT_FIXED, [0, 0, 0],
-                             [0, sa * model.LINK_WIDTH / 2.0, 0],
-                             [0, sb * model.LINK_WIDTH / 2.0, 0],
+                             [0, sa * h, 0], [0, sb * h, 0],
                              parentFrameOrientation=parent_orn, physicsClientId=client)
     p.changeConstraint(uid, maxForce=JOINT_MAX_FORCE, physicsClientId=client)
     for body in (a, b):

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import fcntl
+import math
 import os
 import tempfile
 import threading
@@ -43,6 +44,8 @@ import pybullet as p
 
 from requbis_ros.backends.base import BackendError, JointReading, ServoBackend
 from requbis_ros.core import model
+
+from . import attachment_sim as att
 
 # Seconds a PyBullet command may take before the client gives up (p.setTimeOut); a command
 # normally takes well under a millisecond, so this only matters when the server has died.
@@ -308,13 +311,17 @@ class PyBulletBackend(ServoBackend):
     and ``velocity_limits`` default to the model's servos (7 joints). ``body_timeout``:
     how long :meth:`open` waits for the body to appear (the sim loads it after starting).
     ``lock`` guards every PyBullet call (see the module doc); none is needed for DIRECT.
+    ``attachment_timeout``: wall seconds :meth:`set_attachment` waits for the joint to form
+    or go (the sim makes it, :mod:`requbis_sim.attachment_sim`); ``attachment_poll``: s
+    between looks at the world meanwhile.
     """
 
     torque_off_at_exit = False  # the simulated servos keep holding when the driver exits
 
     def __init__(self, client_id: int, body_name: str, joint_names: Sequence[str], lower, upper,
                  *, effort_limits=None, velocity_limits=None, lock=None,
-                 body_timeout: float = 0.0):
+                 body_timeout: float = 0.0, attachment_timeout: float = 3.0,
+                 attachment_poll: float = 0.02):
         super().__init__(joint_names, lower, upper)
         n = len(self.joint_names)
         self.client_id = client_id
@@ -326,9 +333,14 @@ class PyBulletBackend(ServoBackend):
         if self.effort_limits.shape != (n,) or self.velocity_limits.shape != (n,):
             raise ValueError(f"need {n} effort and velocity limits")
         self.body_timeout = float(body_timeout)
+        self.attachment_timeout = float(attachment_timeout)
+        self.attachment_poll = float(attachment_poll)
+        if not (self.attachment_timeout > 0 and self.attachment_poll > 0):
+            raise ValueError("attachment_timeout and attachment_poll must be > 0")
         self._lock = lock or _NoLock()
         self.body: int | None = None
         self.joint_indices: list[int] = []
+        self.has_rack = False
         self._torque_on = True
 
     # -- interface --
@@ -356,6 +368,8 @@ class PyBulletBackend(ServoBackend):
         if missing:
             raise BackendError(f"body {self.body_name!r} has no joints {missing}")
         self.joint_indices = [names[n] for n in self.joint_names]
+        with self._lock:
+            self.has_rack = att.has_rack(self.client_id, self.body)
         self._torque_on = True
 
     def read(self) -> JointReading:
@@ -411,6 +425,106 @@ class PyBulletBackend(ServoBackend):
 
     def close(self) -> None:
         self.body = None
+
+    # -- the attachment mechanism --
+
+    def set_attachment(self, engage: bool) -> tuple[bool, str]:
+        """Deploy (True) or retract (False) this snake's rack, as the SG-90 would.
+
+        Engage: refused, the rack not moving, unless the other snake's centre module is
+        aligned with it (< 5 mm, < 3 deg of the attached pose); then deploys and waits until
+        the sim has made the joint. Release: retracts and waits until the joint is gone.
+        Everything is read from the world (both snakes' drivers see the same joint).
+        """
+        try:
+            return self._set_attachment(bool(engage))
+        except BackendError as e:
+            return False, str(e)
+        except p.error as e:
+            return False, f"the simulation did not answer: {e}"
+
+    def attached(self) -> bool | None:
+        """Whether this snake is joined to another in the world now."""
+        if self.body is None or not self.has_rack:
+            return None
+        try:
+            with self._lock:
+                return att.joint_of(self.client_id, self.body, sync=True) is not None
+        except p.error:
+            return None
+
+    def _set_attachment(self, engage: bool) -> tuple[bool, str]:
+        self._require_open()
+        c, me = self.client_id, self.body
+        if not self.has_rack:
+            return False, f"{self.body_name} has no attachment rack (joint {self.body_name}_rack)"
+        with self._lock:
+            others = {n: b for n, b in att.snakes(c, sync=True).items() if b != me}
+            if not others:
+                return False, "no other snake in the world"
+            here = att.centre_pose(c, me)[0]
+            name, other = min(others.items(), key=lambda nb: float(
+                np.linalg.norm(att.centre_pose(c, nb[1])[0] - here)))
+            joined = att.joint_of(c, me, sync=True)
+            st = att.pair_state(c, me, other)
+        mine, theirs, align = st.racks[0], st.racks[1], st.alignments[0]
+        if joined is not None and joined[1] != other:
+            name = att.body_name(c, joined[1])
+        if engage:
+            if joined is not None:
+                return False, f"already attached to {name}"
+            if mine.moving:
+                return False, f"the rack is moving ({mine.describe()})"
+            if not align.aligned:
+                return False, (
+                    f"not aligned with {name} ({align.describe()}; need < "
+                    f"{1e3 * att.ALIGN_POSITION_TOL:g} mm, < "
+                    f"{math.degrees(att.ALIGN_ANGLE_TOL):g} deg)")
+            return self._move_rack(True, lambda: att.find_joint(c, me, other, sync=True)
+                                   is not None, f"attached to {name} ({align.describe()})",
+                                   f"no joint with {name}", settled=att.RackState.deployed)
+        if mine.moving:
+            return False, f"the rack is moving ({mine.describe()})"
+        if joined is None:
+            if mine.retracted:
+                return False, "already released"
+            return self._move_rack(False, lambda: True,
+                                   "rack retracted (the snakes were not attached)",
+                                   "the rack did not retract")
+        if not mine.deployed:
+            return False, (f"the joint with {name} is held by {name}'s rack; release it "
+                           f"from {name}")
+        if theirs.deployed:
+            ok, text = self._move_rack(False, lambda: True, "rack retracted",
+                                       "the rack did not retract")
+            return False, (f"{text}, but {name}'s rack still holds the joint; release it "
+                           f"from {name} too")
+        return self._move_rack(False, lambda: att.find_joint(c, me, joined[1], sync=True)
+                               is None, f"released from {name}", f"the joint with {name} "
+                               "is still there")
+
+    def _move_rack(self, deploy: bool, done, success: str, failure: str,
+                   settled=att.RackState.retracted) -> tuple[bool, str]:
+        """Command the rack and poll the world until ``done()`` and the rack has stopped at
+        its end (``settled``: a RackState property), or time out."""
+        with self._lock:
+            att.command_rack(self.client_id, self.body, deploy)
+        t0 = time.monotonic()
+        while True:
+            with self._lock:
+                rack = att.rack_state(self.client_id, self.body)
+                finished = settled.fget(rack) and not rack.moving and done()
+            if finished:
+                took = time.monotonic() - t0
+                return True, f"{success}: rack {rack.describe()} after {took:.2f} s"
+            if time.monotonic() - t0 >= self.attachment_timeout:
+                break
+            time.sleep(self.attachment_poll)
+        if deploy:  # never leave a rack out that did not join
+            with self._lock:
+                att.command_rack(self.client_id, self.body, False)
+        return False, (f"{failure} within {self.attachment_timeout:g} s (rack {rack.describe()})"
+                       + ("; retracting it" if deploy else ""))
 
     # -- helpers --
 

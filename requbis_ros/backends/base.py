@@ -22,7 +22,8 @@ cleanup = :meth:`close`; shutdown and every error exit = ``torque(False)`` (if
 :attr:`torque_off_at_exit`) then ``close``.
 
 Optional hooks with defaults (the pybullet backend keeps them): :meth:`diagnostics`,
-:meth:`take_resync`, :meth:`take_events`, :meth:`rearm`, :meth:`set_attachment`.
+:meth:`take_resync`, :meth:`take_events`, :meth:`rearm`, :meth:`set_attachment`,
+:meth:`attached`.
 """
 
 from __future__ import annotations
@@ -142,6 +143,11 @@ class ServoBackend(abc.ABC):
         """Deploy (True) or retract (False) the attachment rack; (ok, message)."""
         return False, "set_attachment is not available in this backend yet"
 
+    def attached(self) -> bool | None:
+        """Whether the snake is attached to the other now; None when it cannot tell. The
+        driver polls it (a few Hz, from its attachment thread) for ``attached``."""
+        return None
+
     # --- helpers for implementations --------------------------------------------------
 
     def check_goal(self, positions) -> np.ndarray:
@@ -179,7 +185,8 @@ def make_backend(name: str, joint_names: Sequence[str], lower, upper, **options)
     """The backend called ``name`` (the driver's ``backend`` parameter), not yet opened.
 
     ``pybullet`` options: ``snake`` (the body's URDF robot name), ``shm_key`` and
-    ``connect_timeout`` (s): it connects to the sim's shared-memory server.
+    ``connect_timeout`` (s): it connects to the sim's shared-memory server;
+    ``attachment_timeout`` (wall s for the rack's joint to form or go).
     ``dynamixel`` options: see :func:`requbis_ros.backends.dynamixel.from_options`.
     Unknown or unavailable names raise BackendError.
     """
@@ -197,6 +204,7 @@ def make_backend(name: str, joint_names: Sequence[str], lower, upper, **options)
             lower=lower,
             upper=upper,
             timeout=float(options.get("connect_timeout", 10.0)),
+            attachment_timeout=float(options.get("attachment_timeout", 3.0)),
         )
     if name == "dynamixel":
         from requbis_ros.backends.dynamixel import from_options

@@ -707,6 +707,11 @@ class DynamixelBackend(ServoBackend):
             return True, (f"rack {self._attachment_state} on {self.attachment_port}: "
                           f"{st.describe()}")
 
+    def attached(self) -> bool | None:
+        """The rack's last known state on the board: deployed = attached (the board cannot
+        see the other snake); None before the first set_attachment or after an error."""
+        return {"deployed": True, "retracted": False}.get(self._attachment_state)
+
     # --- diagnostics ------------------------------------------------------------------------
     def diagnostics(self) -> list[DiagStatus]:
         with self._lock:
