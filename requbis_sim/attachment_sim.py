@@ -221,6 +221,21 @@ def joint_of(client: int, body: int, sync: bool = False) -> tuple[int, int] | No
     return uid, info[2] if info[0] == body else info[0]
 
 
+def constraint_alive(client: int, uid: int) -> tuple[int, int] | None:
+    """(parent body, child body) of constraint ``uid`` if the server still has it, else None.
+
+    Asks the server itself (``getConstraintState``), where a shared-memory client's
+    ``getNumConstraints`` / ``getConstraintInfo`` answer from a cache that keeps removed
+    constraints. A constraint id is never reused. PyBullet prints a line when it is gone.
+    """
+    try:
+        p.getConstraintState(uid, physicsClientId=client)
+        info = p.getConstraintInfo(uid, physicsClientId=client)
+    except p.error:
+        return None
+    return info[0], info[2]
+
+
 def find_joint(client: int, a: int, b: int, sync: bool = False) -> int | None:
     """Id of the attachment constraint between bodies ``a`` and ``b``, or None."""
     found = joint_of(client, a, sync)
@@ -267,36 +282,71 @@ def _face(pos, orn, side: int) -> tuple[tuple[float, float, float], tuple[float,
     return (pos[0] + h * ny[0], pos[1] + h * ny[1], pos[2] + h * ny[2]), ny
 
 
+@dataclass(frozen=True)
+class Look:
+    """One look at a pair, in two calls (``getLinkStates`` of the centre link and the rack
+    link per body, as of the last physics step): what the sim's step needs."""
+
+    pos: tuple  # centre-link middles (CoM frames), world
+    orn: tuple  # their quaternions
+    rack: tuple  # rack positions (m)
+    sides: tuple
+
+    @property
+    def distance(self) -> float:
+        a, b = self.pos
+        return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
+
+    def deployed(self, i: int) -> bool:
+        return self.rack[i] >= model.RACK_TRAVEL - DEPLOYED_TOL
+
+
+def look(client: int, a: int, b: int, side_a: int, side_b: int) -> Look:
+    pos, orn, rack = [], [], []
+    for body, side in ((a, side_a), (b, side_b)):
+        centre, rack_link = p.getLinkStates(body, [CENTRE, RACK_JOINT], physicsClientId=client)
+        c, q, r = centre[0], centre[1], rack_link[4]
+        _, n = _face(c, q, side)  # the rack's axis; its joint sits at the CoM of link_3
+        pos.append(c)
+        orn.append(q)
+        rack.append(sum((r[i] - c[i]) * n[i] for i in range(3)))
+    return Look(tuple(pos), tuple(orn), tuple(rack), (side_a, side_b))
+
+
+def magnet_forces(lk: Look):
+    """(force in N, a's face centre, b's face centre, force on a as a vector) or None."""
+    fa, na = _face(lk.pos[0], lk.orn[0], lk.sides[0])
+    fb, nb = _face(lk.pos[1], lk.orn[1], lk.sides[1])
+    if na[0] * nb[0] + na[1] * nb[1] + na[2] * nb[2] > FACING_COS:
+        return None
+    d = [fb[i] - fa[i] for i in range(3)]
+    force = magnet_force(math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2))
+    if force <= 0.0:
+        return None
+    d = [d[i] + 0.001 * na[i] for i in range(3)]  # along a's normal when the faces touch
+    k = force / math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+    return force, fa, fb, [k * v for v in d]
+
+
+def _push(client: int, a: int, b: int, forces) -> float:
+    if forces is None:
+        return 0.0
+    force, fa, fb, f = forces
+    p.applyExternalForce(a, CENTRE, f, fa, p.WORLD_FRAME, physicsClientId=client)
+    p.applyExternalForce(b, CENTRE, [-v for v in f], fb, p.WORLD_FRAME, physicsClientId=client)
+    return force
+
+
 def apply_magnets(client: int, a: int, b: int, side_a: int | None = None,
                   side_b: int | None = None) -> float:
     """Apply this physics step's magnet forces between ``a``'s and ``b``'s centre links.
 
-    Returns the force (N) applied to each (0 when out of range or not facing). Plain floats
-    and the link states of the last step: it runs before every physics step of the sim.
+    Returns the force (N) applied to each (0 when out of range or not facing).
     ``side_a`` / ``side_b``: the rack sides if known (else read from the bodies).
     """
-    la = p.getLinkState(a, CENTRE, physicsClientId=client)
-    lb = p.getLinkState(b, CENTRE, physicsClientId=client)
-    pa, pb = la[0], lb[0]
-    reach = model.LINK_WIDTH + CAPTURE_RANGE
-    if (pa[0] - pb[0]) ** 2 + (pa[1] - pb[1]) ** 2 + (pa[2] - pb[2]) ** 2 >= reach * reach:
-        return 0.0  # the faces are at least their distance minus LINK_WIDTH apart
     side_a = rack_state(client, a).side if side_a is None else side_a
     side_b = rack_state(client, b).side if side_b is None else side_b
-    fa, na = _face(pa, la[1], side_a)
-    fb, nb = _face(pb, lb[1], side_b)
-    if na[0] * nb[0] + na[1] * nb[1] + na[2] * nb[2] > FACING_COS:
-        return 0.0
-    d = [fb[i] - fa[i] for i in range(3)]
-    force = magnet_force(math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2))
-    if force <= 0.0:
-        return 0.0
-    d = [d[i] + 0.001 * na[i] for i in range(3)]  # along a's normal when the faces touch
-    k = force / math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-    f = [k * v for v in d]
-    p.applyExternalForce(a, CENTRE, f, fa, p.WORLD_FRAME, physicsClientId=client)
-    p.applyExternalForce(b, CENTRE, [-v for v in f], fb, p.WORLD_FRAME, physicsClientId=client)
-    return force
+    return _push(client, a, b, magnet_forces(look(client, a, b, side_a, side_b)))
 
 
 def _create_joint(client: int, a: int, b: int) -> int:
@@ -321,18 +371,25 @@ def _remove_joint(client: int, a: int, b: int, uid: int) -> None:
             p.removeUserData(tag, physicsClientId=client)
 
 
-def update_joint(client: int, a: int, b: int) -> int | None:
+def _aligned(lk: Look, i: int) -> bool:
+    """Whether the other module is aligned to rack ``i``'s attached pose (0: a's, 1: b's)."""
+    j = 1 - i
+    rx, ry = _matrix(lk.orn[i]), _matrix(lk.orn[j])
+    want_p, want_r = attached_relative(lk.sides[i], lk.sides[j])
+    rel = rx.T @ (np.array(lk.pos[j]) - np.array(lk.pos[i]))
+    return Alignment(rel - want_p, rotation_angle(want_r.T @ rx.T @ ry)).aligned
+
+
+def update_joint(client: int, a: int, b: int, lk: Look | None = None) -> int | None:
     """Make or remove the joint of ``a`` and ``b`` as the racks and alignment say.
 
     Made when a rack is deployed while the other module is aligned to it; removed when
     neither rack is deployed. Only the client that steps the world calls it (the sim).
     Returns the joint's constraint id or None.
     """
-    deployed = model.RACK_TRAVEL - DEPLOYED_TOL
-    out_a = p.getJointState(a, RACK_JOINT, physicsClientId=client)[0] >= deployed
-    out_b = p.getJointState(b, RACK_JOINT, physicsClientId=client)[0] >= deployed
-    if p.getUserDataId(a, TAG, physicsClientId=client) < 0 and not (out_a or out_b):
-        return None  # the common case, in three calls
+    if lk is None:
+        lk = look(client, a, b, rack_state(client, a).side, rack_state(client, b).side)
+    out_a, out_b = lk.deployed(0), lk.deployed(1)
     uid = find_joint(client, a, b)
     if uid is not None:
         if not (out_a or out_b):
@@ -341,17 +398,34 @@ def update_joint(client: int, a: int, b: int) -> int | None:
         return uid
     if not (out_a or out_b):
         return None
-    ra, rb = rack_state(client, a), rack_state(client, b)
     if any(p.getUserDataId(x, TAG, physicsClientId=client) >= 0 for x in (a, b)):
         return None  # one of them is joined to a third snake already
-    if (ra.deployed and alignment(client, a, b).aligned) or (
-            rb.deployed and alignment(client, b, a).aligned):
+    if (out_a and _aligned(lk, 0)) or (out_b and _aligned(lk, 1)):
         return _create_joint(client, a, b)
     return None
 
 
-def step_pair(client: int, a: int, b: int, side_a: int | None = None,
-              side_b: int | None = None) -> None:
-    """What the mechanism does before one physics step: magnets, then the joint."""
-    apply_magnets(client, a, b, side_a, side_b)
-    update_joint(client, a, b)
+# Steps between looks at a pair (the sim's own client pays a round trip to its server
+# thread per call, which is what limits the sim's speed on a loaded machine: see World).
+NEAR = model.LINK_WIDTH + FACE_GAP + CAPTURE_RANGE + 0.020  # m between the centres
+NEAR_EVERY = 4  # steps (60 Hz) while near: the magnets' forces are updated at this rate
+FAR_EVERY = 24  # steps (0.1 s at 240 Hz) while the centre links are further than NEAR
+JOINED_EVERY = 6  # steps (25 ms) while joined: only a retracting rack changes anything
+
+
+def step_pair(client: int, a: int, b: int, side_a: int, side_b: int):
+    """One look at the pair before a physics step: the joint made or removed, and the
+    magnets' forces. Returns (steps until the next look, forces or None); the caller
+    applies the forces (:func:`push`) before every step until then. No magnets while
+    joined: the joint holds the faces together and the pull is internal to the pair."""
+    lk = look(client, a, b, side_a, side_b)
+    if update_joint(client, a, b, lk) is not None:
+        return JOINED_EVERY, None
+    if lk.distance >= NEAR:
+        return FAR_EVERY, None
+    return NEAR_EVERY, magnet_forces(lk)
+
+
+def push(client: int, a: int, b: int, forces) -> float:
+    """Apply magnet ``forces`` (from :func:`magnet_forces`) for the next physics step."""
+    return _push(client, a, b, forces)

@@ -341,6 +341,7 @@ class PyBulletBackend(ServoBackend):
         self.body: int | None = None
         self.joint_indices: list[int] = []
         self.has_rack = False
+        self._last_joint: int | None = None  # id of the joint last seen (ids are not reused)
         self._torque_on = True
 
     # -- interface --
@@ -449,9 +450,26 @@ class PyBulletBackend(ServoBackend):
             return None
         try:
             with self._lock:
-                return att.joint_of(self.client_id, self.body, sync=True) is not None
+                return self._joint() is not None
         except p.error:
             return None
+
+    def _joint(self) -> tuple[int, int] | None:
+        """(constraint id, other body) of this snake's attachment joint, from the server.
+
+        The user-data tag first (:func:`attachment_sim.joint_of`); when it is missing but a
+        joint was seen before, the server is asked whether that one still exists: a
+        shared-memory client's ``syncUserData`` has been seen to fail once in a while
+        ("Requesting user data failed"), which must not read as "released".
+        """
+        found = att.joint_of(self.client_id, self.body, sync=True)
+        if found is None and self._last_joint is not None:
+            bodies = att.constraint_alive(self.client_id, self._last_joint)
+            if bodies is not None and self.body in bodies:
+                other = bodies[1] if bodies[0] == self.body else bodies[0]
+                found = (self._last_joint, other)
+        self._last_joint = None if found is None else found[0]
+        return found
 
     def _set_attachment(self, engage: bool) -> tuple[bool, str]:
         self._require_open()
@@ -465,7 +483,7 @@ class PyBulletBackend(ServoBackend):
             here = att.centre_pose(c, me)[0]
             name, other = min(others.items(), key=lambda nb: float(
                 np.linalg.norm(att.centre_pose(c, nb[1])[0] - here)))
-            joined = att.joint_of(c, me, sync=True)
+            joined = self._joint()
             st = att.pair_state(c, me, other)
         mine, theirs, align = st.racks[0], st.racks[1], st.alignments[0]
         if joined is not None and joined[1] != other:
@@ -480,8 +498,8 @@ class PyBulletBackend(ServoBackend):
                     f"not aligned with {name} ({align.describe()}; need < "
                     f"{1e3 * att.ALIGN_POSITION_TOL:g} mm, < "
                     f"{math.degrees(att.ALIGN_ANGLE_TOL):g} deg)")
-            return self._move_rack(True, lambda: att.find_joint(c, me, other, sync=True)
-                                   is not None, f"attached to {name} ({align.describe()})",
+            return self._move_rack(True, lambda: (self._joint() or (0, None))[1] == other,
+                                   f"attached to {name} ({align.describe()})",
                                    f"no joint with {name}", settled=att.RackState.deployed)
         if mine.moving:
             return False, f"the rack is moving ({mine.describe()})"
@@ -499,9 +517,8 @@ class PyBulletBackend(ServoBackend):
                                        "the rack did not retract")
             return False, (f"{text}, but {name}'s rack still holds the joint; release it "
                            f"from {name} too")
-        return self._move_rack(False, lambda: att.find_joint(c, me, joined[1], sync=True)
-                               is None, f"released from {name}", f"the joint with {name} "
-                               "is still there")
+        return self._move_rack(False, lambda: self._joint() is None, f"released from {name}",
+                               f"the joint with {name} is still there")
 
     def _move_rack(self, deploy: bool, done, success: str, failure: str,
                    settled=att.RackState.retracted) -> tuple[bool, str]:

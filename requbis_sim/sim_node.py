@@ -160,6 +160,8 @@ class World:
         self.plane: int | None = None
         self.steps = 0
         self._pair_list: list | None = None  # the bodies' rack sides: fixed by their URDF
+        self._next_look: list[int] = []  # step of the next look at each pair (a schedule)
+        self._forces: list = []  # the magnets' forces of each pair's last look
 
     @classmethod
     def create(cls, client_id: int, **kwargs) -> "World":
@@ -210,12 +212,25 @@ class World:
 
     def step(self, n: int = 1) -> None:
         """``n`` physics steps; before each the attachment mechanism acts (magnets, joint:
-        :func:`requbis_sim.attachment_sim.step_pair`) between every pair of snakes."""
+        :func:`requbis_sim.attachment_sim.step_pair`) between every pair of snakes.
+
+        It looks at a pair (two calls) every 4 steps while their centre links are near
+        (within attachment_sim.NEAR; the magnets' forces, updated at each look, are applied
+        every step), every 6 steps while they are joined and every 24 steps otherwise: on
+        the sim node's shared-memory server every call is a round trip to the server
+        thread, and four more per step made the node 3 to 4 times slower on a loaded
+        2-core machine.
+        """
         pairs = self._pairs()
+        c = self.client_id
         for _ in range(n):
-            for a, b, side_a, side_b in pairs:
-                attachment_sim.step_pair(self.client_id, a, b, side_a, side_b)
-            p.stepSimulation(physicsClientId=self.client_id)
+            for i, (a, b, side_a, side_b) in enumerate(pairs):
+                if self.steps >= self._next_look[i]:
+                    every, self._forces[i] = attachment_sim.step_pair(c, a, b, side_a, side_b)
+                    self._next_look[i] = self.steps + every
+                if self._forces[i] is not None:
+                    attachment_sim.push(c, a, b, self._forces[i])
+            p.stepSimulation(physicsClientId=c)
             self.steps += 1
 
     def _pairs(self) -> list[tuple[int, int, int, int]]:
@@ -227,6 +242,8 @@ class World:
             sides = {b: attachment_sim.rack_state(c, b).side for b in bodies}
             self._pair_list = [(a, b, sides[a], sides[b])
                                for i, a in enumerate(bodies) for b in bodies[i + 1:]]
+            self._next_look = [0] * len(self._pair_list)
+            self._forces = [None] * len(self._pair_list)
         return self._pair_list
 
     def attachment_state(self, a: str | None = None,

@@ -279,6 +279,21 @@ def test_backend_engage_and_release(make_world):
         assert not ok and text == "already released"
 
 
+def test_backend_attached_survives_a_lost_tag_but_not_a_lost_joint(make_world):
+    """A failed syncUserData (seen on shared memory) must not read as released."""
+    world = make_world(spawn=attached_spawns(gap=0.0005))
+    lock = threading.RLock()
+    a = backend(world, lock=lock)
+    with Stepper(world, lock):
+        assert a.set_attachment(True)[0]
+    c, uid = world.client_id, joint(world)
+    for body in world.bodies.values():  # the tags gone, the joint still there
+        p.removeUserData(p.getUserDataId(body, att.TAG, physicsClientId=c), physicsClientId=c)
+    assert a.attached() is True
+    p.removeConstraint(uid, physicsClientId=c)
+    assert a.attached() is False
+
+
 def test_backend_refuses_when_not_aligned_without_moving_the_rack(make_world):
     world = make_world()  # the default spawn: 0.30 m apart, racks facing away
     a = backend(world)
