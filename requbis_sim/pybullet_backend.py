@@ -321,7 +321,7 @@ class PyBulletBackend(ServoBackend):
     def __init__(self, client_id: int, body_name: str, joint_names: Sequence[str], lower, upper,
                  *, effort_limits=None, velocity_limits=None, lock=None,
                  body_timeout: float = 0.0, attachment_timeout: float = 3.0,
-                 attachment_poll: float = 0.02):
+                 attachment_poll: float = 0.05):
         super().__init__(joint_names, lower, upper)
         n = len(self.joint_names)
         self.client_id = client_id

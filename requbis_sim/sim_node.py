@@ -23,6 +23,11 @@ Parameters (see ``config/sim.yaml``):
   ``shm_key + 1``), ``snakes`` ([snake_a, snake_b]), ``ground_truth_rate`` (50 Hz; 0 = off).
 - ``<snake>.spawn`` = [x, y, z, yaw] of link_0's frame; default: side by side and
   parallel along +x, y = +0.15 m, -0.15 m, ..., centred on x = 0, lying on the ground.
+  :func:`attached_spawns` gives the spawns of two snakes in the attached pose.
+
+The attachment mechanism (racks, magnets, the joint between the centre links) acts in
+:meth:`World.step`, see :mod:`requbis_sim.attachment_sim`; :meth:`World.attachment_state`
+reads it, :meth:`World.set_rack` commands a rack as a driver does.
 - ``lateral_friction``: Coulomb friction coefficient per link (8 values, link_0..7, or one
   for all); default 0.5. Bullet multiplies the two bodies' coefficients and the ground
   plane has 1.0, so this is the effective coefficient against the floor. 0.5 is the middle

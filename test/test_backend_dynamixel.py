@@ -465,15 +465,19 @@ def test_set_attachment_through_the_board():
         with AttachmentBoard() as board:
             be = make_backend(b, attachment_port=board.port)
             be.open()
+            assert be.attached() is None  # nothing known before the first command
             ok, msg = be.set_attachment(True)
             assert ok and "rack deployed" in msg, msg
             assert abs(board.horn_deg - 90.0) < 5.0
+            assert be.attached() is True
             ok, msg = be.set_attachment(False)
             assert ok and "retracted" in msg
             assert bus_diag(be).values["attachment"] == "retracted"
+            assert be.attached() is False
             board.unplug()
             ok, msg = be.set_attachment(True)
             assert not ok and board.port in msg
+            assert be.attached() is None  # the board did not answer: unknown
             be.close()
     finally:
         b.stop()
