@@ -1,8 +1,9 @@
 """The ReQuBiS attachment mechanism in PyBullet: rack, magnets and the joint they make.
 
 Every function here takes a PyBullet client id and works on any client: the sim's own
-(:class:`requbis_sim.sim_node.World`, which runs :func:`step_pair` before every physics
-step), a ``DIRECT`` client in tests, or a driver's shared-memory client in another process
+(:class:`requbis_sim.sim_node.World`, which looks at each pair with :func:`step_pair` and
+applies the magnets before every physics step), a ``DIRECT`` client in tests, or a
+driver's shared-memory client in another process
 (:class:`requbis_sim.pybullet_backend.PyBulletBackend`, ``sync=True``). Nothing is kept in
 Python objects: the rack is a joint of each snake, the joint between the snakes a PyBullet
 constraint with a user-data tag, and everything else is computed from the bodies' poses.
@@ -114,11 +115,30 @@ def has_rack(client: int, body: int) -> bool:
     return info[1].decode() == f"{body_name(client, body)}_rack"
 
 
+def _flush(client: int) -> None:
+    """Two plain round trips after a sync: a shared-memory client finishes a sync's chain
+    of requests during its next commands (measured: back-to-back syncs take 8x longer
+    without these), and those must not be another process's (the caller holds ShmLock)."""
+    for _ in range(2):
+        p.getNumBodies(physicsClientId=client)
+        p.getPhysicsEngineParameters(physicsClientId=client)
+
+
+def sync_bodies(client: int) -> None:
+    p.syncBodyInfo(physicsClientId=client)
+    _flush(client)
+
+
+def sync_user_data(client: int) -> None:
+    p.syncUserData(physicsClientId=client)
+    _flush(client)
+
+
 def snakes(client: int, sync: bool = False) -> dict[str, int]:
     """Name -> body id of every body with an attachment rack (``sync``: other clients'
     bodies too, for a shared-memory client)."""
     if sync:
-        p.syncBodyInfo(physicsClientId=client)
+        sync_bodies(client)
     out = {}
     for i in range(p.getNumBodies(physicsClientId=client)):
         b = p.getBodyUniqueId(i, physicsClientId=client)
@@ -201,7 +221,7 @@ def joint_of(client: int, body: int, sync: bool = False) -> tuple[int, int] | No
     world another process changes); the sim's own client and DIRECT clients need not.
     """
     if sync:
-        p.syncUserData(physicsClientId=client)
+        sync_user_data(client)
     tag = p.getUserDataId(body, TAG, physicsClientId=client)
     if tag < 0:
         return None
@@ -211,7 +231,7 @@ def joint_of(client: int, body: int, sync: bool = False) -> tuple[int, int] | No
     except p.error:
         if not sync:
             return None
-        p.syncBodyInfo(physicsClientId=client)  # a constraint made since this client looked
+        sync_bodies(client)  # a constraint made since this client looked
         try:
             info = p.getConstraintInfo(uid, physicsClientId=client)
         except p.error:

@@ -457,17 +457,20 @@ class PyBulletBackend(ServoBackend):
     def _joint(self) -> tuple[int, int] | None:
         """(constraint id, other body) of this snake's attachment joint, from the server.
 
-        The user-data tag first (:func:`attachment_sim.joint_of`); when it is missing but a
-        joint was seen before, the server is asked whether that one still exists: a
-        shared-memory client's ``syncUserData`` has been seen to fail once in a while
-        ("Requesting user data failed"), which must not read as "released".
+        Once a joint has been seen, the server is asked whether that one still exists
+        (``getConstraintState``, one round trip; PyBullet prints "createConstraint failed"
+        when it is gone); else the user-data tag is looked up after a sync
+        (:func:`attachment_sim.joint_of`), which costs several round trips.
         """
-        found = att.joint_of(self.client_id, self.body, sync=True)
-        if found is None and self._last_joint is not None:
-            bodies = att.constraint_alive(self.client_id, self._last_joint)
+        c = self.client_id
+        if self._last_joint is not None:  # one round trip while joined, no sync
+            bodies = att.constraint_alive(c, self._last_joint)
             if bodies is not None and self.body in bodies:
-                other = bodies[1] if bodies[0] == self.body else bodies[0]
-                found = (self._last_joint, other)
+                return self._last_joint, bodies[1] if bodies[0] == self.body else bodies[0]
+            self._last_joint = None
+        found = att.joint_of(c, self.body, sync=True)
+        if found is not None and att.constraint_alive(c, found[0]) is None:
+            found = None  # a stale tag
         self._last_joint = None if found is None else found[0]
         return found
 

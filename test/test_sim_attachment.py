@@ -279,8 +279,9 @@ def test_backend_engage_and_release(make_world):
         assert not ok and text == "already released"
 
 
-def test_backend_attached_survives_a_lost_tag_but_not_a_lost_joint(make_world):
-    """A failed syncUserData (seen on shared memory) must not read as released."""
+def test_backend_follows_the_joint_it_found_on_the_server(make_world):
+    """Once found by its tag, the joint is followed by its id (getConstraintState): the
+    tag alone gone does not read as released, the constraint gone does."""
     world = make_world(spawn=attached_spawns(gap=0.0005))
     lock = threading.RLock()
     a = backend(world, lock=lock)
