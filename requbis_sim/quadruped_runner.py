@@ -3,8 +3,9 @@
 
 The snakes are spawned lying side by side in the joined pose of
 :mod:`requbis_ros.core.quadruped` (snake_b parallel at +y of snake_a, centre links' faces
-touching). :func:`join` stands in for the attachment mechanism: once the centre links are
-aligned (< 5 mm, the paper's figure) it adds a PyBullet fixed constraint between them.
+touching, plus the simulated mechanism's 2 mm face gap). :func:`join` deploys snake_a's
+rack and the world's attachment mechanism (requbis_sim.attachment_sim) makes the joint,
+as it does for the drivers' ``set_attachment``.
 The servos run at their real limits (POSITION_CONTROL, force = stall torque, maxVelocity =
 no-load speed) through :func:`requbis_sim.keyframe_runner.command`, at 100 Hz.
 """
@@ -21,20 +22,20 @@ from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
-from requbis_sim.sim_node import Spawn, World
+from requbis_sim.sim_node import Spawn, World, attached_spawns
 
 A, B = qd.SNAKE_A, qd.SNAKE_B
-ALIGN_LIMIT = 0.005  # m, the paper's alignment before the rack engages
 PB_CENTRE = model.CENTRE_LINK - 1  # PyBullet link index of link_3
 
 
-def make_world(client: int, x: float = 0.0, y: float = 0.0, gap: float = 0.0,
+def make_world(client: int, x: float = 0.0, y: float = 0.0, gap: float = 0.0005,
                lateral_friction=0.5, mass_scale=None, **kwargs) -> World:
-    """A world with both snakes lying straight in the joined pose (snake_b ``gap`` m
-    further out than face to face). ``mass_scale``: {snake: 8 factors} on the links'
-    masses (and inertias), for robustness runs."""
+    """A world with both snakes lying straight side by side in the attached pose of the
+    simulated mechanism (sim_node.attached_spawns: snake_b ``gap`` m further out than
+    the mechanism's face gap). ``mass_scale``: {snake: 8 factors} on the links' masses
+    (and inertias), for robustness runs."""
     z = model.LINK_HEIGHT / 2.0
-    spawn = {A: Spawn(x, y, z), B: Spawn(x, y + model.LINK_WIDTH + gap, z)}
+    spawn = attached_spawns(A, B, at=Spawn(x, y, z), gap=gap)
     w = World.create(client, snakes=[A, B], spawn=spawn, lateral_friction=lateral_friction,
                      **kwargs)
     if mass_scale:
@@ -53,45 +54,36 @@ def body_transform(world: World) -> np.ndarray:
 
 
 def alignment_error(world: World) -> float:
-    """Distance (m) of snake_b's link_3 frame from where the joined pose puts it."""
-    want = body_transform(world) @ qd.B_IN_A
-    got = kr.link_transform(world, B, model.CENTRE_LINK)
-    return float(np.linalg.norm(got[:3, 3] - want[:3, 3]))
+    """Distance (m) of snake_b's centre module from where snake_a's rack joins it."""
+    return world.attachment_state(A, B).alignments[0].position_error
 
 
-def join(world: World) -> int:
-    """Fix snake_b's link_3 to snake_a's at the joined pose; returns the constraint id.
-
-    Refuses (ValueError, nothing changed) if they are more than 5 mm out of alignment.
-    The centre bodies (links 3 and 4 of both) stop colliding with each other: joined,
-    their faces stay pressed together (the magnets), which the constraint now holds.
-    """
-    err = alignment_error(world)
-    if err > ALIGN_LIMIT:
-        raise ValueError(f"centre links {err * 1000:.1f} mm out of alignment "
-                         f"(> {ALIGN_LIMIT * 1000:.0f} mm): not joining")
-    c = world.client_id
-    ba, bb = world.bodies[A], world.bodies[B]
-    com = model.link_com(model.CENTRE_LINK)  # PyBullet frames sit on the link's CoM
-    parent = (qd.B_IN_A[:3, 3] - com).tolist()
-    cid = p.createConstraint(ba, PB_CENTRE, bb, PB_CENTRE, p.JOINT_FIXED, [0, 0, 0],
-                             parentFramePosition=parent, childFramePosition=(-com).tolist(),
-                             physicsClientId=c)
-    p.changeConstraint(cid, maxForce=500.0, physicsClientId=c)
-    for i in (model.CENTRE_LINK, model.CENTRE_LINK + 1):
-        for j in (model.CENTRE_LINK, model.CENTRE_LINK + 1):
-            p.setCollisionFilterPair(ba, bb, i - 1, j - 1, 0, physicsClientId=c)
-    return cid
+def join(world: World, timeout: float = 2.0) -> int:
+    """Deploy snake_a's rack (the simulated mechanism: requbis_sim.attachment_sim) and step
+    until the world has made the joint; returns its constraint id. Raises ValueError
+    (the rack retracted again) when the joint does not form within ``timeout`` sim s,
+    e.g. when the centre modules are more than 5 mm / 3 deg out of alignment."""
+    world.set_rack(A, True)
+    for _ in range(int(timeout * world.physics_rate)):
+        world.step()
+        st = world.attachment_state(A, B)
+        if st.joint is not None:
+            return st.joint
+    world.set_rack(A, False)
+    world.step(int(0.5 * world.physics_rate))
+    al = world.attachment_state(A, B).alignments[0]
+    raise ValueError(f"no joint after {timeout:.1f} s: position error "
+                     f"{al.position_error * 1000:.1f} mm, angle {math.degrees(al.angle):.1f} deg")
 
 
-def split(world: World, cid: int) -> None:
-    """Remove the join (the rack retracts); the centre bodies collide again."""
-    c = world.client_id
-    p.removeConstraint(cid, physicsClientId=c)
-    ba, bb = world.bodies[A], world.bodies[B]
-    for i in (model.CENTRE_LINK, model.CENTRE_LINK + 1):
-        for j in (model.CENTRE_LINK, model.CENTRE_LINK + 1):
-            p.setCollisionFilterPair(ba, bb, i - 1, j - 1, 1, physicsClientId=c)
+def split(world: World, timeout: float = 2.0) -> None:
+    """Retract the rack and step until the joint is gone (ValueError if it stays)."""
+    world.set_rack(A, False)
+    for _ in range(int(timeout * world.physics_rate)):
+        world.step()
+        if world.attachment_state(A, B).joint is None:
+            return
+    raise ValueError(f"the joint is still there {timeout:.1f} s after the retract")
 
 
 @dataclass

@@ -29,16 +29,16 @@ def client():
 def test_join_refuses_snakes_out_of_alignment(client):
     w = qr.make_world(client, gap=0.008)
     w.step(24)
-    with pytest.raises(ValueError, match=r"8\.\d mm out of alignment"):
+    with pytest.raises(ValueError, match=r"no joint .* position error 8\.\d mm"):
         qr.join(w)
-    assert p.getNumConstraints(physicsClientId=client) == 0
+    assert w.attachment_state().joint is None
 
 
 def test_join_stand_walk_two_strides_lie_down_split(client):
     w = qr.make_world(client)
     w.step(60)
-    assert qr.alignment_error(w) < qr.ALIGN_LIMIT
-    cid = qr.join(w)
+    assert qr.alignment_error(w) < 0.001
+    qr.join(w)
 
     up = kf.load_sequence("snakes_to_quadruped")
     r = qr.run_sequence(w, up, settle=1.0)
@@ -80,8 +80,8 @@ def test_join_stand_walk_two_strides_lie_down_split(client):
     down = kf.load_sequence("quadruped_to_snakes")
     r = qr.run_sequence(w, down, settle=1.0, start_stance="four_feet")
     assert not r.fell, r.fall_reason
-    qr.split(w, cid)
-    assert p.getNumConstraints(physicsClientId=client) == 0
+    qr.split(w)
+    assert w.attachment_state().joint is None
     w.step(120)
     for s in qd.SNAKES:  # both lie flat and straight again
         assert np.abs(np.degrees(w.joint_positions(s))).max() < 3.0

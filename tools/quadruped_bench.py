@@ -34,7 +34,7 @@ def one_run(strides: int, params: qd.CreepParams, rng: np.random.Generator | Non
         w = qr.make_world(c, lateral_friction=fric, mass_scale=masses)
         w.step(60)
         out = {"align_mm": qr.alignment_error(w) * 1000, "ok": False, "why": ""}
-        cid = qr.join(w)
+        qr.join(w)
         w.step(24)
         up = kf.load_sequence("snakes_to_quadruped")
         r = qr.run_sequence(w, up, settle=1.0)
@@ -82,7 +82,7 @@ def one_run(strides: int, params: qd.CreepParams, rng: np.random.Generator | Non
         if r.fell:
             out["why"] = f"lie down: {r.fall_reason}"
             return out
-        qr.split(w, cid)
+        qr.split(w)
         w.step(120)
         zs = [kr.link_transform(w, s, i)[2, 3] for s in qd.SNAKES for i in range(m.N_LINKS)]
         qs = np.concatenate([w.joint_positions(s) for s in qd.SNAKES])
