@@ -17,6 +17,6 @@ sim:
     self_collision: true       # links of one snake collide (not with their parent)
     # [x, y, z, yaw] of link_0's frame: side by side along +x, centred on x = 0, on the ground
     snake_a:
-      spawn: [-0.225, 0.15, 0.02, 0.0]
-    snake_b:
       spawn: [-0.225, -0.15, 0.02, 0.0]
+    snake_b:
+      spawn: [-0.225, 0.15, 0.02, 0.0]

@@ -62,7 +62,7 @@ differ), ``ping_retries`` (3), ``read_retries`` (1), ``drop_after`` (3 cycles),
 ``reprobe_period`` (1 s), ``reconnect_max_backoff`` (2 s), ``busy_wait`` (0 = wait in
 select only; N = poll the port from N us before a reply is due: a few % more loop rate on
 a machine with a spare core, less on a loaded one), ``attachment_port`` ("" = no board),
-``attachment_timeout`` (3 s; also pybullet's: wall s for the joint to form or go); and the
+``attachment_timeout`` (10 s; also pybullet's: wall s for the joint to form or go); and the
 standard ``use_sim_time``.
 
 Every tick: read the backend, publish the joint states, sample the trajectory, write the
@@ -133,7 +133,7 @@ DYNAMIXEL_PARAMETERS = {
     "reconnect_max_backoff": (2.0, "dynamixel: longest wait between reconnects (s)", True),
     "busy_wait": (0.0, "dynamixel: us of polling before a reply is due (0 = off)", True),
     "attachment_port": ("", "dynamixel: attachment board port ('' = none)", False),
-    "attachment_timeout": (3.0, "s for a rack motion (pybullet: wall s for the joint)", True),
+    "attachment_timeout": (10.0, "s for a rack motion (pybullet: wall s for the joint)", True),
 }
 
 

@@ -17,12 +17,18 @@ Topics:
   ``link_4``, z up in the straight pose. Not the link's centre of mass, which lies
   37.5 mm further along x.
 
+Service ``/sim/align_snakes`` (std_srvs/Trigger): moves snake_b to lie straight in the
+attached pose beside snake_a where it lies now (:meth:`World.place_beside`), the relative
+location the paper assumes known before attaching; refused with the reason unless both
+lie straight.
+
 Parameters (see ``config/sim.yaml``):
 - ``gui`` (false), ``physics_rate`` (240 Hz), ``real_time_factor`` (1.0; 0 = as fast as
   possible, the steps are then not paced at all), ``shm_key`` (12347; PyBullet also uses
   ``shm_key + 1``), ``snakes`` ([snake_a, snake_b]), ``ground_truth_rate`` (50 Hz; 0 = off).
 - ``<snake>.spawn`` = [x, y, z, yaw] of link_0's frame; default: side by side and
-  parallel along +x, y = +0.15 m, -0.15 m, ..., centred on x = 0, lying on the ground.
+  parallel along +x, y = -0.15 m, +0.15 m, ... (snake_b at +y of snake_a, the side
+  snake_a's rack faces), centred on x = 0, lying on the ground.
   :func:`attached_spawns` gives the spawns of two snakes in the attached pose.
 
 The attachment mechanism (racks, magnets, the joint between the centre links) acts in
@@ -86,12 +92,14 @@ class Spawn:
 
 
 def default_spawn(index: int) -> Spawn:
-    """Snake ``index`` lying straight along +x, y = 0.15 - 0.30 index, centred on x = 0.
+    """Snake ``index`` lying straight along +x, y = -0.15 + 0.30 index, centred on x = 0:
+    snake_b at +y of snake_a, the side its rack faces (model.RACK_SIDES).
 
     z = half the body height: the boxes (and the feet's posts) then rest on the plane.
     """
     half_length = 3 * model.NORMAL_LINK  # link_0's frame to the middle of the body
-    return Spawn(-half_length, SNAKE_SPACING / 2 - SNAKE_SPACING * index, model.LINK_HEIGHT / 2)
+    return Spawn(-half_length, -SNAKE_SPACING / 2 + SNAKE_SPACING * index,
+                 model.LINK_HEIGHT / 2)
 
 
 def attached_spawns(first: str = "snake_a", second: str = "snake_b",
@@ -259,6 +267,45 @@ class World:
         b = (self.snakes[1] if a != self.snakes[1] else self.snakes[0]) if b is None else b
         return attachment_sim.pair_state(self.client_id, self.bodies[a], self.bodies[b])
 
+    def place_beside(self, first: str | None = None, second: str | None = None,
+                     gap: float = 0.0005, straight_tol: float = math.radians(5.0)) -> str:
+        """Move ``second`` (default the second snake) to lie straight in the attached pose
+        beside ``first`` where it lies now (``gap`` m more between the faces): what the
+        paper assumes before attaching ("the location of one snake is known relative to
+        the other"). Both must lie straight (every joint within ``straight_tol``, link_0
+        level); raises ValueError with the reason otherwise, changing nothing. Returns a
+        description of the move."""
+        first = self.snakes[0] if first is None else first
+        second = (self.snakes[1] if first != self.snakes[1] else self.snakes[0]) \
+            if second is None else second
+        c = self.client_id
+        for snake in (first, second):
+            q = self.joint_positions(snake)
+            j = int(np.argmax(np.abs(q)))
+            if abs(q[j]) > straight_tol:
+                raise ValueError(f"{snake} is not lying straight (joint_{j} at "
+                                 f"{math.degrees(q[j]):.0f} deg): lie down first")
+        pos, orn = p.getBasePositionAndOrientation(self.bodies[first], physicsClientId=c)
+        lpos, lorn = p.getDynamicsInfo(self.bodies[first], -1, physicsClientId=c)[3:5]
+        upos, uorn = p.multiplyTransforms(pos, orn, *p.invertTransform(lpos, lorn))
+        r = np.array(p.getMatrixFromQuaternion(uorn)).reshape(3, 3)
+        if r[2, 2] < math.cos(math.radians(10.0)):
+            raise ValueError(f"{first} is not lying flat (link_0 tilted "
+                             f"{math.degrees(math.acos(min(1.0, r[2, 2]))):.0f} deg)")
+        yaw = math.atan2(r[1, 0], r[0, 0])
+        target = attached_spawns(first, second, at=Spawn(*upos, yaw), gap=gap)[second]
+        body = self.bodies[second]
+        lpos, lorn = p.getDynamicsInfo(body, -1, physicsClientId=c)[3:5]
+        bpos, born = p.multiplyTransforms([target.x, target.y, target.z],
+                                          p.getQuaternionFromEuler([0.0, 0.0, target.yaw]),
+                                          lpos, lorn)
+        p.resetBasePositionAndOrientation(body, bpos, born, physicsClientId=c)
+        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        for j in range(model.N_JOINTS):
+            p.resetJointState(body, j, 0.0, 0.0, physicsClientId=c)
+        return (f"{second} placed beside {first}: link_0 at ({target.x:.3f}, {target.y:.3f}) m, "
+                f"yaw {math.degrees(target.yaw):.1f} deg")
+
     def set_rack(self, snake: str, deploy: bool) -> None:
         """Command ``snake``'s rack out or in (what its driver does through the backend)."""
         attachment_sim.command_rack(self.client_id, self.bodies[snake], deploy)
@@ -359,6 +406,7 @@ try:  # ROS is optional for World (benchmarks, core tests)
     from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
+    from std_srvs.srv import Trigger
 except ImportError:  # pragma: no cover - without ROS only World is usable
     rclpy = None
     Node = object
@@ -427,6 +475,8 @@ class SimNode(Node):
 
         self._clock_pub = self.create_publisher(
             Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+        self._requests: list = []  # (function, threading.Event, result box) for the loop
+        self.create_service(Trigger, "/sim/align_snakes", self._on_align)
         self._gt_pubs = {s: self.create_publisher(PoseStamped, f"/{s}/ground_truth", 10)
                          for s in self.snakes}
         self.world: World | None = None
@@ -494,6 +544,13 @@ class SimNode(Node):
         t_next = t_start
         window_t, window_steps = t_start, 0
         while not self._stop.is_set():
+            while self._requests:  # world changes asked for by services, between steps
+                fn, done, box = self._requests.pop(0)
+                try:
+                    box.append((True, fn()))
+                except ValueError as e:
+                    box.append((False, str(e)))
+                done.set()
             world.step()
             ns = round(world.steps * ns_per_step)
             stamp = _time_msg(ns)
@@ -519,6 +576,19 @@ class SimNode(Node):
                         "is too slow for this physics_rate", throttle_duration_sec=30.0)
                 window_t, window_steps = now, world.steps
             self.wall_elapsed = now - t_start
+
+    def _on_align(self, req, res):
+        """/sim/align_snakes: snake_b to lie beside snake_a in the attached pose (the
+        physics loop does it between two steps; this waits for it)."""
+        done, box = threading.Event(), []
+        self._requests.append((self.world.place_beside, done, box))
+        if not done.wait(10.0):
+            res.success, res.message = False, "the physics loop did not take the request"
+            return res
+        res.success, res.message = box[0]
+        (self.get_logger().info if res.success else self.get_logger().warning)(
+            f"/sim/align_snakes: {res.message}")
+        return res
 
     def _record_frame(self, index: int) -> None:
         """One rendered frame as <record_dir>/frame_<index>.png (sim time = index / fps).

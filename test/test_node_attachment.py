@@ -74,8 +74,8 @@ def test_engage_refused_when_not_aligned(tmp_path):
         att = Attachment(ros, procs)
         res = att.call("snake_a", True)
         assert not res.success
-        # default spawn: snake_b 0.30 m to -y, where snake_a's rack wants it 52 mm to +y
-        assert res.message.startswith("not aligned with snake_b (position error 352."), \
+        # default spawn: snake_b 0.30 m to +y, where snake_a's rack wants it 52 mm to +y
+        assert res.message.startswith("not aligned with snake_b (position error 248."), \
             res.message
         assert res.message.endswith("need < 5 mm, < 3 deg)")
         att.wait_attached("snake_a", False)

@@ -165,8 +165,8 @@ def test_ground_truth_pose_of_the_centre_link(system):
     assert msg.header.frame_id == "world"
     assert abs(stamp_s(msg.header.stamp) - system.sim_now()) < 1.0
     pos = msg.pose.position
-    # snake_a lies along +x at y = +0.15; link_3's frame sits on joint 2, 0.075 m before x = 0
-    assert pos.y == pytest.approx(0.15, abs=0.03)
+    # snake_a lies along +x at y = -0.15; link_3's frame sits on joint 2, 0.075 m before x = 0
+    assert pos.y == pytest.approx(-0.15, abs=0.03)
     assert pos.z == pytest.approx(m.LINK_HEIGHT / 2, abs=0.01)
     assert -0.2 < pos.x < 0.05
     q = msg.pose.orientation

@@ -364,3 +364,21 @@ def test_backend_without_a_rack_joint(make_world):
     a.has_rack = False  # as for a body loaded from a URDF without the mechanism
     assert a.set_attachment(True) == (False, "snake_a has no attachment rack (joint snake_a_rack)")
     assert a.attached() is None
+
+
+def test_place_beside_aligns_two_lying_snakes_and_refuses_otherwise(make_world):
+    world = make_world()  # default spawn: 0.30 m apart
+    world.step(30)
+    assert not world.attachment_state().alignments[0].aligned
+    with pytest.raises(ValueError, match="snake_b is not lying straight"):
+        p.resetJointState(world.bodies["snake_b"], 3, 0.5, 0.0, physicsClientId=world.client_id)
+        world.place_beside()
+    p.resetJointState(world.bodies["snake_b"], 3, 0.0, 0.0, physicsClientId=world.client_id)
+    text = world.place_beside()
+    assert text.startswith("snake_b placed beside snake_a")
+    world.step(60)
+    al = world.attachment_state().alignments[0]
+    assert al.aligned and al.position_error < 0.002, al
+    world.set_rack("snake_a", True)
+    world.step(int(0.5 * world.physics_rate))
+    assert world.attachment_state().joint is not None
