@@ -265,8 +265,15 @@ def bench_bus_figures(seconds: float) -> dict:
     return bench_bus(seconds)
 
 
+def bench_legged_figures(runs: int) -> dict:
+    from requbis_ros.bench_legged import bench_legged
+
+    return bench_legged(runs)
+
+
 BENCHES = {
     "bus": lambda a: bench_bus_figures(a.seconds),
+    "legged": lambda a: bench_legged_figures(a.runs),
     "gaits": lambda a: bench_gaits(a.cycles, a.gait_rtf),
     "rtf": lambda a: bench_rtf(a.seconds),
     "latency": lambda a: bench_latency(a.samples),
@@ -281,6 +288,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gait-rtf", type=float, default=0.3, help="sim pacing for the gaits")
     ap.add_argument("--seconds", type=float, default=10.0, help="wall seconds for RTF")
     ap.add_argument("--samples", type=int, default=200, help="latency samples")
+    ap.add_argument("--runs", type=int, default=10, help="runs per transformation (legged)")
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args(argv)
 

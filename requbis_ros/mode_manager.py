@@ -67,6 +67,7 @@ from requbis_ros.nodes import as_number
 
 NODE_NAME = "mode_manager"
 DIAG_ERROR = 2
+ALIGN_POSITION, ALIGN_ANGLE = 0.005, math.radians(3.0)  # before attaching (the paper: 5 mm)
 FALL_PERIOD = 0.2  # s (wall) between two fall checks of a snake: the model costs ~6 ms
 # the stance a snake rests in, per mode: where a sequence starts, what stability evaluates
 MODE_STANCES = {"snake": ("lying",), "biped": ("foot_a", "foot_b", "both_feet"),
@@ -132,6 +133,7 @@ class _Snake:
     q: np.ndarray | None = None  # last joint_states, joint order
     q_wall: float | None = None  # time.monotonic() it arrived
     truth: np.ndarray | None = None  # centre link's world rotation (sim ground truth)
+    truth_pos: np.ndarray | None = None  # and its position
     truth_wall: float | None = None
     driver_error: str = ""  # the driver's latest ERROR on /diagnostics, '' when none
     fall_checked: float = 0.0  # time.monotonic() of the last fall check (5 Hz at most)
@@ -227,8 +229,9 @@ class ModeManager(Node):
     def _on_truth(self, s: _Snake):
         def cb(msg: PoseStamped):
             r = _rotation(msg.pose.orientation)
-            if np.isfinite(r).all():
-                s.truth, s.truth_wall = r, time.monotonic()
+            pos = np.array([msg.pose.position.x, msg.pose.position.y, msg.pose.position.z])
+            if np.isfinite(r).all() and np.isfinite(pos).all():
+                s.truth, s.truth_pos, s.truth_wall = r, pos, time.monotonic()
         return cb
 
     def _on_gait(self, s: _Snake):
@@ -257,6 +260,12 @@ class ModeManager(Node):
         if not transitions:
             res.accepted, res.message = True, f"already {req.mode}"
             return res
+        if any(st.kind == "attach" for t in transitions for st in t.steps):
+            why = self._misaligned()
+            if why:
+                res.accepted, res.message = False, f"refused: {why}"
+                self.get_logger().warning(f"set_mode {req.mode}: {res.message}")
+                return res
         for t in transitions:
             self._runs.append(_Run(t, {s: self.state.mode(s) for s in t.snakes}))
         mg.begin(self.state, transitions)
@@ -265,6 +274,26 @@ class ModeManager(Node):
         self.get_logger().info(f"set_mode {req.mode} {list(req.snakes)}: {res.message}")
         self._publish_state()
         return res
+
+    def _misaligned(self) -> str:
+        """Why the snakes cannot attach, from the centre links' ground truth (sim; '' when
+        aligned or unknown: on the real robot the attachment step finds out)."""
+        a, b = (self.snakes[n] for n in self.state.snakes)
+        now = time.monotonic()
+        if any(s.truth is None or now - s.truth_wall > 1.0 for s in (a, b)):
+            return ""
+        ta, tb = np.eye(4), np.eye(4)
+        ta[:3, :3], ta[:3, 3] = a.truth, a.truth_pos
+        tb[:3, :3], tb[:3, 3] = b.truth, b.truth_pos
+        err = np.linalg.inv(ta @ qd.B_IN_A) @ tb  # b's centre link from where joining puts it
+        pos = float(np.linalg.norm(err[:3, 3]))
+        ang = math.acos(min(1.0, max(-1.0, (np.trace(err[:3, :3]) - 1.0) / 2.0)))
+        if pos < ALIGN_POSITION and ang < ALIGN_ANGLE:
+            return ""
+        return (f"the snakes are not aligned for attaching: {b.name}'s centre module is "
+                f"{pos * 1000:.0f} mm and {math.degrees(ang):.0f} deg from its place beside "
+                f"{a.name}'s (need < {ALIGN_POSITION * 1000:.0f} mm, "
+                f"< {math.degrees(ALIGN_ANGLE):.0f} deg; in simulation /sim/align_snakes)")
 
     # -- running transitions --
 

@@ -65,6 +65,7 @@ class FakeRobot:
         self.attach_calls: list = []
         self.attach_answer = (True, "attached")
         self.truth: dict = {}  # snake -> quaternion to publish as ground truth
+        self.truth_pos: dict = {}  # snake -> its position (default 0)
         self.clock = n.create_publisher(Clock, "/clock", 10)
         self.diag = n.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.js = {s: n.create_publisher(JointState, f"/{s}/joint_states", 10) for s in SNAKES}
@@ -127,6 +128,8 @@ class FakeRobot:
                 msg = PoseStamped()
                 o = msg.pose.orientation
                 o.x, o.y, o.z, o.w = self.truth[s]
+                pos = self.truth_pos.get(s, (0.0, 0.0, 0.0))
+                msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = pos
                 self.gt[s].publish(msg)
         self.ros.spin_once(0.002)
 
@@ -223,6 +226,29 @@ def test_two_agents_stand_up_in_parallel_and_lie_down(robot):
     robot.wait_modes({"snake_a": "snake", "snake_b": "snake"})
     assert np.abs(robot.q["snake_a"]).max() < 1e-6  # straight again
     robot.run_until(lambda: robot.stab["snake_a"].last.stance == "lying", 10)
+
+
+def test_snakes_out_of_alignment_are_refused_at_once(robot):
+    level = (0.0, 0.0, 0.0, 1.0)
+    robot.truth.update({"snake_a": level, "snake_b": level})
+    robot.truth_pos.update({"snake_a": (0.0, -0.15, 0.02), "snake_b": (0.0, 0.15, 0.02)})
+    robot.run_until(lambda: robot.stab["snake_b"].last is not None, 10)
+    r = robot.request("quadruped")
+    assert not r.accepted and "not aligned for attaching" in r.message, r.message
+    assert "250 mm" in r.message and "/sim/align_snakes" in r.message
+    robot.truth_pos["snake_b"] = (0.001, -0.15 + 0.0515, 0.02)  # beside it, 1.8 mm off
+    t0 = robot.t
+    robot.run_until(lambda: robot.t - t0 > 0.5, 10)
+    r = robot.request("quadruped")
+    assert r.accepted, r.message
+    robot.wait_modes({"snake_a": "quadruped", "snake_b": "quadruped"})
+    assert robot.attach_calls == [("snake_a", True)] and robot.mode_state().attached
+    robot.truth.clear()  # the join held; the fake's ground truth is not a quadruped's
+    r = robot.request("snake")
+    assert r.accepted and "quadruped->snakes" in r.message
+    m = robot.wait_modes({"snake_a": "snake", "snake_b": "snake"})
+    assert not m.attached and robot.attach_calls[-1] == ("snake_a", False)
+    assert np.abs(robot.q["snake_a"]).max() < 1e-6 and np.abs(robot.q["snake_b"]).max() < 1e-6
 
 
 def test_a_refused_attachment_leaves_the_snakes_as_they_were(robot):
