@@ -6,7 +6,7 @@ mode_manager:
     settle_time: 0.5           # s held after a keyframe sequence before its end is checked
     tracking_tolerance_deg: 10.0   # joint error at the end of a sequence that is a failure
     fall_tilt_deg: 45.0        # body off the model's stance (sim ground truth): a fall
-    joint_state_timeout: 1.0   # s (wall) without joint states: the driver is gone
+    joint_state_timeout: 1.0   # s (of node and wall clock both) without joint states: driver gone
     service_timeout: 10.0      # s (wall) for /set_gait and /<snake>/set_attachment answers
     point_period: 0.05         # s between the points of a keyframe trajectory
     lead_time: 0.1             # s from publishing a trajectory to its start

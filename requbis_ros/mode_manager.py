@@ -13,7 +13,8 @@ present pose on the model (joint limits, speed, static margin, torques); during 
 watches for a fall (the centre link's ground truth, in simulation, against the model's
 stance: past ``fall_tilt_deg``), a driver fault (an ERROR on ``/diagnostics`` from the
 snake's driver) and a driver gone (no ``/<snake>/joint_states`` for
-``joint_state_timeout`` s); at its end it checks that the joints reached the last keyframe.
+``joint_state_timeout`` s, of the node clock and of the wall clock both: a slow simulation
+is not a fault); at its end it checks that the joints reached the last keyframe.
 A failure before anything moved (a refused attachment, a sequence that fails its check)
 leaves the snakes in their mode, with the reason in ``last_result``; a failure after it
 stops the snakes' gaits, holds their present pose and reports ``fault`` with the reason,
@@ -27,7 +28,7 @@ margin for the stance the joint angles rest in.
 
 Parameters: ``snakes`` ([snake_a, snake_b]), ``initial_mode`` (snake), ``settle_time``
 (0.5 s after a keyframe sequence), ``tracking_tolerance_deg`` (10), ``fall_tilt_deg`` (45),
-``joint_state_timeout`` (1.0 s, wall clock), ``service_timeout`` (10 s, wall clock),
+``joint_state_timeout`` (1.0 s, node and wall clock), ``service_timeout`` (10 s, wall),
 ``point_period`` (0.05 s between trajectory points), ``lead_time`` (0.1 s from the
 publication to the trajectory's start), ``stability_rate`` (5 Hz, 0 = off),
 ``keyframe_dir`` ('' = the installed share/requbis_ros/config/keyframes, else the
@@ -131,10 +132,11 @@ class _Snake:
     stability_pub: object
     attach_client: object
     q: np.ndarray | None = None  # last joint_states, joint order
-    q_wall: float | None = None  # time.monotonic() it arrived
+    q_time: float | None = None  # node clock (sim time in simulation) when it arrived
+    q_wall: float | None = None  # and time.monotonic()
     truth: np.ndarray | None = None  # centre link's world rotation (sim ground truth)
     truth_pos: np.ndarray | None = None  # and its position
-    truth_wall: float | None = None
+    truth_time: float | None = None  # node clock
     driver_error: str = ""  # the driver's latest ERROR on /diagnostics, '' when none
     fall_checked: float = 0.0  # time.monotonic() of the last fall check (5 Hz at most)
     gait: str | None = None  # /<snake>/gait from the gait node (None: never heard)
@@ -223,7 +225,7 @@ class ModeManager(Node):
                 if n in index:
                     q[index[n]] = v
             if np.isfinite(q).all():
-                s.q, s.q_wall = q, time.monotonic()
+                s.q, s.q_time, s.q_wall = q, self._now(), time.monotonic()
         return cb
 
     def _on_truth(self, s: _Snake):
@@ -231,7 +233,7 @@ class ModeManager(Node):
             r = _rotation(msg.pose.orientation)
             pos = np.array([msg.pose.position.x, msg.pose.position.y, msg.pose.position.z])
             if np.isfinite(r).all() and np.isfinite(pos).all():
-                s.truth, s.truth_pos, s.truth_wall = r, pos, time.monotonic()
+                s.truth, s.truth_pos, s.truth_time = r, pos, self._now()
         return cb
 
     def _on_gait(self, s: _Snake):
@@ -279,8 +281,8 @@ class ModeManager(Node):
         """Why the snakes cannot attach, from the centre links' ground truth (sim; '' when
         aligned or unknown: on the real robot the attachment step finds out)."""
         a, b = (self.snakes[n] for n in self.state.snakes)
-        now = time.monotonic()
-        if any(s.truth is None or now - s.truth_wall > 1.0 for s in (a, b)):
+        now = self._now()
+        if any(s.truth is None or now - s.truth_time > 1.0 for s in (a, b)):
             return ""
         ta, tb = np.eye(4), np.eye(4)
         ta[:3, :3], ta[:3, 3] = a.truth, a.truth_pos
@@ -349,7 +351,9 @@ class ModeManager(Node):
         return self._sequences[name]
 
     def _fresh_q(self, s: _Snake) -> np.ndarray:
-        if s.q is None or time.monotonic() - s.q_wall > self.p["joint_state_timeout"]:
+        limit = self.p["joint_state_timeout"]
+        if s.q is None or (self._now() - s.q_time > limit
+                           and time.monotonic() - s.q_wall > limit):
             raise StepFailed(f"no joint states from {s.name} (is its driver running?)")
         return s.q.copy()
 
@@ -447,9 +451,11 @@ class ModeManager(Node):
         if s.driver_error:
             raise StepFailed(f"driver fault on {s.name}: {s.driver_error}")
         self._fresh_q(s)
-        now = time.monotonic()
-        if s.truth is None or now - s.truth_wall > 1.0 or now - s.fall_checked < FALL_PERIOD:
+        if s.truth is None or self._now() - s.truth_time > 1.0:
             return  # no ground truth (the real robot): no fall check
+        now = time.monotonic()
+        if now - s.fall_checked < FALL_PERIOD:
+            return
         s.fall_checked = now
         standing = set(kf.STANDING) | set(qd.STANDING)
         if seq is not None:

@@ -232,7 +232,8 @@ def test_snakes_out_of_alignment_are_refused_at_once(robot):
     level = (0.0, 0.0, 0.0, 1.0)
     robot.truth.update({"snake_a": level, "snake_b": level})
     robot.truth_pos.update({"snake_a": (0.0, -0.15, 0.02), "snake_b": (0.0, 0.15, 0.02)})
-    robot.run_until(lambda: robot.stab["snake_b"].last is not None, 10)
+    t0 = robot.t
+    robot.run_until(lambda: robot.t - t0 > 0.5, 10)  # ground truth flows
     r = robot.request("quadruped")
     assert not r.accepted and "not aligned for attaching" in r.message, r.message
     assert "250 mm" in r.message and "/sim/align_snakes" in r.message
@@ -308,8 +309,9 @@ def test_a_fall_while_standing_is_a_fault(robot):
 def test_a_driver_gone_is_a_fault(robot):
     robot.run_until(lambda: robot.stab["snake_b"].last is not None, 10)
     robot.silent.add("snake_b")
-    t0 = time.monotonic()
+    t0, wall = robot.t, time.monotonic()
     m = robot.wait_modes({"snake_b": "fault"}, 20)
-    assert time.monotonic() - t0 >= 1.0  # joint_state_timeout, wall clock
+    # joint_state_timeout, on the node's (sim) clock and the wall clock both
+    assert robot.t - t0 >= 1.0 and time.monotonic() - wall >= 1.0
     assert "no joint states from snake_b" in m.last_result
     assert robot.modes()["snake_a"] == "snake"
