@@ -1,14 +1,19 @@
-"""Launch the simulated ReQuBiS suite: sim, a driver per snake, and the gait node.
+"""Launch the ReQuBiS suite: the simulation (default) or the real robot (real:=true).
 
     ros2 launch requbis_ros requbis.launch.py [gui:=true] [real_time_factor:=1.0]
         [shm_key:=12347] [gait:=false]
+    ros2 launch requbis_ros requbis.launch.py real:=true port_snake_a:=/dev/ttyUSB0
+        [port_snake_b:=/dev/ttyUSB1] [attachment_port_snake_a:=/dev/ttyACM0]
+        [latency_timer:=1.0] [gait:=false]
 
 The node list is requbis_ros.nodes.node_specs, shared with ``requbis_ros.bringup`` (the
 launcher for machines without ``ros2 launch``), so both start the same processes with the
-same namespaces and parameters: each gets share/requbis_ros/config/<node>.yaml when it
-exists, then the overrides (use_sim_time for the drivers and the gait node). Empty
-real_time_factor / shm_key keep the values of the yaml files. If any node exits, the
-launch shuts down, as bringup does.
+same namespaces and parameters: each gets share/requbis_ros/config/<file>.yaml when it
+exists, then the overrides. Simulation: sim, a pybullet driver per snake and gait, on sim
+time; empty real_time_factor / shm_key keep the values of the yaml files. Real robot: no
+sim, a dynamixel driver (config/driver_dynamixel.yaml) for each snake with a non-empty
+port_<snake>, and gait for those snakes, use_sim_time false; empty latency_timer keeps
+the yaml's. If any node exits, the launch shuts down, as bringup does.
 """
 
 import os
@@ -19,19 +24,34 @@ from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from requbis_ros.nodes import PACKAGE, node_specs, parse_bool, parse_optional
+from requbis_ros.nodes import PACKAGE, SNAKES, node_specs, parse_bool, parse_optional
 
 
 def _nodes(context, *args, **kwargs):
     def arg(name):
         return LaunchConfiguration(name).perform(context)
 
-    specs = node_specs(
-        gui=parse_bool(arg("gui")),
-        real_time_factor=parse_optional(arg("real_time_factor"), float),
-        shm_key=parse_optional(arg("shm_key"), int),
-        gait=parse_bool(arg("gait")),
-    )
+    if parse_bool(arg("real")):
+        latency = parse_optional(arg("latency_timer"), float)
+        specs = node_specs(
+            real=True,
+            gui=parse_bool(arg("gui")) or None,  # refused by node_specs when true
+            real_time_factor=parse_optional(arg("real_time_factor"), float),
+            shm_key=parse_optional(arg("shm_key"), int),
+            gait=parse_bool(arg("gait")),
+            ports={s: arg(f"port_{s}") for s in SNAKES if arg(f"port_{s}").strip()},
+            attachment_ports={s: arg(f"attachment_port_{s}") for s in SNAKES
+                              if arg(f"attachment_port_{s}").strip()},
+            driver_overrides={} if latency is None else {"latency_timer": latency},
+        )
+    else:
+        specs = node_specs(
+            gui=parse_bool(arg("gui")),
+            real_time_factor=parse_optional(arg("real_time_factor"), float),
+            shm_key=parse_optional(arg("shm_key"), int),
+            gait=parse_bool(arg("gait")),
+            ports={s: arg(f"port_{s}") for s in SNAKES if arg(f"port_{s}").strip()},
+        )
     config = os.path.join(get_package_share_directory(PACKAGE), "config")
     actions = []
     for spec in specs:
@@ -64,5 +84,16 @@ def generate_launch_description():
                                           "empty: the yaml files"),
         DeclareLaunchArgument("gait", default_value="true",
                               description="start the gait node"),
+        DeclareLaunchArgument("real", default_value="false",
+                              description="the real robot: dynamixel drivers, no sim"),
+        *[DeclareLaunchArgument(f"port_{s}", default_value="",
+                                description=f"real: serial port of {s}'s bus adapter "
+                                            "(empty: no driver for it)") for s in SNAKES],
+        *[DeclareLaunchArgument(f"attachment_port_{s}", default_value="",
+                                description=f"real: {s}'s attachment board (empty: none)")
+          for s in SNAKES],
+        DeclareLaunchArgument("latency_timer", default_value="",
+                              description="real: ms USB latency the driver's timeouts assume "
+                                          "(1.0 with the FTDI udev rule); empty: the yaml"),
         OpaqueFunction(function=_nodes),
     ])

@@ -1,14 +1,20 @@
-"""Start the simulated suite as separate processes, for machines without ``ros2 launch``.
+"""Start the suite as separate processes, for machines without ``ros2 launch``.
 
     ros2 run requbis_ros bringup [--gui] [--real-time-factor X] [--shm-key K] [--no-gait]
-                                 [--sim-param NAME:=VALUE ...]
+                                 [--sim-param NAME:=VALUE ...] [--driver-param NAME:=VALUE ...]
+    ros2 run requbis_ros bringup --real --port snake_a:=/dev/ttyUSB0 [--port snake_b:=...]
+                                 [--attachment-port snake_a:=/dev/ttyACM0 ...] [--no-gait]
+                                 [--driver-param latency_timer:=1.0 ...]
     python -m requbis_ros.bringup ...
 
-Starts ``sim``, one ``driver`` per snake (namespace /<snake>) and ``gait`` (the list is
-requbis_ros.nodes.node_specs, shared with launch/requbis.launch.py), each with
-``--ros-args``, the installed config/<node>.yaml as ``--params-file`` when it exists, and
-``-p`` overrides. Executables come from <prefix of requbis_ros>/lib/requbis_ros; when the
-package is not installed, ``python -m <module>`` from this source tree.
+Simulation (default): starts ``sim``, one ``driver`` per snake (namespace /<snake>) and
+``gait``, on sim time. Real robot (``--real``): no sim; one ``driver`` with the dynamixel
+backend (config/driver_dynamixel.yaml) for each snake given a ``--port``, and ``gait`` for
+those snakes, on wall-clock time. The list is requbis_ros.nodes.node_specs, shared with
+launch/requbis.launch.py; each node gets ``--ros-args``, the installed config file as
+``--params-file`` when it exists, and ``-p`` overrides. Executables come from
+<prefix of requbis_ros>/lib/requbis_ros; when the package is not installed,
+``python -m <module>`` from this source tree.
 
 Every child runs in a session of its own, so a Ctrl-C in the terminal reaches bringup only
 and each child gets exactly one SIGINT, from bringup. SIGINT or SIGTERM stops all children
@@ -29,7 +35,14 @@ import sys
 import time
 from pathlib import Path
 
-from requbis_ros.nodes import PACKAGE, NodeSpec, node_specs, parse_assignment, ros_arg_value
+from requbis_ros.nodes import (
+    PACKAGE,
+    NodeSpec,
+    node_specs,
+    parse_assignment,
+    parse_ports,
+    ros_arg_value,
+)
 
 PR_SET_PDEATHSIG = 1
 REPO = Path(__file__).resolve().parents[1]
@@ -187,6 +200,15 @@ def main(argv=None) -> int:
     ap.add_argument("--no-gait", action="store_true", help="do not start the gait node")
     ap.add_argument("--sim-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="another sim parameter, e.g. anisotropic_friction:=[0.1,1.0,1.0]")
+    ap.add_argument("--driver-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="another parameter of every driver, e.g. latency_timer:=1.0")
+    ap.add_argument("--real", action="store_true",
+                    help="the real robot: dynamixel drivers for the snakes given --port, no sim, "
+                         "use_sim_time false")
+    ap.add_argument("--port", action="append", default=[], metavar="SNAKE:=PORT",
+                    help="with --real: the bus adapter of a snake, e.g. snake_a:=/dev/ttyUSB0")
+    ap.add_argument("--attachment-port", action="append", default=[], metavar="SNAKE:=PORT",
+                    help="with --real: a snake's attachment board, e.g. snake_a:=/dev/ttyACM0")
     ap.add_argument("--only", nargs="+", metavar="NODE",
                     help="start only these nodes (labels: sim, driver_<snake>, gait)")
     ap.add_argument("--stop-timeout", type=float, default=10.0, metavar="S",
@@ -196,10 +218,15 @@ def main(argv=None) -> int:
     if ros_args and ros_args != ["--ros-args"]:  # `ros2 run` may append --ros-args
         ap.error(f"unrecognised arguments: {' '.join(ros_args)}")
     try:
+        if not args.real and (args.port or args.attachment_port):
+            raise ValueError("--port and --attachment-port need --real")
         specs = node_specs(gui=True if args.gui else None,
                            real_time_factor=args.real_time_factor, shm_key=args.shm_key,
                            gait=not args.no_gait,
-                           sim_overrides=dict(parse_assignment(a) for a in args.sim_param))
+                           sim_overrides=dict(parse_assignment(a) for a in args.sim_param),
+                           driver_overrides=dict(parse_assignment(a) for a in args.driver_param),
+                           real=args.real, ports=parse_ports(args.port),
+                           attachment_ports=parse_ports(args.attachment_port))
     except ValueError as e:
         ap.error(str(e))
     if args.only:

@@ -1,8 +1,11 @@
-"""The node processes of the simulated suite, one list for bringup and the launch file.
+"""The node processes of the suite, one list for bringup and the launch file.
 
 No ROS import: ``requbis_ros.bringup`` (pip-only machines) and ``launch/requbis.launch.py``
 (``ros2 launch``) both build their processes from :func:`node_specs`, so the two cannot
-start different sets of nodes, namespaces or parameters.
+start different sets of nodes, namespaces or parameters. Two set-ups: the simulation
+(default: sim, a pybullet driver per snake, gait, all on sim time) and the real robot
+(``real=True``: a dynamixel driver per snake given a serial port, gait, wall-clock time,
+no sim).
 """
 
 from __future__ import annotations
@@ -28,11 +31,67 @@ class NodeSpec:
 def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None,
                shm_key: int | None = None, gait: bool = True,
                snakes: tuple[str, ...] = SNAKES,
-               sim_overrides: dict | None = None) -> list[NodeSpec]:
-    """sim, a driver per snake, and the gait node; None leaves a parameter to its file.
+               sim_overrides: dict | None = None, real: bool = False,
+               ports: dict[str, str] | None = None,
+               attachment_ports: dict[str, str] | None = None,
+               driver_overrides: dict | None = None) -> list[NodeSpec]:
+    """The nodes to start; None leaves a parameter to its file.
 
+    Simulation (``real`` False): sim, a driver per snake of ``snakes`` (config/driver.yaml,
+    backend pybullet), and the gait node, every node but sim with ``use_sim_time``.
     ``sim_overrides``: more sim parameters (name to value), e.g. friction or recording.
+
+    Real robot (``real`` True): no sim; a driver for each snake of ``ports`` ({snake: serial
+    port of its bus adapter}, at least one) with config/driver_dynamixel.yaml (backend
+    dynamixel), its ``port`` and, if given, ``attachment_ports[snake]``; the gait node for
+    those snakes; ``use_sim_time`` false everywhere. The sim-only options (``gui``,
+    ``real_time_factor``, ``shm_key``, ``sim_overrides``) are refused there.
+
+    ``driver_overrides``: more driver parameters for every driver (e.g. latency_timer).
+    ValueError on a bad combination.
     """
+    drivers: dict = dict(driver_overrides or {})
+    for reserved in ("snake", "backend", "use_sim_time", "port", "attachment_port"):
+        if reserved in drivers:
+            raise ValueError(f"driver parameter {reserved} is set by the bringup itself"
+                             + (" (use the port options)" if "port" in reserved else ""))
+    if real:
+        sim_only = {"gui": gui, "real_time_factor": real_time_factor, "shm_key": shm_key,
+                    "sim parameters": sim_overrides or None}
+        given = [name for name, value in sim_only.items() if value]
+        if given:
+            raise ValueError(f"{', '.join(given)}: simulation options, not for the real robot")
+        ports = dict(ports or {})
+        unknown = sorted(set(ports) - set(SNAKES)) + sorted(
+            set(attachment_ports or {}) - set(SNAKES))
+        if unknown:
+            raise ValueError(f"unknown snakes {unknown}; snakes are {list(SNAKES)}")
+        if not ports:
+            raise ValueError("the real robot needs the serial port of at least one snake, "
+                             "e.g. snake_a:=/dev/ttyUSB0")
+        empty = [snake for snake, port in ports.items() if not str(port).strip()]
+        if empty:
+            raise ValueError(f"empty port for {empty}")
+        lonely = sorted(set(attachment_ports or {}) - set(ports))
+        if lonely:
+            raise ValueError(f"attachment port for {lonely}, which have no bus port")
+        specs = []
+        real_snakes = [s for s in SNAKES if s in ports]
+        for snake in real_snakes:
+            # backend also here: a missing yaml must not leave the driver on pybullet
+            params = {"snake": snake, "backend": "dynamixel", "use_sim_time": False,
+                      "port": str(ports[snake])}
+            if (attachment_ports or {}).get(snake):
+                params["attachment_port"] = str(attachment_ports[snake])
+            params.update(drivers)
+            specs.append(NodeSpec(f"driver_{snake}", "driver", "requbis_ros.driver_node",
+                                  snake, "driver_dynamixel.yaml", params))
+        if gait:
+            specs.append(NodeSpec("gait", "gait", "requbis_ros.gait_node", "", "gaits.yaml",
+                                  {"use_sim_time": False, "snakes": real_snakes}))
+        return specs
+    if ports or attachment_ports:
+        raise ValueError("serial ports are for the real robot (real=True)")
     sim_params: dict = dict(sim_overrides or {})
     if gui is not None:
         sim_params["gui"] = bool(gui)
@@ -49,12 +108,28 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
     for snake in snakes:
         specs.append(NodeSpec(
             f"driver_{snake}", "driver", "requbis_ros.driver_node", snake, "driver.yaml",
-            {"snake": snake, "use_sim_time": True, **shm},
+            {"snake": snake, "use_sim_time": True, **shm, **drivers},
         ))
     if gait:
         specs.append(NodeSpec("gait", "gait", "requbis_ros.gait_node", "", "gaits.yaml",
                               {"use_sim_time": True}))
     return specs
+
+
+def parse_ports(items) -> dict[str, str]:
+    """``snake:=path`` items (a list, or one comma-separated string) -> {snake: path}."""
+    if isinstance(items, str):
+        items = [x for x in items.split(",") if x.strip()]
+    out: dict[str, str] = {}
+    for item in items or ():
+        snake, sep, path = str(item).partition(":=")
+        snake, path = snake.strip(), path.strip()
+        if not sep or not snake or not path:
+            raise ValueError(f"expected SNAKE:=PORT (e.g. snake_a:=/dev/ttyUSB0), got {item!r}")
+        if snake in out:
+            raise ValueError(f"two ports for {snake}")
+        out[snake] = path
+    return out
 
 
 def as_number(name: str, value):

@@ -4,9 +4,11 @@ launch file (requbis_ros.nodes)."""
 
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -102,11 +104,75 @@ def test_bad_options():
         assert out.returncode == 2, (args, out.stdout, out.stderr)
 
 
+# --- the real robot -----------------------------------------------------------------------
+
+def test_node_specs_real():
+    specs = nodes.node_specs(real=True, ports={"snake_b": "/dev/ttyUSB1",
+                                               "snake_a": "/dev/ttyUSB0"},
+                             attachment_ports={"snake_a": "/dev/ttyACM0"},
+                             driver_overrides={"latency_timer": 1.0})
+    assert [s.label for s in specs] == ["driver_snake_a", "driver_snake_b", "gait"]
+    a, b, gait = specs
+    assert a.params_file == b.params_file == "driver_dynamixel.yaml"
+    assert (REPO / "config" / "driver_dynamixel.yaml").is_file()
+    assert a.parameters == {"snake": "snake_a", "backend": "dynamixel", "use_sim_time": False,
+                            "port": "/dev/ttyUSB0", "attachment_port": "/dev/ttyACM0",
+                            "latency_timer": 1.0}
+    assert b.namespace == "snake_b" and b.parameters["port"] == "/dev/ttyUSB1"
+    assert "attachment_port" not in b.parameters and "shm_key" not in b.parameters
+    assert gait.parameters == {"use_sim_time": False, "snakes": ["snake_a", "snake_b"]}
+    one = nodes.node_specs(real=True, ports={"snake_b": "/dev/ttyUSB0"}, gait=True)
+    assert [s.label for s in one] == ["driver_snake_b", "gait"]
+    assert one[1].parameters["snakes"] == ["snake_b"]
+    assert [s.label for s in nodes.node_specs(real=True, ports={"snake_a": "/x"},
+                                              gait=False)] == ["driver_snake_a"]
+    bad = [dict(), dict(ports={"snake_c": "/x"}), dict(ports={"snake_a": " "}),
+           dict(ports={"snake_a": "/x"}, gui=True), dict(ports={"snake_a": "/x"}, shm_key=1),
+           dict(ports={"snake_a": "/x"}, real_time_factor=0.5),
+           dict(ports={"snake_a": "/x"}, sim_overrides={"gui": True}),
+           dict(ports={"snake_a": "/x"}, attachment_ports={"snake_b": "/y"}),
+           dict(ports={"snake_a": "/x"}, driver_overrides={"port": "/z"}),
+           dict(ports={"snake_a": "/x"}, driver_overrides={"backend": "pybullet"})]
+    for kwargs in bad:
+        with pytest.raises(ValueError):
+            nodes.node_specs(real=True, **kwargs)
+    with pytest.raises(ValueError, match="real robot"):
+        nodes.node_specs(ports={"snake_a": "/x"})  # a port without real
+    assert nodes.parse_ports("snake_a:=/dev/a, snake_b:=/dev/b") == {
+        "snake_a": "/dev/a", "snake_b": "/dev/b"}
+    for text in (["snake_a=/dev/a"], ["snake_a:="], ["snake_a:=/a", "snake_a:=/b"]):
+        with pytest.raises(ValueError):
+            nodes.parse_ports(text)
+
+
+def test_dry_run_real():
+    out = run_bringup("--dry-run", "--real", "--port", "snake_a:=/dev/ttyUSB0",
+                      "--driver-param", "latency_timer:=1.0")
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert len(lines) == 2, lines  # no sim, no driver for snake_b
+    driver, gait = (shlex.split(line) for line in lines)
+    assert "sim" not in " ".join(lines).replace("use_sim_time", "")
+    path = Path(driver[driver.index("--params-file") + 1])
+    assert path.name == "driver_dynamixel.yaml" and path.is_file()
+    for arg in ("__ns:=/snake_a", "snake:=snake_a", "backend:=dynamixel",
+                "use_sim_time:=false", "port:=/dev/ttyUSB0", "latency_timer:=1.0"):
+        assert arg in driver, (arg, driver)
+    assert "use_sim_time:=false" in gait and "snakes:=[snake_a]" in gait
+    for args in (["--real"], ["--real", "--gui", "--port", "snake_a:=/x"],
+                 ["--port", "snake_a:=/x"], ["--real", "--port", "snake_c:=/x"],
+                 ["--real", "--port", "snake_a"], ["--real", "--port", "snake_a:=/x",
+                                                   "--shm-key", "3"],
+                 ["--real", "--port", "snake_a:=/x", "--driver-param", "port:=/y"]):
+        out = run_bringup("--dry-run", *args)
+        assert out.returncode == 2 and "error" in out.stderr, (args, out.stdout, out.stderr)
+
+
 def test_launch_file_uses_the_shared_node_list():
     text = LAUNCH.read_text()
     compile(text, str(LAUNCH), "exec")  # syntax only: no `launch` package on PyPI
     assert "from requbis_ros.nodes import" in text and "node_specs(" in text
-    for arg in ("gui", "real_time_factor", "shm_key"):
+    for arg in ("gui", "real_time_factor", "shm_key", "real", "latency_timer"):
         assert f'DeclareLaunchArgument("{arg}"' in text
 
 
@@ -225,9 +291,15 @@ def test_launch_file_builds_the_nodes_with_stub_launch(monkeypatch, tmp_path):
     entities = ns["generate_launch_description"]()
     declared = {e.args[0]: e.kwargs["default_value"] for e in entities
                 if isinstance(e, Recorder) and e.args}
-    assert declared == {"gui": "false", "real_time_factor": "", "shm_key": "", "gait": "true"}
+    assert declared == {"gui": "false", "real_time_factor": "", "shm_key": "", "gait": "true",
+                        "real": "false", "port_snake_a": "", "port_snake_b": "",
+                        "attachment_port_snake_a": "", "attachment_port_snake_b": "",
+                        "latency_timer": ""}
     opaque = [e for e in entities if "function" in e.kwargs][0]
-    context = {"gui": "true", "real_time_factor": "0.5", "shm_key": "777", "gait": "true"}
+    context = {"gui": "true", "real_time_factor": "0.5", "shm_key": "777", "gait": "true",
+               "real": "false", "port_snake_a": "", "port_snake_b": "",
+               "attachment_port_snake_a": "", "attachment_port_snake_b": "",
+               "latency_timer": ""}
     built = opaque.kwargs["function"](context)
     specs = nodes.node_specs(gui=True, real_time_factor=0.5, shm_key=777)
     assert [n.kwargs["executable"] for n in built] == [s.executable for s in specs]
@@ -240,3 +312,82 @@ def test_launch_file_builds_the_nodes_with_stub_launch(monkeypatch, tmp_path):
         assert dicts == [s.parameters]
     context["gait"] = "false"
     assert len(opaque.kwargs["function"](context)) == 3
+    # the real robot: one driver per given port, no sim, the same list as bringup --real
+    (share / "config" / "driver_dynamixel.yaml").write_text("{}\n")
+    context = dict(context, gui="false", real_time_factor="", shm_key="", gait="true",
+                   real="true", port_snake_b="/dev/ttyUSB1", latency_timer="1.0")
+    built = opaque.kwargs["function"](context)
+    specs = nodes.node_specs(real=True, ports={"snake_b": "/dev/ttyUSB1"},
+                             driver_overrides={"latency_timer": 1.0})
+    assert [n.kwargs["executable"] for n in built] == ["driver", "gait"]
+    assert [n.kwargs["namespace"] for n in built] == ["snake_b", None]
+    for n, s in zip(built, specs):
+        assert [p for p in n.kwargs["parameters"] if isinstance(p, dict)] == [s.parameters]
+    assert built[0].kwargs["parameters"][0] == str(share / "config" / "driver_dynamixel.yaml")
+    assert specs[0].parameters["port"] == "/dev/ttyUSB1"
+    with pytest.raises(ValueError):  # a sim option on the real robot is refused
+        opaque.kwargs["function"](dict(context, gui="true"))
+    with pytest.raises(ValueError):  # no port at all
+        opaque.kwargs["function"](dict(context, port_snake_b=""))
+
+
+def test_bringup_real_against_virtual_buses(tmp_path):
+    """bringup --real with both snakes on two virtual_bus processes (one a snake): both
+    dynamixel drivers come up on wall-clock time, torque on; SIGINT stops everything and
+    every servo's torque is off."""
+    pytest.importorskip("rclpy")
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+
+    from requbis_sim.virtual_bus import ControlClient
+
+    env = rosproc.test_env()
+    buses, links, socks = [], {}, {}
+    ros = proc = None
+    try:
+        for snake in ("snake_a", "snake_b"):
+            link, sock = str(tmp_path / f"{snake}.tty"), str(tmp_path / f"{snake}.sock")
+            cmd = rosproc.node_command("virtual_bus", "requbis_sim.virtual_bus") + [
+                "--snake", snake, "--link", link, "--control", sock, "--return-delay", "0"]
+            benv = dict(env)
+            if cmd[0] == sys.executable:
+                benv["PYTHONPATH"] = str(REPO) + os.pathsep + benv.get("PYTHONPATH", "")
+            bus = rosproc.NodeProcess(f"bus_{snake}", cmd, env=benv, log_dir=tmp_path).start()
+            buses.append(bus)
+            bus.wait_for_log("virtual_bus: control", 60.0)
+            links[snake], socks[snake] = link, sock
+        # latency_timer 25: a loaded machine's stalls must not look like silent servos
+        proc = start_bringup(tmp_path, "--real", "--port", f"snake_a:={links['snake_a']}",
+                             "--port", f"snake_b:={links['snake_b']}",
+                             "--driver-param", "latency_timer:=25.0")
+        expected = {"driver_snake_a", "driver_snake_b", "gait"}
+        rosproc.wait_until(lambda: set(children(proc)) == expected, 20.0,
+                           message="three start lines, no sim", procs=[proc])
+        ros = rosproc.RosClient("test_bringup_real_observer")
+        states = {s: ros.subscribe(f"/{s}/joint_states", JointState, qos_profile_sensor_data)
+                  for s in ("snake_a", "snake_b")}
+        ros.spin_until(lambda: all(s.last is not None and len(s.last.position) == 7
+                                   for s in states.values()),
+                       60.0, "joint_states of both real snakes", procs=[proc, *buses])
+        for inbox in states.values():  # wall-clock stamps: use_sim_time is false
+            stamp = inbox.last.header.stamp.sec + inbox.last.header.stamp.nanosec * 1e-9
+            assert abs(stamp - time.time()) < 60.0, stamp
+
+        def torques(snake):
+            with ControlClient(socks[snake]) as c:
+                return [s["torque_enable"] for s in c.send("status")["servos"]]
+
+        rosproc.wait_until(lambda: all(torques(s) == [1] * 7 for s in socks), 30.0,
+                           message="torque on (activated)", procs=[proc, *buses])
+        pids = children(proc)
+        proc.proc.send_signal(signal.SIGINT)
+        assert proc.wait_exit(30) == 0, proc.describe(80)
+        assert not [label for label, pid in pids.items() if alive(pid)]
+        assert all(torques(s) == [0] * 7 for s in socks), {s: torques(s) for s in socks}
+    finally:
+        if ros is not None:
+            ros.close()
+        if proc is not None and proc.alive():
+            kill_all(proc)
+        for bus in buses:
+            bus.stop()
