@@ -8,6 +8,7 @@ virtual_bus:
     baudrate: 1000000          # bus rate; only the wire-timing model and baud matching use it
     wire_timing: false         # true: replies delayed by bytes at 10 bits + return delay + USB
     usb_latency_ms: 1.0        # with wire_timing: FTDI latency timer (ROBOTIS udev rule: 1 ms)
+    usb_latency_model: timer   # timer: at the next FTDI timer tick; fixed: the whole latency
     return_delay_time: 250     # initial register 5 of every servo, 2 us a unit (factory 250)
     mx_factory_baud: false     # true: the MX-28s keep baud register 34 (57600): silent at 1 Mbps
     checksum_error_reply: true # false: drop packets with a bad checksum instead of error 0x10

@@ -4,35 +4,51 @@
 
 - ``bus.hz``: cycles per second of the backend's loop for one 7-servo chain (snake_a: MX-28,
   5 x AX-12A, MX-28), each cycle :meth:`write` (one SYNC_WRITE of goal + speed) and
-  :meth:`read` (one BULK_READ of the two MX-28, a READ of each AX-12A, 10 bytes a servo),
-  against the ``virtual_bus`` executable in a separate process with wire timing at
-  1 Mbps, return delay 0 and a 1 ms USB latency. Cycles over the whole run / its time.
-- ``bus.wire_limit_hz``: the theoretical rate of that same loop from its bytes on the wire
-  plus one USB latency per transaction that waits for a reply (see :func:`wire_limit`).
-- ``bus.ratio_to_wire_limit`` = ``bus.hz / bus.wire_limit_hz`` (the goal is >= 0.95).
-- ``bus.naive_hz``: in the same run, against the same emulator, a naive loop with
-  dynamixel-sdk 4.1.0's defaults (``LATENCY_TIMER`` 16): for each servo one
-  ``write2ByteTxRx`` of the goal and one ``readTxRx`` of position, speed and load.
+  :meth:`read` (a READ of each AX-12A, then one BULK_READ of the two MX-28, 10 bytes a
+  servo), against the ``virtual_bus`` executable in a separate process with wire timing at
+  1 Mbps, return delay 0 and an FTDI latency timer of 1 ms (``--usb-latency-model timer``,
+  the emulator's default: a reply reaches the host at the timer's next tick, see
+  :mod:`requbis_sim.virtual_bus`). Cycles over the whole run / its time.
+- ``bus.wire_limit_hz``: the theoretical rate of that same loop with a host that takes no
+  time at all (see :func:`wire_limit`); ``bus.ratio_to_wire_limit`` = ``bus.hz`` / it (the
+  goal is >= 0.95).
+- ``bus.fixed_hz``, ``bus.fixed_wire_limit_hz``, ``bus.fixed_ratio_to_wire_limit``: the same
+  loop against the emulator with ``--usb-latency-model fixed`` (the whole 1 ms after every
+  reply's last byte: the worst case of the timer), and its limit.
+- ``bus.naive_hz``: in the same run, against the same emulator (timer model), a naive loop
+  with dynamixel-sdk 4.1.0's defaults (``LATENCY_TIMER`` 16): for each servo one
+  ``write2ByteTxRx`` of the goal and one ``readTxRx`` of position, speed and load;
+  ``bus.naive_wire_limit_hz`` its limit.
 - ``bus.hz_median`` (1 / the median cycle time: the rate without the cycles that other
   processes on the machine delayed), ``bus.cycle_ms_p99``, ``bus.cpu_cores`` (CPU time of
-  the loop / wall time), ``bus.naive_wire_limit_hz``.
+  the loop / wall time), ``bus.load_avg_1min`` (of the machine, at the end).
 - ``bus.polling_hz`` / ``bus.polling_ratio_to_wire_limit`` / ``bus.polling_cpu_cores``:
   the same loop polling the port through the whole wait (``busy_wait`` 1 s) instead of
-  waiting in ``select`` (the default): the host never sleeps (a core at 100 %). It wins
-  only on an idle machine. The gap to the wire limit is mostly the pty and the two
-  processes' wake-ups (about 0.1 ms a transaction on this 2-core VM), which the limit
-  does not count.
+  waiting in ``select`` (the default): the host never sleeps (a core at 100 %).
 
-The wire limit (10 bits a byte at ``baud``; ``L`` = USB latency; return delay 0)::
+The limits (10 bits a byte at ``baud``; ``L`` = the latency timer; return delay 0). The
+loop's transactions that wait for a reply, each with the bytes it puts on the wire (the
+instruction, any reply-less instruction sent just before it, and its status packets)::
 
-    T = 10/baud * (B_sync + B_bulk + n_ax * B_read) + (1 + n_ax) * L
-    B_sync = 8 + n * (1 + 4)                    SYNC_WRITE of goal + speed to n servos
-    B_bulk = (7 + 3 * n_mx) + n_mx * (6 + 10)   BULK_READ instruction + its status packets
-    B_read = 8 + (6 + 10)                       READ instruction + its status packet
+    B_sync = 8 + n * (1 + 4) = 43        SYNC_WRITE of goal + speed to n = 7 servos
+    B_read = 8 + (6 + 10)    = 24        READ instruction + its status packet (each AX-12A)
+    B_bulk = (7 + 3 * n_mx) + n_mx * (6 + 10) = 45   BULK_READ + the two MX status packets
 
-For snake_a (n = 7, n_mx = 2, n_ax = 5) at 1 Mbps and L = 1 ms: B_sync = 43, B_bulk = 45,
-B_read = 24, T = 2.08 ms + 6 ms = 8.08 ms, 123.8 Hz. The SYNC_WRITE has no reply, so no
-latency; the USB latency of the host's writes is not modelled (nor by the emulator).
+- timer model (an FTDI chip: the latency timer restarts at every send to the host, an idle
+  chip sends every L, so sends fall on a grid of period L): a transaction that starts at a
+  tick (the host answers at once) has its reply at the first tick after its last byte,
+  ``L * ceil(10 * B / baud / L)``. Here the first READ carries the SYNC_WRITE
+  (43 + 24 bytes = 0.67 ms), the others 0.24 ms, the bulk read 0.45 ms: each fits one
+  period, ``T = (n_ax + 1) * L = 6 ms``, **166.7 Hz**. The sum of wire times (2.08 ms)
+  does not show: it hides inside the periods. A host must answer within the slack of the
+  period (0.33 ms after the tick for the first READ) or the transaction takes two.
+- fixed model: ``T = 10/baud * (B_sync + B_bulk + n_ax * B_read) + (1 + n_ax) * L =
+  2.08 ms + 6 ms = 8.08 ms``, 123.8 Hz (the figure of the first version of this bench).
+
+Six periods a cycle is the least with Protocol 1.0 on a half-duplex chain: the AX-12A has
+no BULK_READ, and an instruction sent before the previous reply's end would collide with
+it (the host sees a reply only a tick after it ended). The servos' processing time between
+an instruction and its reply (some 10..50 us) is not in the limits (the emulator has none).
 
 ``python -m requbis_ros.bench_bus [seconds]`` prints the figures as JSON.
 """
@@ -40,6 +56,7 @@ latency; the USB latency of the host's writes is not modelled (nor by the emulat
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -53,24 +70,47 @@ import numpy as np
 from requbis_ros.backends import dxl_bus
 from requbis_ros.backends.dynamixel import READ_LEN, from_options
 from requbis_ros.core import model
+from requbis_sim.virtual_bus import ControlClient
 
 REPO = Path(__file__).resolve().parents[1]
 BAUD = 1_000_000
 USB_LATENCY = 0.001
 
 
-def wire_limit(n_mx: int = 2, n_ax: int = 5, read_len: int = READ_LEN, baud: int = BAUD,
-               latency: float = USB_LATENCY) -> float:
-    """Theoretical cycles per second of the backend's loop (module doc)."""
+def transactions(n_mx: int = 2, n_ax: int = 5, read_len: int = READ_LEN) -> list[int]:
+    """Bytes on the wire of each transaction of one cycle that waits for a reply, in the
+    backend's order (module doc): the SYNC_WRITE rides with the first."""
     n = n_mx + n_ax
-    b = (dxl_bus.wire_bytes_sync_write(n, 4) + dxl_bus.wire_bytes_bulk_read([read_len] * n_mx)
-         + n_ax * dxl_bus.wire_bytes_read(read_len))
-    return 1.0 / (b * 10.0 / baud + (1 + n_ax) * latency)
+    out = [dxl_bus.wire_bytes_read(read_len)] * n_ax
+    if n_mx >= 2:
+        out.append(dxl_bus.wire_bytes_bulk_read([read_len] * n_mx))
+    else:
+        out += [dxl_bus.wire_bytes_read(read_len)] * n_mx
+    out[0] += dxl_bus.wire_bytes_sync_write(n, 4)
+    return out
 
 
-def naive_wire_limit(n: int = 7, baud: int = BAUD, latency: float = USB_LATENCY) -> float:
+def cycle_time(byte_counts: list[int], model: str = "timer", baud: int = BAUD,
+               latency: float = USB_LATENCY) -> float:
+    """Seconds of a cycle of these transactions with a host that takes no time."""
+    wire = [b * 10.0 / baud for b in byte_counts]
+    if latency <= 0:
+        return sum(wire)
+    if model == "fixed":
+        return sum(wire) + len(wire) * latency
+    return sum(latency * math.ceil(w / latency - 1e-9) for w in wire)
+
+
+def wire_limit(n_mx: int = 2, n_ax: int = 5, read_len: int = READ_LEN, baud: int = BAUD,
+               latency: float = USB_LATENCY, model: str = "timer") -> float:
+    """Theoretical cycles per second of the backend's loop (module doc)."""
+    return 1.0 / cycle_time(transactions(n_mx, n_ax, read_len), model, baud, latency)
+
+
+def naive_wire_limit(n: int = 7, baud: int = BAUD, latency: float = USB_LATENCY,
+                     model: str = "timer") -> float:
     """The naive loop's: per servo WRITE 2 bytes (9 + 6) and READ 6 bytes (8 + 12)."""
-    return 1.0 / (n * ((9 + 6 + 8 + 12) * 10.0 / baud + 2 * latency))
+    return 1.0 / cycle_time([9 + 6, 8 + 12] * n, model, baud, latency)
 
 
 def start_virtual_bus(tmp: str) -> tuple[subprocess.Popen, str, str]:
@@ -81,7 +121,7 @@ def start_virtual_bus(tmp: str) -> tuple[subprocess.Popen, str, str]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "requbis_sim.virtual_bus", "--snake", "snake_a", "--link", link,
          "--control", sock, "--return-delay", "0", "--wire-timing", "--usb-latency-ms",
-         str(USB_LATENCY * 1e3), "--baudrate", str(BAUD)],
+         str(USB_LATENCY * 1e3), "--usb-latency-model", "timer", "--baudrate", str(BAUD)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
         start_new_session=True)
     deadline = time.monotonic() + 30.0
@@ -170,23 +210,34 @@ def run_naive_loop(port: str, seconds: float) -> list[float]:
     return times
 
 
+def set_latency_model(sock: str, model: str) -> None:
+    with ControlClient(sock) as c:
+        reply = c.send("timing", usb_latency_model=model)
+    if not reply.get("ok"):
+        raise RuntimeError(f"virtual_bus refused latency model {model}: {reply}")
+
+
 def bench_bus(seconds: float = 10.0, rounds: int = 4) -> dict:
-    """The bus figures (module doc): ``seconds`` for the backend's loop with its defaults,
-    and half of it each for the same loop polling through the whole wait
-    (``bus.polling_*``) and for the naive loop, interleaved in ``rounds`` rounds so that
-    the three see the same load from other processes on the machine."""
+    """The bus figures (module doc): ``seconds`` for the backend's loop with its defaults
+    (timer model), and half of it each for the same loop against the fixed model, polling
+    through the whole wait (``bus.polling_*``) and for the naive loop, interleaved in
+    ``rounds`` rounds so that all see the same load from other processes on the machine."""
     times: list[float] = []
+    fixed: list[float] = []
     polling: list[float] = []
     naive: list[float] = []
     cpu = polling_cpu = 0.0
     part = max(0.25, seconds / rounds)
     with tempfile.TemporaryDirectory(prefix="requbis-bench-bus-") as tmp:
-        proc, link, _ = start_virtual_bus(tmp)
+        proc, link, sock = start_virtual_bus(tmp)
         try:
             for _ in range(rounds):
                 t, c = run_backend_loop(link, part)
                 times += t
                 cpu += c / rounds
+                set_latency_model(sock, "fixed")
+                fixed += run_backend_loop(link, part / 2.0)[0]
+                set_latency_model(sock, "timer")
                 t, c = run_backend_loop(link, part / 2.0, busy_wait=1e6)
                 polling += t
                 polling_cpu += c / rounds
@@ -195,8 +246,10 @@ def bench_bus(seconds: float = 10.0, rounds: int = 4) -> dict:
             stop(proc)
     cycles = np.array(times)
     hz = len(cycles) / float(cycles.sum())
+    fixed_hz = len(fixed) / float(np.sum(fixed))
     polling_hz = len(polling) / float(np.sum(polling))
     limit = wire_limit()
+    fixed_limit = wire_limit(model="fixed")
     return {
         "bus.hz": round(hz, 2),
         "bus.ratio_to_wire_limit": round(hz / limit, 4),
@@ -205,10 +258,14 @@ def bench_bus(seconds: float = 10.0, rounds: int = 4) -> dict:
         "bus.hz_median": round(1.0 / float(np.median(cycles)), 2),
         "bus.cycle_ms_p99": round(1e3 * float(np.percentile(cycles, 99)), 3),
         "bus.cpu_cores": round(cpu, 3),
+        "bus.fixed_hz": round(fixed_hz, 2),
+        "bus.fixed_wire_limit_hz": round(fixed_limit, 2),
+        "bus.fixed_ratio_to_wire_limit": round(fixed_hz / fixed_limit, 4),
         "bus.polling_hz": round(polling_hz, 2),
         "bus.polling_ratio_to_wire_limit": round(polling_hz / limit, 4),
         "bus.polling_cpu_cores": round(polling_cpu, 3),
         "bus.naive_wire_limit_hz": round(naive_wire_limit(), 2),
+        "bus.load_avg_1min": round(os.getloadavg()[0], 2),
     }
 
 

@@ -47,9 +47,24 @@ What is emulated
 * Wire timing (``wire_timing=True``): the instruction occupies the bus for its bytes'
   time (10 bits a byte) after the previous traffic, the servo executes it at its last
   byte, answers after its return delay, each status packet takes its bytes' time, and the
-  host receives the replies ``usb_latency`` after the last byte (the FTDI latency timer).
-  Sub-millisecond waits are perf_counter busy-waits. Without wire timing only the return
-  delay is applied.
+  host receives the replies by the USB adapter's latency model (``usb_latency_model``):
+
+  - ``timer`` (the default): an FTDI chip (FT232R/FT232H, the U2D2's) sends its receive
+    buffer to the host when its latency timer expires, and "every time data is sent back
+    to the PC the timer is reset" (FTDI AN232B-04, "Small amounts of data"); an idle chip
+    sends its two status bytes at every expiry, so the sends fall on a free-running grid
+    of period ``usb_latency``. A reply is delivered at the first grid tick after its last
+    byte: 0 .. ``usb_latency`` after it, never earlier. (A buffer of 62+ bytes would be
+    sent at once; replies here are at most 32 bytes, so that case is not modelled.)
+  - ``fixed``: always ``usb_latency`` after the last byte, the worst case of ``timer``.
+
+  The host-to-device direction adds no modelled latency: the emulator's own wake-up after
+  the host's write (some 50..100 us on a VM) stands in for the USB OUT transfer. A
+  broadcast SYNC_WRITE (never answered) is executed when it is read, without waiting for
+  its last byte on the wire (its goals apply <= its wire time early), so that the next
+  instruction is read at once; that one still starts only after the SYNC_WRITE's bytes.
+  Sub-millisecond waits are perf_counter busy-waits, with the thread's timer slack at
+  1 us. Without wire timing only the return delay is applied.
 
 Faults (Python API of :class:`VirtualBus`, and the JSON-lines control socket of the
 executable, see :meth:`VirtualBus.command`): silent servo, corrupt replies (the next N
@@ -62,7 +77,8 @@ The executable (console script ``virtual_bus``; also ``python -m requbis_sim.vir
 
     virtual_bus [--snake snake_a|snake_b|both] [--link /tmp/ttyREQUBIS_A]
                 [--control /tmp/requbis_vbus.sock] [--baudrate 1000000]
-                [--wire-timing] [--usb-latency-ms 1.0] [--return-delay 250]
+                [--wire-timing] [--usb-latency-ms 1.0] [--usb-latency-model timer|fixed]
+                [--return-delay 250]
                 [--servos 1:mx,2:ax,...] [--config config/virtual_bus.yaml] [-v]
     virtual_bus --control /tmp/requbis_vbus.sock --send '{"cmd": "unplug"}'
 
@@ -74,7 +90,9 @@ the GIL, which otherwise delays the emulator thread by up to 5 ms a packet.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
+import math
 import os
 import random
 import select
@@ -91,6 +109,13 @@ from requbis_sim.pty_port import close_fds, open_raw_pty, point_link, remove_lin
 
 BITS_PER_BYTE = 10  # start + 8 data + stop
 CORRUPT_MODES = ("checksum", "bitflip", "truncate", "noise", "drop")
+LATENCY_MODELS = ("timer", "fixed")
+
+
+def _check_latency_model(name: str) -> str:
+    if name not in LATENCY_MODELS:
+        raise ValueError(f"usb_latency_model must be one of {LATENCY_MODELS}, not {name!r}")
+    return name
 
 
 # --- packets -----------------------------------------------------------------------------
@@ -531,7 +556,8 @@ class VirtualBus:
     """
 
     def __init__(self, servos=None, *, baudrate: int = 1_000_000, wire_timing: bool = False,
-                 usb_latency: float = 0.001, link: str | None = None,
+                 usb_latency: float = 0.001, usb_latency_model: str = "timer",
+                 link: str | None = None,
                  checksum_error_reply: bool = True, packet_timeout: float = 0.01,
                  clock=time.monotonic, seed: int = 0, init: dict | None = None,
                  return_delay: int | None = None, mx_factory_baud: bool = False,
@@ -539,6 +565,8 @@ class VirtualBus:
         self.baudrate = int(baudrate)
         self.wire_timing = wire_timing
         self.usb_latency = float(usb_latency)
+        self.usb_latency_model = _check_latency_model(usb_latency_model)
+        self._timer_origin = time.perf_counter()  # the FTDI latency timer's grid
         self.link = link
         self.checksum_error_reply = checksum_error_reply
         self.packet_timeout = packet_timeout
@@ -790,9 +818,11 @@ class VirtualBus:
                 s.update()
 
     def set_timing(self, wire_timing: bool | None = None, usb_latency: float | None = None,
-                   baudrate: int | None = None) -> None:
+                   baudrate: int | None = None, usb_latency_model: str | None = None) -> None:
         """Change the wire-timing model while serving (``usb_latency`` in seconds)."""
         with self._lock:
+            if usb_latency_model is not None:
+                self.usb_latency_model = _check_latency_model(usb_latency_model)
             if wire_timing is not None:
                 self.wire_timing = bool(wire_timing)
             if usb_latency is not None:
@@ -986,6 +1016,11 @@ class VirtualBus:
 
     # serving -----------------------------------------------------------------------------
     def _serve(self) -> None:
+        if sys.platform.startswith("linux"):
+            try:  # PR_SET_TIMERSLACK 1 us: sleeps end when asked (default slack 50 us)
+                ctypes.CDLL(None, use_errno=True).prctl(29, 1000, 0, 0, 0)
+            except (OSError, AttributeError):
+                pass
         while not self._stop.is_set():
             fds = [self._wake_r] + ([self._master] if self._master is not None else [])
             timeout = 0.1
@@ -1025,12 +1060,25 @@ class VirtualBus:
                     time.perf_counter() - self._last_rx >= self.packet_timeout):
                 self._parser.reset()  # an incomplete packet never completed: forget it
 
+    def delivery_time(self, t_last_byte: float) -> float:
+        """When the host has a reply whose last byte left the servo at ``t_last_byte``
+        (perf_counter), by the USB latency model (module doc)."""
+        lat = self.usb_latency
+        if lat <= 0:
+            return t_last_byte
+        if self.usb_latency_model == "fixed":
+            return t_last_byte + lat
+        ticks = math.ceil((t_last_byte - self._timer_origin) / lat)
+        return self._timer_origin + ticks * lat
+
     def _process(self, pkt: Packet, t_rx: float) -> None:
         n_in = len(pkt.raw)
         if self.wire_timing:
             t_start = max(t_rx, self._bus_free)
             t_end = t_start + n_in * self.byte_time
-            wait_until(t_end, self._stop)
+            if not (pkt.instruction == ct.INST_SYNC_WRITE and pkt.dxl_id == ct.BROADCAST_ID
+                    and pkt.checksum_ok):
+                wait_until(t_end, self._stop)
         else:
             t_end = time.perf_counter()
         replies = self.handle(pkt)
@@ -1041,7 +1089,7 @@ class VirtualBus:
         for raw, delay in replies:
             t += delay + (len(raw) * self.byte_time if self.wire_timing else 0.0)
         self._bus_free = t
-        due = t + (self.usb_latency if self.wire_timing else 0.0)
+        due = self.delivery_time(t) if self.wire_timing else t
         out = b"".join(raw for raw, _ in replies)
         wait_until(due, self._stop)
         self._write(out)
@@ -1078,7 +1126,8 @@ class VirtualBus:
         position            id, position, goal_too (true)
         power_cycle         id (all)
         clear               (every injected fault)
-        timing              wire_timing, usb_latency_ms, baudrate (each optional)
+        timing              wire_timing, usb_latency_ms, baudrate, usb_latency_model
+                            ("timer" or "fixed"; each optional)
         unplug / replug     -> replug answers the new port
         read                id, address, length -> data (list of ints)
         write               id, address, data (list of ints) -> error
@@ -1097,6 +1146,7 @@ class VirtualBus:
                             "plugged": self.plugged, "baudrate": self.baudrate,
                             "wire_timing": self.wire_timing,
                             "usb_latency_ms": self.usb_latency * 1e3,
+                            "usb_latency_model": self.usb_latency_model,
                             "stats": dict(self.stats), "timing": self.timing_stats(),
                             "servos": [s.summary() for s in self.servos]}
             if cmd == "silence":
@@ -1125,7 +1175,7 @@ class VirtualBus:
                 latency = r.get("usb_latency_ms")
                 self.set_timing(r.get("wire_timing"),
                                 None if latency is None else latency / 1000.0,
-                                r.get("baudrate"))
+                                r.get("baudrate"), r.get("usb_latency_model"))
             elif cmd == "unplug":
                 self.unplug()
             elif cmd == "replug":
@@ -1291,6 +1341,9 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--wire-timing", action="store_true", default=None,
                    help="delay replies by wire time + return delay + USB latency")
     p.add_argument("--usb-latency-ms", type=float, help="USB latency with --wire-timing (1.0)")
+    p.add_argument("--usb-latency-model", choices=LATENCY_MODELS,
+                   help="timer: replies at the next tick of the FTDI latency timer (default); "
+                        "fixed: always the whole latency after the last byte (worst case)")
     p.add_argument("--return-delay", type=int,
                    help="initial return delay time register of every servo (factory 250)")
     p.add_argument("--mx-factory-baud", action="store_true",
@@ -1328,6 +1381,7 @@ def main(argv=None) -> int:
         baudrate=pick(args.baudrate, "baudrate", 1_000_000),
         wire_timing=bool(pick(args.wire_timing, "wire_timing", False)),
         usb_latency=pick(args.usb_latency_ms, "usb_latency_ms", 1.0) / 1000.0,
+        usb_latency_model=pick(args.usb_latency_model, "usb_latency_model", "timer"),
         link=args.link or _link_from_config(cfg, args.snake),
         return_delay=pick(args.return_delay, "return_delay_time", None),
         mx_factory_baud=args.mx_factory_baud or bool(cfg.get("mx_factory_baud", False)),
@@ -1346,8 +1400,8 @@ def main(argv=None) -> int:
         if args.control:
             bus.serve_control(args.control)
         names = " ".join(f"{s.id}:{s.model.name}" for s in bus.servos)
-        timing = (f"on, USB latency {bus.usb_latency * 1e3:.2f} ms" if bus.wire_timing
-                  else "off")
+        timing = (f"on, USB latency {bus.usb_latency * 1e3:.2f} ms "
+                  f"({bus.usb_latency_model})" if bus.wire_timing else "off")
         print(f"virtual_bus: {len(bus.servos)} servos ({names}) at {bus.baudrate} bps, "
               f"wire timing {timing}")
         print(f"virtual_bus: port {bus.slave_path}")

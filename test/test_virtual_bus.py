@@ -661,7 +661,8 @@ def test_wire_timing(tmp_path, monkeypatch):
     by whole scheduler slices: the report in the PR has the medians on an idle machine).
     """
     monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 40)  # 82 ms: no timeouts here
-    proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "1")
+    proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "1",
+                                          "--usb-latency-model", "fixed")
     try:
         port, pk = open_client(link)
 
@@ -684,6 +685,57 @@ def test_wire_timing(tmp_path, monkeypatch):
         assert theory <= without < theory + 0.0008
         assert theory + 0.001 <= with_latency < theory + 0.001 + 0.0008
         assert theory + 0.016 <= slow < theory + 0.016 + 0.008
+        port.closePort()
+    finally:
+        stop_executable(proc)
+
+
+def test_latency_timer_model():
+    """timer model: a reply reaches the host at the first tick of the FTDI latency timer's
+    grid after its last byte (never earlier, at most one period later); fixed: one whole
+    period after the last byte."""
+    bus = VirtualBus(default_servos("snake_a"), wire_timing=True, usb_latency=0.001)
+    assert bus.usb_latency_model == "timer"
+    origin = bus._timer_origin
+    for offset in (0.0, 1e-6, 0.0004, 0.000999, 0.0031):
+        t = origin + 5.0 + offset
+        due = bus.delivery_time(t)
+        assert t <= due < t + 0.001 + 1e-9
+        ticks = (due - origin) / 0.001
+        assert abs(ticks - round(ticks)) < 1e-6
+    bus.set_timing(usb_latency_model="fixed")
+    assert bus.delivery_time(origin + 1.0004) == pytest.approx(origin + 1.0014)
+    with pytest.raises(ValueError):
+        bus.set_timing(usb_latency_model="instant")
+    assert bus.command({"cmd": "timing", "usb_latency_model": "nope"})["ok"] is False
+
+
+def test_latency_timer_paces_a_tight_loop(tmp_path, monkeypatch):
+    """Against the executable: with the timer model a tight loop of READs gets one reply
+    per timer period (the wire time and the host's turnaround hide inside it); with the
+    fixed model each round trip is the period plus the wire time and the turnaround. An
+    8 ms period: a loaded machine's stalls (a few ms) stay inside it."""
+    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 40)
+    proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "8")
+    try:
+        port, pk = open_client(link)
+
+        def median_spacing(n=41):
+            arrivals = []
+            for _ in range(n):
+                _, result, _ = pk.readTxRx(port, 1, ct.ADDR_PRESENT_POSITION, 6)
+                arrivals.append(time.perf_counter())
+                assert result == COMM_SUCCESS
+            gaps = sorted(b - a for a, b in zip(arrivals, arrivals[1:]))
+            return gaps[len(gaps) // 2]
+
+        timer = median_spacing()
+        with ControlClient(sock) as c:
+            c.send("timing", usb_latency_model="fixed")
+            fixed = median_spacing()
+        theory = 20 * 10e-6
+        assert 0.0079 <= timer < 0.008 + 0.00015, timer
+        assert fixed >= 0.008 + theory, fixed
         port.closePort()
     finally:
         stop_executable(proc)

@@ -386,13 +386,21 @@ class DxlBus:
         that does not answer silences the rest (they get DxlTimeout here too: the caller
         reads those singly).
         """
+        return self.bulk_response(requests, self.bulk_request(requests))
+
+    def bulk_request(self, requests: list[tuple[int, int, int]]) -> float:
+        """Send the BULK_READ of :meth:`bulk_read`; the deadline for :meth:`bulk_response`
+        (the caller may work while the replies are on the bus)."""
         params = bytearray((0x00,))
         for dxl_id, address, length in requests:
             params += bytes((length, dxl_id, address))
         pkt = packet(ct.BROADCAST_ID, ct.INST_BULK_READ, bytes(params))
         rx = sum(STATUS_OVERHEAD + n for _, _, n in requests)
         self.send(pkt, rx, len(requests))
-        deadline = time.monotonic() + self.timeout_s(rx, len(pkt), len(requests))
+        return time.monotonic() + self.timeout_s(rx, len(pkt), len(requests))
+
+    def bulk_response(self, requests: list[tuple[int, int, int]], deadline: float
+                      ) -> dict[int, Status | DxlError]:
         return self.receive([(i, n) for i, _, n in requests], deadline)
 
 

@@ -23,8 +23,8 @@ The control cycle (:meth:`read` then :meth:`write`, once a driver tick):
 - ``write``: one SYNC_WRITE of goal position + moving speed (addr 30, 4 bytes a servo) for
   every servo in the loop. The moving speed is the joint's ``max_velocity`` (never 0,
   which would mean "no speed control"); the setpoints at the driver's rate shape the motion.
-- ``read``: one BULK_READ of the MX-28s and a READ of each AX-12A (which has no BULK_READ),
-  10 bytes from addr 34: torque limit, present position, speed, load, voltage,
+- ``read``: a READ of each AX-12A (which has no BULK_READ), then one BULK_READ of the
+  MX-28s, 10 bytes from addr 34: torque limit, present position, speed, load, voltage,
   temperature. The error byte of every status packet is decoded. A damaged reply is read
   again (``read_retries``) and counted; a servo silent in the bulk read silences the ones
   after it, which are then read singly.
@@ -495,23 +495,7 @@ class DynamixelBackend(ServoBackend):
         if len(bulk) < 2:
             bulk = []  # one MX: a READ costs the same
         results: dict[int, Status | DxlError] = {}
-        later: list[tuple[_Servo, Status | DxlError | None]] = []
-        if bulk:
-            got = self.bus.bulk_read([(s.cfg.id, READ_ADDR, READ_LEN) for s in bulk])
-            silenced = False
-            for s in bulk:
-                r = got[s.cfg.id]
-                if isinstance(r, Status):
-                    results[s.cfg.id] = r
-                elif isinstance(r, DxlCorrupt):
-                    later.append((s, r))  # re-read singly
-                elif silenced:
-                    later.append((s, None))  # silenced by the one before: read singly
-                else:
-                    results[s.cfg.id] = r  # its own silence
-                    silenced = True
-        later += [(s, None) for s in looped if s not in bulk]
-        undecoded = [s for s in bulk if isinstance(results.get(s.cfg.id), Status)]
+        undecoded: list[_Servo] = []
         fresh = np.zeros(len(self.servos), dtype=bool)
 
         def decode_pending():
@@ -521,11 +505,38 @@ class DynamixelBackend(ServoBackend):
                 self._decode(s, results[s.cfg.id])
                 fresh[s.index] = True
 
-        for s, first in later:
-            r = self._read_one(s, first, decode_pending)
-            results[s.cfg.id] = r
-            if isinstance(r, Status):
-                undecoded.append(s)
+        def read_singly(items):
+            for s, first in items:
+                r = self._read_one(s, first, decode_pending)
+                results[s.cfg.id] = r
+                if isinstance(r, Status):
+                    undecoded.append(s)
+
+        # The single READs (AX-12A) first, the MX-28s' BULK_READ last: a SYNC_WRITE sent
+        # just before this cycle then shares its FTDI latency-timer period with a short
+        # READ (0.43 + 0.24 ms at 1 Mbps) rather than with the bulk read (0.43 + 0.45 ms),
+        # so each of the cycle's transactions fits one 1 ms period (bench_bus doc).
+        read_singly([(s, None) for s in looped if s not in bulk])
+        later: list[tuple[_Servo, Status | DxlError | None]] = []
+        if bulk:
+            requests = [(s.cfg.id, READ_ADDR, READ_LEN) for s in bulk]
+            deadline = self.bus.bulk_request(requests)
+            decode_pending()
+            got = self.bus.bulk_response(requests, deadline)
+            silenced = False
+            for s in bulk:
+                r = got[s.cfg.id]
+                if isinstance(r, Status):
+                    results[s.cfg.id] = r
+                    undecoded.append(s)
+                elif isinstance(r, DxlCorrupt):
+                    later.append((s, r))  # re-read singly
+                elif silenced:
+                    later.append((s, None))  # silenced by the one before: read singly
+                else:
+                    results[s.cfg.id] = r  # its own silence
+                    silenced = True
+        read_singly(later)
         decode_pending()
         t1 = time.monotonic()
         for s in looped:
