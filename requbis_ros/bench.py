@@ -19,8 +19,9 @@ number):
   shared-memory client as the sign flip of the joint's applied motor torque (so the figure
   includes ROS delivery, the driver's control tick and the physics step that applies it).
 
-- ``bus.hz``, ``bus.ratio_to_wire_limit``, ``bus.naive_hz``: the dynamixel loop against the
-  virtual bus with wire timing (requbis_ros.bench_bus documents the formula).
+- ``bus.hz``, ``bus.ratio_to_wire_limit``, ``bus.naive_hz``, ``bus.fixed_*``: the dynamixel
+  loop against the virtual bus with wire timing (requbis_ros.bench_bus documents the
+  figures and the limits); ``bus.fifo_*``: the same under SCHED_FIFO, when permitted.
 
 Run ``python -m requbis_ros.bench --help`` for options (``--only`` to run a subset).
 """
@@ -260,9 +261,27 @@ def bench_latency(samples: int) -> dict:
 
 
 def bench_bus_figures(seconds: float) -> dict:
-    from requbis_ros.bench_bus import bench_bus
+    """bench_bus with normal scheduling, then (a process of its own, if the user may)
+    the backend's loop and the emulator under SCHED_FIFO priority 10 (``bus.fifo_*``)."""
+    import json
+    import subprocess
+    import sys
 
-    return bench_bus(seconds)
+    from requbis_ros.bench_bus import REPO, bench_bus
+
+    out = bench_bus(seconds)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [
+        p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    run = subprocess.run([sys.executable, "-m", "requbis_ros.bench_bus", str(seconds),
+                          "--fifo", "10", "--no-naive"], capture_output=True, text=True,
+                         env=env, timeout=60 + 4 * seconds)
+    if run.returncode == 0:
+        out.update(json.loads(run.stdout))
+    else:
+        print(f"bench: no SCHED_FIFO figures (bus.fifo_*): {run.stderr.strip()[-300:]}",
+              file=sys.stderr)
+    return out
 
 
 BENCHES = {

@@ -22,9 +22,10 @@
 - ``bus.hz_median`` (1 / the median cycle time: the rate without the cycles that other
   processes on the machine delayed), ``bus.cycle_ms_p99``, ``bus.cpu_cores`` (CPU time of
   the loop / wall time), ``bus.load_avg_1min`` (of the machine, at the end).
-- ``bus.polling_hz`` / ``bus.polling_ratio_to_wire_limit`` / ``bus.polling_cpu_cores``:
-  the same loop polling the port through the whole wait (``busy_wait`` 1 s) instead of
-  waiting in ``select`` (the default): the host never sleeps (a core at 100 %).
+- ``python -m requbis_ros.bench_bus --fifo 10 --no-naive`` gives the same figures as
+  ``bus.fifo_*`` with the loop and the emulator under SCHED_FIFO (what ``chrt -f 10`` does
+  for the driver on the robot): the wake-ups of two processes on a loaded 2-core VM then
+  stop costing whole timer periods.
 
 The limits (10 bits a byte at ``baud``; ``L`` = the latency timer; return delay 0). The
 loop's transactions that wait for a reply, each with the bytes it puts on the wire (the
@@ -50,7 +51,8 @@ no BULK_READ, and an instruction sent before the previous reply's end would coll
 it (the host sees a reply only a tick after it ended). The servos' processing time between
 an instruction and its reply (some 10..50 us) is not in the limits (the emulator has none).
 
-``python -m requbis_ros.bench_bus [seconds]`` prints the figures as JSON.
+``python -m requbis_ros.bench_bus [seconds] [--fifo PRIO] [--no-naive]`` prints the
+figures as JSON.
 """
 
 from __future__ import annotations
@@ -160,13 +162,15 @@ def run_backend_loop(port: str, seconds: float, busy_wait: float | None = None
         backend.torque(True)
         q0 = backend.read().positions
         times = []
+        # the goals are computed before (the loop under test is the backend's, not numpy's)
+        k = np.arange(1000)[:, None]
+        goals = np.clip(q0 + 0.3 * np.sin(0.01 * k + np.arange(7)), lo + 0.1, hi - 0.1)
         cpu0 = time.process_time()
         t_start = time.monotonic()
         t_prev = t_start
         k = 0
         while t_prev - t_start < seconds:
-            goal = np.clip(q0 + 0.3 * np.sin(0.01 * k + np.arange(7)), lo + 0.1, hi - 0.1)
-            backend.write(goal)
+            backend.write(goals[k % len(goals)])
             backend.read()
             t = time.monotonic()
             times.append(t - t_prev)
@@ -217,16 +221,15 @@ def set_latency_model(sock: str, model: str) -> None:
         raise RuntimeError(f"virtual_bus refused latency model {model}: {reply}")
 
 
-def bench_bus(seconds: float = 10.0, rounds: int = 4) -> dict:
+def bench_bus(seconds: float = 10.0, rounds: int = 4, naive: bool = True) -> dict:
     """The bus figures (module doc): ``seconds`` for the backend's loop with its defaults
-    (timer model), and half of it each for the same loop against the fixed model, polling
-    through the whole wait (``bus.polling_*``) and for the naive loop, interleaved in
-    ``rounds`` rounds so that all see the same load from other processes on the machine."""
+    (timer model), and half of it each for the same loop against the fixed model and for
+    the naive loop (unless ``naive`` is False), interleaved in ``rounds`` rounds so that
+    all see the same load from other processes on the machine."""
     times: list[float] = []
     fixed: list[float] = []
-    polling: list[float] = []
-    naive: list[float] = []
-    cpu = polling_cpu = 0.0
+    naive_times: list[float] = []
+    cpu = 0.0
     part = max(0.25, seconds / rounds)
     with tempfile.TemporaryDirectory(prefix="requbis-bench-bus-") as tmp:
         proc, link, sock = start_virtual_bus(tmp)
@@ -238,22 +241,18 @@ def bench_bus(seconds: float = 10.0, rounds: int = 4) -> dict:
                 set_latency_model(sock, "fixed")
                 fixed += run_backend_loop(link, part / 2.0)[0]
                 set_latency_model(sock, "timer")
-                t, c = run_backend_loop(link, part / 2.0, busy_wait=1e6)
-                polling += t
-                polling_cpu += c / rounds
-                naive += run_naive_loop(link, part / 2.0)
+                if naive:
+                    naive_times += run_naive_loop(link, part / 2.0)
         finally:
             stop(proc)
     cycles = np.array(times)
     hz = len(cycles) / float(cycles.sum())
     fixed_hz = len(fixed) / float(np.sum(fixed))
-    polling_hz = len(polling) / float(np.sum(polling))
     limit = wire_limit()
     fixed_limit = wire_limit(model="fixed")
-    return {
+    out = {
         "bus.hz": round(hz, 2),
         "bus.ratio_to_wire_limit": round(hz / limit, 4),
-        "bus.naive_hz": round(len(naive) / float(np.sum(naive)), 2),
         "bus.wire_limit_hz": round(limit, 2),
         "bus.hz_median": round(1.0 / float(np.median(cycles)), 2),
         "bus.cycle_ms_p99": round(1e3 * float(np.percentile(cycles, 99)), 3),
@@ -261,18 +260,30 @@ def bench_bus(seconds: float = 10.0, rounds: int = 4) -> dict:
         "bus.fixed_hz": round(fixed_hz, 2),
         "bus.fixed_wire_limit_hz": round(fixed_limit, 2),
         "bus.fixed_ratio_to_wire_limit": round(fixed_hz / fixed_limit, 4),
-        "bus.polling_hz": round(polling_hz, 2),
-        "bus.polling_ratio_to_wire_limit": round(polling_hz / limit, 4),
-        "bus.polling_cpu_cores": round(polling_cpu, 3),
-        "bus.naive_wire_limit_hz": round(naive_wire_limit(), 2),
         "bus.load_avg_1min": round(os.getloadavg()[0], 2),
     }
+    if naive:
+        out["bus.naive_hz"] = round(len(naive_times) / float(np.sum(naive_times)), 2)
+        out["bus.naive_wire_limit_hz"] = round(naive_wire_limit(), 2)
+    return out
 
 
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    seconds = float(argv[0]) if argv else 10.0
-    print(json.dumps(bench_bus(seconds), indent=1))
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="bench_bus", description="the bus figures as JSON")
+    ap.add_argument("seconds", nargs="?", type=float, default=10.0)
+    ap.add_argument("--no-naive", action="store_true", help="skip the naive SDK loop")
+    ap.add_argument("--fifo", type=int, default=0, metavar="PRIO",
+                    help="run the loop and the emulator with SCHED_FIFO at PRIO (as "
+                         "`chrt -f PRIO`; needs the privilege)")
+    args = ap.parse_args(argv)
+    if args.fifo:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.fifo))  # children inherit
+    out = bench_bus(args.seconds, naive=not args.no_naive)
+    if args.fifo:
+        out = {k.replace("bus.", "bus.fifo_", 1): v for k, v in out.items()}
+    print(json.dumps(out, indent=1))
     return 0
 
 

@@ -60,9 +60,11 @@ What is emulated
 
   The host-to-device direction adds no modelled latency: the emulator's own wake-up after
   the host's write (some 50..100 us on a VM) stands in for the USB OUT transfer. A
-  broadcast SYNC_WRITE (never answered) is executed when it is read, without waiting for
-  its last byte on the wire (its goals apply <= its wire time early), so that the next
-  instruction is read at once; that one still starts only after the SYNC_WRITE's bytes.
+  broadcast SYNC_WRITE (never answered) is executed at its last byte on the wire or, if
+  the next instruction is read before that, just before it: the emulator goes back to
+  reading at once, so the next instruction's arrival time is not delayed by the Python
+  cost of executing the SYNC_WRITE (that instruction still starts on the wire only after
+  the SYNC_WRITE's bytes).
   Sub-millisecond waits are perf_counter busy-waits, with the thread's timer slack at
   1 us. Without wire timing only the return delay is applied.
 
@@ -604,6 +606,7 @@ class VirtualBus:
         self._stop = threading.Event()
         self._wake_r = self._wake_w = -1  # self-pipe, created by start()
         self._requests: deque = deque()
+        self._deferred: list[tuple[Packet, float]] = []  # (reply-less packet, its wire end)
         self.timing_log: deque = deque(maxlen=10000)  # (t_rx, t_due, t_written, n_in, n_out)
         self.stats = {"packets": 0, "replies": 0, "bad_checksum": 0, "corrupted": 0,
                       "dropped_bytes": 0, "unknown_instruction": 0}
@@ -1026,10 +1029,15 @@ class VirtualBus:
             timeout = 0.1
             if self._parser.pending:
                 timeout = max(0.0, self._last_rx + self.packet_timeout - time.perf_counter())
+            if self._deferred:
+                timeout = min(timeout, max(0.0, self._deferred[-1][1] - time.perf_counter()))
             try:
                 ready, _, _ = select.select(fds, [], [], timeout)
             except (OSError, ValueError):
                 ready = []
+            if self._deferred and (
+                    ready != [self._master] or time.perf_counter() >= self._deferred[-1][1]):
+                self._run_deferred()  # its last byte is on the wire, or something else came
             if self._wake_r in ready:
                 try:
                     os.read(self._wake_r, 4096)
@@ -1071,14 +1079,23 @@ class VirtualBus:
         ticks = math.ceil((t_last_byte - self._timer_origin) / lat)
         return self._timer_origin + ticks * lat
 
+    def _run_deferred(self) -> None:
+        deferred, self._deferred = self._deferred, []
+        for pkt, _ in deferred:
+            self.handle(pkt)
+
     def _process(self, pkt: Packet, t_rx: float) -> None:
         n_in = len(pkt.raw)
         if self.wire_timing:
             t_start = max(t_rx, self._bus_free)
             t_end = t_start + n_in * self.byte_time
-            if not (pkt.instruction == ct.INST_SYNC_WRITE and pkt.dxl_id == ct.BROADCAST_ID
+            if (pkt.instruction == ct.INST_SYNC_WRITE and pkt.dxl_id == ct.BROADCAST_ID
                     and pkt.checksum_ok):
-                wait_until(t_end, self._stop)
+                self._deferred.append((pkt, t_end))  # never answered (module doc)
+                self._bus_free = t_end
+                return
+            self._run_deferred()
+            wait_until(t_end, self._stop)
         else:
             t_end = time.perf_counter()
         replies = self.handle(pkt)

@@ -509,3 +509,17 @@ def test_bus_skips_echo_noise_and_stale_packets():
         bus._fd = None
         os.close(r)
         os.close(w)
+
+
+def test_bus_wire_limits():
+    """The bench's limits from the protocol's packet sizes (bench_bus module doc)."""
+    from requbis_ros import bench_bus as bb
+
+    # SYNC_WRITE 8 + 7 * 5 = 43 rides with the first READ (8 + 6 + 10); bulk 13 + 2 * 16
+    assert bb.transactions() == [43 + 24, 24, 24, 24, 24, 45]
+    assert bb.wire_limit() == pytest.approx(1000.0 / 6)  # six 1 ms timer periods
+    assert bb.wire_limit(model="fixed") == pytest.approx(1.0 / (208e-5 + 6e-3))
+    assert bb.wire_limit(latency=0.0) == pytest.approx(1.0 / 208e-5)  # bare UART
+    # at 57600 bps the first READ (67 bytes, 11.6 ms) spans 12 periods of 1 ms
+    assert bb.cycle_time([67], baud=57600) == pytest.approx(0.012)
+    assert bb.naive_wire_limit() == pytest.approx(1000.0 / 14)

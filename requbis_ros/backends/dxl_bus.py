@@ -97,12 +97,17 @@ def checksum(body: bytes) -> int:
     return (~sum(body)) & 0xFF
 
 
-@lru_cache(maxsize=512)
-def packet(dxl_id: int, instruction: int, params: bytes = b"") -> bytes:
-    """An instruction packet ``FF FF ID LEN INSTR PARAMS CHK`` (cached: the loop's packets
-    are the same every cycle)."""
+def build_packet(dxl_id: int, instruction: int, params: bytes | bytearray = b"") -> bytes:
+    """An instruction packet ``FF FF ID LEN INSTR PARAMS CHK``."""
     body = bytes((dxl_id, len(params) + 2, instruction)) + params
     return b"\xff\xff" + body + bytes((checksum(body),))
+
+
+@lru_cache(maxsize=512)
+def packet(dxl_id: int, instruction: int, params: bytes = b"") -> bytes:
+    """:func:`build_packet`, cached: for packets that repeat (the loop's READs); packets
+    whose parameters change every cycle (goals) use :func:`build_packet`."""
+    return build_packet(dxl_id, instruction, params)
 
 
 class DxlBus:
@@ -132,6 +137,9 @@ class DxlBus:
         self._ser = None
         self._fd: int | None = None
         self._buf = bytearray()
+        # True after a transaction got every reply and nothing more: the next send need
+        # not flush the input (a syscall less a transaction); false after any miss
+        self._clean = False
         self._echo = b""
         self.stats = dict.fromkeys(("tx_packets", "rx_packets", "timeouts", "corrupt",
                                     "discarded_bytes", "stale_packets", "echoes"), 0)
@@ -153,6 +161,7 @@ class DxlBus:
                                              write_timeout=0.5)
             self._fd = self._ser.fileno()
             termios.tcflush(self._fd, termios.TCIOFLUSH)
+            self._clean = False
         except PORT_ERRORS as e:
             self.close()
             raise DxlPortError(f"cannot open {self.port} at {self.baudrate} bps: {e}") from e
@@ -185,8 +194,10 @@ class DxlBus:
         if self._fd is None:
             raise DxlPortError(f"port {self.port} is not open")
         try:
-            termios.tcflush(self._fd, termios.TCIFLUSH)
-            self._buf.clear()
+            if not self._clean or self._buf:
+                termios.tcflush(self._fd, termios.TCIFLUSH)
+                self._buf.clear()
+                self._clean = True
             view = memoryview(data)
             while view:
                 n = os.write(self._fd, view)
@@ -293,12 +304,14 @@ class DxlBus:
         want = dict(expected)
         got: dict[int, Status | DxlError] = {}
         damaged = 0
+        stale = False
         while True:
             statuses, bad = self._parse() if self._buf else ((), 0)
             damaged += bad
             for st in statuses:
                 if st.dxl_id not in want or st.dxl_id in got:
                     self.stats["stale_packets"] += 1
+                    stale = True
                     continue
                 if len(st.params) != want[st.dxl_id]:
                     got[st.dxl_id] = DxlCorrupt(
@@ -309,6 +322,8 @@ class DxlBus:
                 self.stats["rx_packets"] += 1
                 got[st.dxl_id] = st
             if len(got) == len(want):
+                self._clean = not (self._buf or damaged or stale) and len(got) == sum(
+                    isinstance(r, Status) for r in got.values())
                 if self._wire_end is not None:
                     seen = time.monotonic() - self._wire_end
                     if seen >= 0:
@@ -320,6 +335,7 @@ class DxlBus:
                 break
             if not self._fill(deadline):
                 break
+        self._clean = False
         for dxl_id in want:
             if dxl_id in got:
                 continue
@@ -377,7 +393,7 @@ class DxlBus:
                 raise ValueError(f"sync write to ID {dxl_id}: {len(data)} bytes, not {length}")
             params.append(dxl_id)
             params += data
-        self.send(packet(ct.BROADCAST_ID, ct.INST_SYNC_WRITE, bytes(params)))
+        self.send(build_packet(ct.BROADCAST_ID, ct.INST_SYNC_WRITE, params))
 
     def bulk_read(self, requests: list[tuple[int, int, int]]) -> dict[int, Status | DxlError]:
         """Protocol 1.0 BULK_READ (MX series): [(id, address, length)] -> {id: result}.

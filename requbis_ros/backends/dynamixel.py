@@ -78,6 +78,7 @@ from requbis_ros.backends.dxl_bus import (
     DxlPortError,
     DxlTimeout,
     Status,
+    build_packet,
     packet,
 )
 from requbis_ros.backends.servo_table import ServoConfig, ServoTable, TableError
@@ -180,6 +181,11 @@ class DynamixelBackend(ServoBackend):
                           for cfg in table]
         self._speed_bytes = [cfg.speed_units(cfg.max_velocity).to_bytes(2, "little")
                              for cfg in table]
+        # ServoConfig.to_ticks's arithmetic, unrolled for the control loop (write)
+        self._tick_conv = [(cfg.id, cfg.model.centre, cfg.direction, cfg.zero_offset,
+                            1.0 / cfg.rad_per_tick, cfg.model.position_max) for cfg in table]
+        self._lower_list = [float(x) for x in self.lower]
+        self._upper_list = [float(x) for x in self.upper]
         self._lock = threading.RLock()
         self._opened = False
         self._torque_on = False
@@ -586,24 +592,46 @@ class DynamixelBackend(ServoBackend):
             self._event(DIAG_OK, f"servo {s.label} {text}, holding its present position")
 
     def write(self, positions) -> None:
-        q = self.check_goal(positions)
+        q = self._fast_goal(positions)
+        if q is None:
+            q = self.check_goal(positions).tolist()  # raises with the reason
         with self._lock:
             self._check_port()
             if not self._torque_on:
                 raise BackendError("torque is off; enable it before writing goals")
-            items = []
-            for s in self.servos:
+            params = bytearray((ct.ADDR_GOAL_POSITION, 4))
+            for s, (dxl_id, centre, direction, zero, inv_rpt, top) in zip(self.servos,
+                                                                          self._tick_conv):
                 if not s.in_loop:
                     continue
-                goal = s.cfg.to_ticks(q[s.index])
-                items.append((s.cfg.id, goal.to_bytes(2, "little") + self._speed_bytes[s.index]))
+                goal = round(centre + (direction * q[s.index] + zero) * inv_rpt)
+                if not 0 <= goal <= top:  # cannot happen inside the table's limits
+                    raise BackendError(f"{s.label}: goal tick {goal} outside 0..{top}")
+                params.append(dxl_id)
+                params += goal.to_bytes(2, "little")
+                params += self._speed_bytes[s.index]
                 s.goal = goal
-            if not items:
+            if len(params) == 2:
                 return
             try:
-                self.bus.sync_write(ct.ADDR_GOAL_POSITION, 4, items)
+                self.bus.send(build_packet(ct.BROADCAST_ID, ct.INST_SYNC_WRITE, params))
             except DxlPortError as e:
                 raise self._port_failed(e) from None
+
+    def _fast_goal(self, positions) -> list[float] | None:
+        """The goal as Python floats if it is plainly valid (right length, every value
+        within its limits; a NaN fails the comparisons), else None (check_goal tells why).
+        The control loop's path: numpy's checks cost more than the bus write on a slow CPU."""
+        try:
+            q = [float(x) for x in positions]
+        except (TypeError, ValueError):
+            return None
+        if len(q) != len(self._lower_list):
+            return None
+        for x, lo, hi in zip(q, self._lower_list, self._upper_list):
+            if not lo <= x <= hi:
+                return None
+        return q
 
     def torque(self, enable: bool) -> None:
         with self._lock:
