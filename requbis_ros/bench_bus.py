@@ -22,10 +22,15 @@
 - ``bus.hz_median`` (1 / the median cycle time: the rate without the cycles that other
   processes on the machine delayed), ``bus.cycle_ms_p99``, ``bus.cpu_cores`` (CPU time of
   the loop / wall time), ``bus.load_avg_1min`` (of the machine, at the end).
+- ``bus.emulator_fifo`` (1: the emulator ran under SCHED_FIFO priority 20, which the bench
+  asks for when the user may: an adapter is hardware and never waits for a CPU, so an
+  emulator delayed by other processes would charge latency no adapter has) and
+  ``bus.emulator_late_median_us`` / ``_p99_us`` (how late it wrote replies against the
+  model; it never writes early).
 - ``python -m requbis_ros.bench_bus --fifo 10 --no-naive`` gives the same figures as
-  ``bus.fifo_*`` with the loop and the emulator under SCHED_FIFO (what ``chrt -f 10`` does
-  for the driver on the robot): the wake-ups of two processes on a loaded 2-core VM then
-  stop costing whole timer periods.
+  ``bus.fifo_*`` with the loop itself under SCHED_FIFO too (what ``chrt -f 10`` does for
+  the driver on the robot): on a loaded 2-core machine the kernel then wakes the loop at
+  once instead of after another process's time slice.
 
 The limits (10 bits a byte at ``baud``; ``L`` = the latency timer; return delay 0). The
 loop's transactions that wait for a reply, each with the bytes it puts on the wire (the
@@ -115,6 +120,19 @@ def naive_wire_limit(n: int = 7, baud: int = BAUD, latency: float = USB_LATENCY,
     return 1.0 / cycle_time([9 + 6, 8 + 12] * n, model, baud, latency)
 
 
+EMULATOR_FIFO = 20  # SCHED_FIFO priority of the emulator, above the loop's (--fifo 10)
+
+
+def _emulator_priority() -> None:
+    """In the emulator's process: SCHED_FIFO if the user may (else it stays normal). A USB
+    adapter is hardware that never waits for a CPU; an emulator that other processes
+    delay would charge the loop latency no adapter has (see ``bus.emulator_late_*``)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(EMULATOR_FIFO))
+    except (OSError, AttributeError):
+        pass
+
+
 def start_virtual_bus(tmp: str) -> tuple[subprocess.Popen, str, str]:
     link, sock = os.path.join(tmp, "tty"), os.path.join(tmp, "ctl.sock")
     env = dict(os.environ)
@@ -125,7 +143,7 @@ def start_virtual_bus(tmp: str) -> tuple[subprocess.Popen, str, str]:
          "--control", sock, "--return-delay", "0", "--wire-timing", "--usb-latency-ms",
          str(USB_LATENCY * 1e3), "--usb-latency-model", "timer", "--baudrate", str(BAUD)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-        start_new_session=True)
+        start_new_session=True, preexec_fn=_emulator_priority)
     deadline = time.monotonic() + 30.0
     lines = []
     while True:
@@ -243,6 +261,9 @@ def bench_bus(seconds: float = 10.0, rounds: int = 4, naive: bool = True) -> dic
                 set_latency_model(sock, "timer")
                 if naive:
                     naive_times += run_naive_loop(link, part / 2.0)
+            with ControlClient(sock) as c:
+                late = c.send("status")["timing"]
+            emulator_fifo = os.sched_getscheduler(proc.pid) == os.SCHED_FIFO
         finally:
             stop(proc)
     cycles = np.array(times)
@@ -261,6 +282,9 @@ def bench_bus(seconds: float = 10.0, rounds: int = 4, naive: bool = True) -> dic
         "bus.fixed_wire_limit_hz": round(fixed_limit, 2),
         "bus.fixed_ratio_to_wire_limit": round(fixed_hz / fixed_limit, 4),
         "bus.load_avg_1min": round(os.getloadavg()[0], 2),
+        "bus.emulator_fifo": int(emulator_fifo),
+        "bus.emulator_late_median_us": late.get("late_median_us", -1.0),
+        "bus.emulator_late_p99_us": late.get("late_p99_us", -1.0),
     }
     if naive:
         out["bus.naive_hz"] = round(len(naive_times) / float(np.sum(naive_times)), 2)
