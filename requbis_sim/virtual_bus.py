@@ -49,7 +49,7 @@ What is emulated
   byte, answers after its return delay, each status packet takes its bytes' time, and the
   host receives the replies by the USB adapter's latency model (``usb_latency_model``):
 
-  - ``timer`` (the default): an FTDI chip (FT232R/FT232H, the U2D2's) sends its receive
+  - ``timer`` (the default): an FTDI chip (FT232R, FT232H, ...) sends its receive
     buffer to the host when its latency timer expires, and "every time data is sent back
     to the PC the timer is reset" (FTDI AN232B-04, "Small amounts of data"); an idle chip
     sends its two status bytes at every expiry, so the sends fall on a free-running grid
