@@ -54,7 +54,10 @@ What is emulated
     to the PC the timer is reset" (FTDI AN232B-04, "Small amounts of data"); an idle chip
     sends its two status bytes at every expiry, so the sends fall on a free-running grid
     of period ``usb_latency``. A reply is delivered at the first grid tick after its last
-    byte: 0 .. ``usb_latency`` after it, never earlier. (A buffer of 62+ bytes would be
+    byte: 0 .. ``usb_latency`` after it, never earlier. The replies of one instruction
+    (a BULK_READ's) are written together at the tick after the last one's end; the chip
+    would send bytes complete before an earlier tick at that tick, which gives the host
+    part of what it waits for sooner, never all of it. (A buffer of 62+ bytes would be
     sent at once; replies here are at most 32 bytes, so that case is not modelled.)
   - ``fixed``: always ``usb_latency`` after the last byte, the worst case of ``timer``.
 
