@@ -523,3 +523,29 @@ def test_bus_wire_limits():
     # at 57600 bps the first READ (67 bytes, 11.6 ms) spans 12 periods of 1 ms
     assert bb.cycle_time([67], baud=57600) == pytest.approx(0.012)
     assert bb.naive_wire_limit() == pytest.approx(1000.0 / 14)
+
+
+def test_reply_read_after_the_deadline_is_no_timeout():
+    """A reply already in the port when a descheduled host looks after its deadline is
+    taken (one look, not a wait); nothing there is a timeout at once."""
+    from requbis_ros.backends.dxl_bus import DxlTimeout
+    from requbis_sim.pty_port import close_fds, open_raw_pty
+
+    master, slave, path = open_raw_pty()
+    bus = DxlBus(path, latency_timer_ms=1)
+    try:
+        bus.open()
+        bus.send(packet(3, ct.INST_READ, bytes((36, 2))), 8, 1)
+        import os
+
+        os.write(master, status_packet(3, 0, b"\x00\x02"))
+        time.sleep(0.01)  # the reply is in the port; the host comes back late
+        got = bus.receive([(3, 2)], time.monotonic() - 1.0)[3]
+        assert not isinstance(got, Exception) and got.params == b"\x00\x02"
+        bus.send(packet(3, ct.INST_READ, bytes((36, 2))), 8, 1)
+        t0 = time.monotonic()
+        got = bus.receive([(3, 2)], time.monotonic() - 1.0)[3]
+        assert isinstance(got, DxlTimeout) and time.monotonic() - t0 < 0.05
+    finally:
+        bus.close()
+        close_fds(master, slave)

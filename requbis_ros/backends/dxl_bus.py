@@ -224,8 +224,8 @@ class DxlBus:
         """Wait for bytes until ``deadline`` (monotonic); False on timeout."""
         fd = self._fd
         now = time.monotonic()
-        if deadline - now < 0:
-            return False
+        # past the deadline, still look once (select with timeout 0): a reply that came
+        # while this thread waited for a CPU is there, and is no timeout
         try:
             # poll from busy_wait before the expected arrival to as long after it (at
             # least 0.5 ms); a reply later than that (or none) is waited for by select
@@ -243,12 +243,12 @@ class DxlBus:
                         return time.monotonic() < deadline  # go on waiting with select
                 data = os.read(fd, 512)
             else:
-                ready, _, _ = select.select([fd], [], [], deadline - now)
+                ready, _, _ = select.select([fd], [], [], max(0.0, deadline - now))
                 if not ready:
                     return False
                 data = os.read(fd, 512)
         except BlockingIOError:
-            return True
+            return time.monotonic() < deadline
         except PORT_ERRORS as e:
             raise self._fail(e, "reading") from e
         if not data:
@@ -305,6 +305,7 @@ class DxlBus:
         got: dict[int, Status | DxlError] = {}
         damaged = 0
         stale = False
+        looked_late = False
         while True:
             statuses, bad = self._parse() if self._buf else ((), 0)
             damaged += bad
@@ -333,7 +334,11 @@ class DxlBus:
             # a damaged packet with nothing else pending: its servo will not resend it
             if damaged and not self._buf and len(want) - len(got) <= damaged:
                 break
-            if not self._fill(deadline):
+            if time.monotonic() >= deadline:
+                if looked_late or not self._fill(deadline):
+                    break
+                looked_late = True  # one look past the deadline, no more (_fill)
+            elif not self._fill(deadline):
                 break
         self._clean = False
         for dxl_id in want:
