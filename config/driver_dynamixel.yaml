@@ -7,7 +7,7 @@
 /**:
   ros__parameters:
     backend: dynamixel
-    rate: 100.0                 # Hz control ticks: one SYNC_WRITE + BULK_READ (MX) + READ (AX)
+    rate: 100.0                 # Hz control ticks: READ (AX), BULK_READ (MX), one SYNC_WRITE
     autostart: true             # configure + activate at start (false: use ros2 lifecycle set)
     baud_rate: 1000000
     servos: ""                  # servo table YAML; "" = config/servos.yaml of the package
