@@ -286,12 +286,16 @@ def test_silent_servo_is_dropped_reprobed_and_restored(bus, backend):
     goal = np.full(7, 0.2)
     backend.write(goal)
     wait_reg(bus, 2, "goal_position", ticks(0.2, 2))
+    # no re-probe PING in the measured cycle (on a slow machine wait_reg can outlast the
+    # 50 ms reprobe_period)
+    backend.servos[2].next_probe = time.monotonic() + 60.0
     packets, timeouts = bus.stats["packets"], backend.bus.stats["timeouts"]
     r = backend.read()
     assert r.fresh.sum() == 6 and not r.fresh[2]
     # one BULK_READ and four READs: ID 3 is not asked (no timeout to wait for)
     assert bus.stats["packets"] - packets == 5 and backend.bus.stats["timeouts"] == timeouts
     # it comes back: re-probed, verified, held where it is, the driver told to resync
+    backend.servos[2].next_probe = 0.0
     bus.set_silent(3, False)
     bus.set_position(3, 600)
     r = poll(backend.read, lambda r: r.fresh.all(), message="ID 3 back in the loop")

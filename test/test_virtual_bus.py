@@ -710,32 +710,37 @@ def test_latency_timer_model():
     assert bus.command({"cmd": "timing", "usb_latency_model": "nope"})["ok"] is False
 
 
-def test_latency_timer_paces_a_tight_loop(tmp_path, monkeypatch):
-    """Against the executable: with the timer model a tight loop of READs gets one reply
-    per timer period (the wire time and the host's turnaround hide inside it); with the
-    fixed model each round trip is the period plus the wire time and the turnaround. An
-    8 ms period: a loaded machine's stalls (a few ms) stay inside it."""
+def test_latency_timer_model_against_the_executable(tmp_path, monkeypatch):
+    """Against the executable, requests at random phases: with the timer model a reply
+    comes at the timer's next tick, so some round trips are far shorter than the period
+    (never shorter than the bytes); with the fixed model none is shorter than the period
+    plus the bytes. 30 phases: the chance that none falls in the first half is 2^-30."""
+    import random
+
     monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 40)
+    period = 0.008
     proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "8")
     try:
         port, pk = open_client(link)
+        rng = random.Random(5)
 
-        def median_spacing(n=41):
-            arrivals = []
+        def round_trips(n=30):
+            out = []
             for _ in range(n):
+                time.sleep(rng.uniform(0.0, period))  # a random phase against the timer
+                t0 = time.perf_counter()
                 _, result, _ = pk.readTxRx(port, 1, ct.ADDR_PRESENT_POSITION, 6)
-                arrivals.append(time.perf_counter())
+                out.append(time.perf_counter() - t0)
                 assert result == COMM_SUCCESS
-            gaps = sorted(b - a for a, b in zip(arrivals, arrivals[1:]))
-            return gaps[len(gaps) // 2]
+            return out
 
-        timer = median_spacing()
+        theory = 20 * 10e-6
+        timer = round_trips()
         with ControlClient(sock) as c:
             c.send("timing", usb_latency_model="fixed")
-            fixed = median_spacing()
-        theory = 20 * 10e-6
-        assert 0.0079 <= timer < 0.008 + 0.00015, timer
-        assert fixed >= 0.008 + theory, fixed
+            fixed = round_trips(10)
+        assert min(timer) >= theory and min(timer) < period / 2, sorted(timer)[:3]
+        assert min(fixed) >= period + theory, min(fixed)
         port.closePort()
     finally:
         stop_executable(proc)
