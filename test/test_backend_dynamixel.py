@@ -286,12 +286,16 @@ def test_silent_servo_is_dropped_reprobed_and_restored(bus, backend):
     goal = np.full(7, 0.2)
     backend.write(goal)
     wait_reg(bus, 2, "goal_position", ticks(0.2, 2))
+    # no re-probe PING in the measured cycle (on a slow machine wait_reg can outlast the
+    # 50 ms reprobe_period)
+    backend.servos[2].next_probe = time.monotonic() + 60.0
     packets, timeouts = bus.stats["packets"], backend.bus.stats["timeouts"]
     r = backend.read()
     assert r.fresh.sum() == 6 and not r.fresh[2]
     # one BULK_READ and four READs: ID 3 is not asked (no timeout to wait for)
     assert bus.stats["packets"] - packets == 5 and backend.bus.stats["timeouts"] == timeouts
     # it comes back: re-probed, verified, held where it is, the driver told to resync
+    backend.servos[2].next_probe = 0.0
     bus.set_silent(3, False)
     bus.set_position(3, 600)
     r = poll(backend.read, lambda r: r.fresh.all(), message="ID 3 back in the loop")
@@ -513,3 +517,43 @@ def test_bus_skips_echo_noise_and_stale_packets():
         bus._fd = None
         os.close(r)
         os.close(w)
+
+
+def test_bus_wire_limits():
+    """The bench's limits from the protocol's packet sizes (bench_bus module doc)."""
+    from requbis_ros import bench_bus as bb
+
+    # SYNC_WRITE 8 + 7 * 5 = 43 rides with the first READ (8 + 6 + 10); bulk 13 + 2 * 16
+    assert bb.transactions() == [43 + 24, 24, 24, 24, 24, 45]
+    assert bb.wire_limit() == pytest.approx(1000.0 / 6)  # six 1 ms timer periods
+    assert bb.wire_limit(model="fixed") == pytest.approx(1.0 / (208e-5 + 6e-3))
+    assert bb.wire_limit(latency=0.0) == pytest.approx(1.0 / 208e-5)  # bare UART
+    # at 57600 bps the first READ (67 bytes, 11.6 ms) spans 12 periods of 1 ms
+    assert bb.cycle_time([67], baud=57600) == pytest.approx(0.012)
+    assert bb.naive_wire_limit() == pytest.approx(1000.0 / 14)
+
+
+def test_reply_read_after_the_deadline_is_no_timeout():
+    """A reply already in the port when a descheduled host looks after its deadline is
+    taken (one look, not a wait); nothing there is a timeout at once."""
+    from requbis_ros.backends.dxl_bus import DxlTimeout
+    from requbis_sim.pty_port import close_fds, open_raw_pty
+
+    master, slave, path = open_raw_pty()
+    bus = DxlBus(path, latency_timer_ms=1)
+    try:
+        bus.open()
+        bus.send(packet(3, ct.INST_READ, bytes((36, 2))), 8, 1)
+        import os
+
+        os.write(master, status_packet(3, 0, b"\x00\x02"))
+        time.sleep(0.01)  # the reply is in the port; the host comes back late
+        got = bus.receive([(3, 2)], time.monotonic() - 1.0)[3]
+        assert not isinstance(got, Exception) and got.params == b"\x00\x02"
+        bus.send(packet(3, ct.INST_READ, bytes((36, 2))), 8, 1)
+        t0 = time.monotonic()
+        got = bus.receive([(3, 2)], time.monotonic() - 1.0)[3]
+        assert isinstance(got, DxlTimeout) and time.monotonic() - t0 < 0.05
+    finally:
+        bus.close()
+        close_fds(master, slave)

@@ -661,7 +661,8 @@ def test_wire_timing(tmp_path, monkeypatch):
     by whole scheduler slices: the report in the PR has the medians on an idle machine).
     """
     monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 40)  # 82 ms: no timeouts here
-    proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "1")
+    proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "1",
+                                          "--usb-latency-model", "fixed")
     try:
         port, pk = open_client(link)
 
@@ -684,6 +685,62 @@ def test_wire_timing(tmp_path, monkeypatch):
         assert theory <= without < theory + 0.0008
         assert theory + 0.001 <= with_latency < theory + 0.001 + 0.0008
         assert theory + 0.016 <= slow < theory + 0.016 + 0.008
+        port.closePort()
+    finally:
+        stop_executable(proc)
+
+
+def test_latency_timer_model():
+    """timer model: a reply reaches the host at the first tick of the FTDI latency timer's
+    grid after its last byte (never earlier, at most one period later); fixed: one whole
+    period after the last byte."""
+    bus = VirtualBus(default_servos("snake_a"), wire_timing=True, usb_latency=0.001)
+    assert bus.usb_latency_model == "timer"
+    origin = bus._timer_origin
+    for offset in (0.0, 1e-6, 0.0004, 0.000999, 0.0031):
+        t = origin + 5.0 + offset
+        due = bus.delivery_time(t)
+        assert t <= due < t + 0.001 + 1e-9
+        ticks = (due - origin) / 0.001
+        assert abs(ticks - round(ticks)) < 1e-6
+    bus.set_timing(usb_latency_model="fixed")
+    assert bus.delivery_time(origin + 1.0004) == pytest.approx(origin + 1.0014)
+    with pytest.raises(ValueError):
+        bus.set_timing(usb_latency_model="instant")
+    assert bus.command({"cmd": "timing", "usb_latency_model": "nope"})["ok"] is False
+
+
+def test_latency_timer_model_against_the_executable(tmp_path, monkeypatch):
+    """Against the executable, requests at random phases: with the timer model a reply
+    comes at the timer's next tick, so some round trips are far shorter than the period
+    (never shorter than the bytes); with the fixed model none is shorter than the period
+    plus the bytes. 30 phases: the chance that none falls in the first half is 2^-30."""
+    import random
+
+    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 40)
+    period = 0.008
+    proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "8")
+    try:
+        port, pk = open_client(link)
+        rng = random.Random(5)
+
+        def round_trips(n=30):
+            out = []
+            for _ in range(n):
+                time.sleep(rng.uniform(0.0, period))  # a random phase against the timer
+                t0 = time.perf_counter()
+                _, result, _ = pk.readTxRx(port, 1, ct.ADDR_PRESENT_POSITION, 6)
+                out.append(time.perf_counter() - t0)
+                assert result == COMM_SUCCESS
+            return out
+
+        theory = 20 * 10e-6
+        timer = round_trips()
+        with ControlClient(sock) as c:
+            c.send("timing", usb_latency_model="fixed")
+            fixed = round_trips(10)
+        assert min(timer) >= theory and min(timer) < period / 2, sorted(timer)[:3]
+        assert min(fixed) >= period + theory, min(fixed)
         port.closePort()
     finally:
         stop_executable(proc)

@@ -23,8 +23,8 @@ The control cycle (:meth:`read` then :meth:`write`, once a driver tick):
 - ``write``: one SYNC_WRITE of goal position + moving speed (addr 30, 4 bytes a servo) for
   every servo in the loop. The moving speed is the joint's ``max_velocity`` (never 0,
   which would mean "no speed control"); the setpoints at the driver's rate shape the motion.
-- ``read``: one BULK_READ of the MX-28s and a READ of each AX-12A (which has no BULK_READ),
-  10 bytes from addr 34: torque limit, present position, speed, load, voltage,
+- ``read``: a READ of each AX-12A (which has no BULK_READ), then one BULK_READ of the
+  MX-28s, 10 bytes from addr 34: torque limit, present position, speed, load, voltage,
   temperature. The error byte of every status packet is decoded. A damaged reply is read
   again (``read_retries``) and counted; a servo silent in the bulk read silences the ones
   after it, which are then read singly.
@@ -78,6 +78,7 @@ from requbis_ros.backends.dxl_bus import (
     DxlPortError,
     DxlTimeout,
     Status,
+    build_packet,
     packet,
 )
 from requbis_ros.backends.servo_table import ServoConfig, ServoTable, TableError
@@ -180,6 +181,11 @@ class DynamixelBackend(ServoBackend):
                           for cfg in table]
         self._speed_bytes = [cfg.speed_units(cfg.max_velocity).to_bytes(2, "little")
                              for cfg in table]
+        # ServoConfig.to_ticks's arithmetic, unrolled for the control loop (write)
+        self._tick_conv = [(cfg.id, cfg.model.centre, cfg.direction, cfg.zero_offset,
+                            1.0 / cfg.rad_per_tick, cfg.model.position_max) for cfg in table]
+        self._lower_list = [float(x) for x in self.lower]
+        self._upper_list = [float(x) for x in self.upper]
         self._lock = threading.RLock()
         self._opened = False
         self._torque_on = False
@@ -495,23 +501,7 @@ class DynamixelBackend(ServoBackend):
         if len(bulk) < 2:
             bulk = []  # one MX: a READ costs the same
         results: dict[int, Status | DxlError] = {}
-        later: list[tuple[_Servo, Status | DxlError | None]] = []
-        if bulk:
-            got = self.bus.bulk_read([(s.cfg.id, READ_ADDR, READ_LEN) for s in bulk])
-            silenced = False
-            for s in bulk:
-                r = got[s.cfg.id]
-                if isinstance(r, Status):
-                    results[s.cfg.id] = r
-                elif isinstance(r, DxlCorrupt):
-                    later.append((s, r))  # re-read singly
-                elif silenced:
-                    later.append((s, None))  # silenced by the one before: read singly
-                else:
-                    results[s.cfg.id] = r  # its own silence
-                    silenced = True
-        later += [(s, None) for s in looped if s not in bulk]
-        undecoded = [s for s in bulk if isinstance(results.get(s.cfg.id), Status)]
+        undecoded: list[_Servo] = []
         fresh = np.zeros(len(self.servos), dtype=bool)
 
         def decode_pending():
@@ -521,11 +511,38 @@ class DynamixelBackend(ServoBackend):
                 self._decode(s, results[s.cfg.id])
                 fresh[s.index] = True
 
-        for s, first in later:
-            r = self._read_one(s, first, decode_pending)
-            results[s.cfg.id] = r
-            if isinstance(r, Status):
-                undecoded.append(s)
+        def read_singly(items):
+            for s, first in items:
+                r = self._read_one(s, first, decode_pending)
+                results[s.cfg.id] = r
+                if isinstance(r, Status):
+                    undecoded.append(s)
+
+        # The single READs (AX-12A) first, the MX-28s' BULK_READ last: a SYNC_WRITE sent
+        # just before this cycle then shares its FTDI latency-timer period with a short
+        # READ (0.43 + 0.24 ms at 1 Mbps) rather than with the bulk read (0.43 + 0.45 ms),
+        # so each of the cycle's transactions fits one 1 ms period (bench_bus doc).
+        read_singly([(s, None) for s in looped if s not in bulk])
+        later: list[tuple[_Servo, Status | DxlError | None]] = []
+        if bulk:
+            requests = [(s.cfg.id, READ_ADDR, READ_LEN) for s in bulk]
+            deadline = self.bus.bulk_request(requests)
+            decode_pending()
+            got = self.bus.bulk_response(requests, deadline)
+            silenced = False
+            for s in bulk:
+                r = got[s.cfg.id]
+                if isinstance(r, Status):
+                    results[s.cfg.id] = r
+                    undecoded.append(s)
+                elif isinstance(r, DxlCorrupt):
+                    later.append((s, r))  # re-read singly
+                elif silenced:
+                    later.append((s, None))  # silenced by the one before: read singly
+                else:
+                    results[s.cfg.id] = r  # its own silence
+                    silenced = True
+        read_singly(later)
         decode_pending()
         t1 = time.monotonic()
         for s in looped:
@@ -575,24 +592,46 @@ class DynamixelBackend(ServoBackend):
             self._event(DIAG_OK, f"servo {s.label} {text}, holding its present position")
 
     def write(self, positions) -> None:
-        q = self.check_goal(positions)
+        q = self._fast_goal(positions)
+        if q is None:
+            q = self.check_goal(positions).tolist()  # raises with the reason
         with self._lock:
             self._check_port()
             if not self._torque_on:
                 raise BackendError("torque is off; enable it before writing goals")
-            items = []
-            for s in self.servos:
+            params = bytearray((ct.ADDR_GOAL_POSITION, 4))
+            for s, (dxl_id, centre, direction, zero, inv_rpt, top) in zip(self.servos,
+                                                                          self._tick_conv):
                 if not s.in_loop:
                     continue
-                goal = s.cfg.to_ticks(q[s.index])
-                items.append((s.cfg.id, goal.to_bytes(2, "little") + self._speed_bytes[s.index]))
+                goal = round(centre + (direction * q[s.index] + zero) * inv_rpt)
+                if not 0 <= goal <= top:  # cannot happen inside the table's limits
+                    raise BackendError(f"{s.label}: goal tick {goal} outside 0..{top}")
+                params.append(dxl_id)
+                params += goal.to_bytes(2, "little")
+                params += self._speed_bytes[s.index]
                 s.goal = goal
-            if not items:
+            if len(params) == 2:
                 return
             try:
-                self.bus.sync_write(ct.ADDR_GOAL_POSITION, 4, items)
+                self.bus.send(build_packet(ct.BROADCAST_ID, ct.INST_SYNC_WRITE, params))
             except DxlPortError as e:
                 raise self._port_failed(e) from None
+
+    def _fast_goal(self, positions) -> list[float] | None:
+        """The goal as Python floats if it is plainly valid (right length, every value
+        within its limits; a NaN fails the comparisons), else None (check_goal tells why).
+        The control loop's path: numpy's checks cost more than the bus write on a slow CPU."""
+        try:
+            q = [float(x) for x in positions]
+        except (TypeError, ValueError):
+            return None
+        if len(q) != len(self._lower_list):
+            return None
+        for x, lo, hi in zip(q, self._lower_list, self._upper_list):
+            if not lo <= x <= hi:
+                return None
+        return q
 
     def torque(self, enable: bool) -> None:
         with self._lock:
