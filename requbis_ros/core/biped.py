@@ -14,33 +14,70 @@ verifies it (margin at every 20 ms sample, torques, speed) on the generated keyf
 before anything runs.
 
 Periodicity: step 0 (foot B swings) ends at a pose c0; the next step (foot A swings)
-is solved to land foot A exactly where mirror(c0) (the chain reversed, joint i <->
-joint 6 - i) puts it, and ends at mirror(c0); the step after is that step mirrored and
-ends at c0 again. So steps 1, 2 form a cycle (:func:`walk_cycle`) that repeats exactly
-and ``walk_sequence`` gives any number of steps; every keyframe and 20 ms sample passes
-``check_sequence`` (min margin 1.2 mm, worst static torque 56 % of the AX-12A's stall
-at the stance knee, speed well inside).
+is solved to land foot A exactly where mirror(c0) (:func:`mirror`: the chain reversed,
+joint i <-> joint 6 - i) puts it, and ends at mirror(c0); the step after is that step
+mirrored and ends at c0 again. So steps 1, 2 form a cycle (:func:`walk_cycle`) that
+repeats exactly and ``walk_sequence`` gives any number of steps; every keyframe and 20 ms
+sample passes ``check_sequence`` (min margin 1.2 mm, worst static torque 56 % of the
+AX-12A's stall at the stance knee, speed well inside).
 
-Status, measured (DIRECT world, servo stall torque and no-load speed): 20 steps without
-a fall, also with friction and link masses x0.9 / x1.1. But it does NOT walk: after
-step 0 (foot B 10 mm forward by the model) the periodic steps march in place. The
-hips' yaw moves the swing foot forward only by turning it (5 deg at step 0), and
-mirror(c0) puts foot A back level with foot B: by the model foot A lands 0.4 mm
-behind where it started; in the world after 20 steps foot A moved -15 mm and foot B
-+17 mm (y). Landing the swing foot parallel (yaw fixed: 8 conditions for 7 joints with
-the CoM) makes the IK diverge.
+Symmetry (exact on the model, test_core_biped): the plain reversal :func:`mirror` is
+the REFLECTION that swaps the feet and keeps forward: foot A in foot B's frame for
+mirror(q) is D (foot B in foot A's frame for q) D, D = diag(-1, 1, 1) (x -> -x along
+the chain, y and z kept, the relative yaw keeps its sign). The reversal with the yaw
+joints 2, 4 negated is instead the 180 deg turn about the vertical (Rz(pi) on both
+sides), which sends forward backwards. The masses are nearly symmetric: the attachment
+module (21.5 g) rides on link 3 only, so the CoM maps to within about 2 mm.
+
+Status, measured: it does NOT walk forward, and no statically stable gait without
+slip can, across the chain plane (numbers from the model, this module's helpers):
+
+- With the CoM over the stance foot (it reaches only ~8 mm past the toe edge, at the
+  joint limits), the single-support shape is pinned, and the hips' yaw (the only joints
+  that move the swing foot in y; by the chain-plane symmetry the pitch joints cannot,
+  to first order) turns the flat swing foot about one vertical axis,
+  :func:`hip_yaw_pivot`: 87 mm from the stance ankle (28 mm past the midpoint towards
+  the stance foot; 115 mm, the midpoint, in the symmetric walking stance). So the swing
+  foot's forward offset is tied to its yaw: dy = -0.143 m x yaw (foot A standing),
+  within a band about 0.5 mm wide at 4 deg of yaw and 1.5 mm at 8 to 12 deg (IK with
+  the CoM 3 mm inside the toe edge; dy = 5 mm at yaw 0 has no solution, nor 10 mm at
+  -3 deg; 10 mm at -4 deg has).
+- After a step the CoM must be shifted over the foot that just landed. With foot A
+  standing the landing is on A's band, dy = -0.143 yaw; to bring the CoM over foot B
+  the same placement must also be on B's band, which by the mirror symmetry is
+  dy = -0.087 yaw. The two bands cross only at yaw = 0, dy = 0 (within their ~1 mm
+  width): the only placement the CoM can leave both ways is the one the step started
+  from. Any periodic gait with the headings restored moves the feet by the band width
+  at most, about 1 mm a cycle, and the plain chain reversal keeps the relative yaw, so
+  its cycle moves each foot by dy (1 + cos yaw) - dx sin yaw: zero on the self-mirror
+  placement dy = -dx tan(yaw / 2) (foot B turned about the midpoint).
+- The plan below lands foot B at dy 10 mm, yaw -3.8 deg (on A's band), and its
+  "centre" phase then turns foot B on the ground to -5.1 deg (the self-mirror
+  placement): a slip of 1.3 deg the model's IK allows because it leaves the yaw free in
+  double support. Its both_feet keyframes do not keep the soles on one plane either
+  (test_core_biped, xfail): step 0's "shift" and "down" leave foot B 2.9 mm off foot A's
+  sole plane and tilted 1.3 / 1.7 deg (the IK stops short); in the periodic step's
+  "shift" the swing foot is 20 mm up and tilted 10.7 deg, in its "down" 91 mm up and
+  tilted 18 deg, so it lands only in "centre". check_sequence accepts this (it finds a
+  ground plane through both feet for the both_feet stance and does not ask that the
+  feet stay where they are), and in the world the robot stands on one foot in those
+  keyframes and lets the feet slip: 20 steps without a fall, but after them foot A is
+  17 mm behind and foot B 25 mm ahead of where they started, both turned (-8 / -13 deg):
+  0.2 mm a step of mean forward progress, slip, not walking.
 
 The geometry leaves little room. The feet are 112 mm long with their toes inward; the
 closest they get without touching is tip to tip (ankles 225 mm apart). In the chain's
 plane the CoM then reaches at most about 8 mm inside one foot's face, at the joint
 limits (a grid search over the planar two-feet poses; 0 mm or less at ankles 245 mm
-apart, -16 mm at 265 mm), and there is no roll joint, so the swing foot moves forward
-only by the hips' yaw, which also turns it: about 10 mm a swing keeps the IK on its
-branch. The walking stance is the end of snake_to_biped.yaml, ankles 230 mm apart.
+apart, -16 mm at 265 mm), and there is no roll joint. Ways out, not done here: progress
+along the chain (an inchworm: the ankles 225 to 245 mm apart, about 10 to 20 mm a
+cycle), a gait that lets a foot pivot on the ground (slip, the real robot's likely
+way), or more CoM reach (joint limits past 110 deg, a lighter swing leg).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -54,6 +91,44 @@ from . import model as m
 # ankles 230 mm apart (6 mm between the toes)
 WALK_STANCE_DEG = (90.0, 50.0, 0.0, 80.0, 0.0, 50.0, 90.0)
 LIMIT = m.JOINT_LIMIT
+
+
+def mirror(q) -> np.ndarray:
+    """The pose with the chain reversed (joint i <-> joint 6 - i): the reflection that
+    swaps the feet and keeps forward (see the module doc)."""
+    return np.asarray(q, dtype=float)[::-1].copy()
+
+
+def feet_offset(q) -> tuple[float, float, float]:
+    """Foot B relative to foot A, seen from above with foot A as in the walking stance:
+    (dx along the chain, dy forward, yaw in rad, counter-clockwise from above), from the
+    link frames (foot A's link z points down, its y backwards in the walking stance)."""
+    rel = _rel_b(q)
+    return float(rel[0, 3]), float(-rel[1, 3]), float(-math.atan2(rel[1, 0], rel[0, 0]))
+
+
+def hip_yaw_pivot(q) -> float:
+    """Where the hips' yaw turns the swing foot B about (foot A standing), to first order:
+    the distance (m) from foot A's ankle, along the chain towards foot B, of the vertical
+    axis about which foot B turns when joints 2 and 4 move it with its sole kept flat
+    (no roll). For a planar pose (yaw joints at 0). 0.5 x the ankle distance means the
+    midpoint; see the module doc for why this number stops the walk."""
+    q = np.asarray(q, dtype=float)
+
+    def out(qq):
+        r = _rel_b(qq)
+        return np.array([r[2, 1], r[1, 3], math.atan2(r[1, 0], r[0, 0])])  # roll, y, yaw
+
+    o = out(q)
+    jac = np.zeros((3, 2))
+    for k, j in enumerate(m.YAW_JOINTS):
+        dq = q.copy()
+        dq[j] += 1e-6
+        jac[:, k] = (out(dq) - o) / 1e-6
+    v = jac[1:] @ np.array([-jac[0, 1], jac[0, 0]])  # (dy, dyaw) with no roll
+    rel = _rel_b(q)
+    # foot B's link y turns by dyaw about the pivot: dy = dyaw (x_B - x_pivot)
+    return float(-(rel[0, 3] - v[0] / v[1]))
 
 
 def _rel_b(q) -> np.ndarray:
@@ -154,7 +229,9 @@ class WalkParams:
 
 def _plan(params: WalkParams, stance_deg=WALK_STANCE_DEG) -> tuple[list, list]:
     """The planned poses (copies of a cached plan: the IK takes seconds)."""
-    step0, step1 = _plan_cached(params, tuple(float(v) for v in stance_deg))
+    # the poses do not depend on the number of steps: one plan for all step counts
+    step0, step1 = _plan_cached(dataclasses.replace(params, steps=1),
+                                tuple(float(v) for v in stance_deg))
     return [p.copy() for p in step0], [p.copy() for p in step1]
 
 
@@ -187,7 +264,7 @@ def _plan_cached(params: WalkParams, stance_deg: tuple) -> tuple[list, list]:
     # (the chain reversed) puts it, so that the step ends exactly at mirror(c0); the
     # step after it is this one mirrored, which ends at c0 again
     fa, fb = world_feet(c0, 1, fb)
-    end = c0[::-1].copy()
+    end = mirror(c0)
     land = world_feet(end, 1, fb)[0]
     com_goal = _foot_face_point(fb, 1, down_b, params.com_inset)[:2]
     step1 = [solve(step0[0][::-1].copy(), 1, fb, fa, com_goal)]
