@@ -64,8 +64,11 @@ def test_biped_steps_in_the_world(world):
     """The walking generator (requbis_ros.core.biped): four steps (step 0 and the
     periodic pair) pass the model's check and are walked in the world: nothing but the
     feet ever touches, each swing has only the stance foot on the ground, foot B's first
-    step carries it forward (world +y). The periodic steps march nearly in place: the
-    feet's free yaw takes back what the swing gains (see the module doc of biped)."""
+    step carries it forward (world +y). The periodic steps march in place, with slip:
+    with the CoM over the stance foot the hips turn the swing foot about a pivot that
+    ties its forward offset to its yaw, and the CoM can then be shifted over the new foot
+    only where it started (the module doc of biped, with numbers), so forward progress is
+    not asserted: there is none to assert (0.2 mm a step over 20 steps)."""
     from requbis_ros.core import biped
 
     seq, _ = biped.walk_sequence(biped.WalkParams(steps=4))

@@ -63,7 +63,9 @@ slip can, across the chain plane (numbers from the model, this module's helpers)
   feet stay where they are), and in the world the robot stands on one foot in those
   keyframes and lets the feet slip: 20 steps without a fall, but after them foot A is
   17 mm behind and foot B 25 mm ahead of where they started, both turned (-8 / -13 deg):
-  0.2 mm a step of mean forward progress, slip, not walking.
+  0.2 mm a step of mean forward progress, slip, not walking. With friction and link
+  masses x0.9 / x1.1 (all four pairs): 20 steps, no fall, mean progress -0.05 to
+  +0.6 mm a step, the feet turned -2 to -16 deg.
 
 The geometry leaves little room. The feet are 112 mm long with their toes inward; the
 closest they get without touching is tip to tip (ankles 225 mm apart). In the chain's
