@@ -395,7 +395,9 @@ class GaitNode(Node):
             busy = [s.name for s in snakes if s is not snake and (s.motion or s.legged)]
             if busy:
                 raise ValueError(f"{', '.join(busy)} plays a gait: stop it first")
-            motion = LeggedMotion(g, speed, now[1], {s.name: s.measured for s in snakes})
+            # a joint read a hair past its limit (the servo's give) starts from the limit
+            motion = LeggedMotion(g, speed, now[1], {
+                s.name: np.clip(s.measured, self._lo, self._hi) for s in snakes})
         except ValueError as e:
             return False, str(e)
         for s in snakes:
@@ -479,9 +481,11 @@ class GaitNode(Node):
 
     def _publish(self, snake: _Snake, ns: int, t: float) -> None:
         if snake.legged is not None:
-            times, pos, vel = snake.legged.points(snake.name, t, self._horizon,
-                                                  self._point_period)
-            self._send(snake, ns, times, pos, vel)
+            # positions only: the driver interpolates linearly, so a keyframe that ends on a
+            # joint limit is never overshot between points (a Hermite may by a hair)
+            times, pos, _ = snake.legged.points(snake.name, t, self._horizon,
+                                                self._point_period)
+            self._send(snake, ns, times, pos, None)
             return
         times, pos, vel = snake.motion.points(t, self._horizon, self._point_period)
         self._send(snake, ns, times, pos, vel)
@@ -497,11 +501,11 @@ class GaitNode(Node):
         msg = JointTrajectory()
         msg.header.stamp = Time(nanoseconds=ns).to_msg()
         msg.joint_names = list(snake.joints)
-        for dt, p, v in zip(times, pos, vel):
+        for i, (dt, p) in enumerate(zip(times, pos)):
             sec, nanosec = divmod(int(round(float(dt) * 1e9)), 10**9)
             msg.points.append(JointTrajectoryPoint(
                 positions=[float(x) for x in p],
-                velocities=[float(x) for x in v],
+                velocities=[] if vel is None else [float(x) for x in vel[i]],
                 time_from_start=Duration(sec=sec, nanosec=nanosec),
             ))
         snake.traj_pub.publish(msg)

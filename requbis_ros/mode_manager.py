@@ -519,11 +519,14 @@ class ModeManager(Node):
         self._publish_state()
 
     def _hold(self, s: _Snake) -> None:
-        """Hold the present pose: replaces whatever trajectory the driver is playing."""
+        """Hold the present pose: replaces whatever trajectory the driver is playing. A
+        joint read a hair past its limit (a servo's give under load) is held at the limit:
+        the driver refuses any goal outside."""
         if s.q is None:
             return
+        lo, hi = model.joint_limits()
         msg = JointTrajectory(joint_names=s.joints)
-        msg.points = [JointTrajectoryPoint(positions=[float(v) for v in s.q],
+        msg.points = [JointTrajectoryPoint(positions=[float(v) for v in np.clip(s.q, lo, hi)],
                                            time_from_start=_duration(0.05))]
         s.traj_pub.publish(msg)
 

@@ -49,7 +49,8 @@ from . import attachment_sim as att
 
 # Seconds a PyBullet command may take before the client gives up (p.setTimeOut); a command
 # normally takes well under a millisecond, so this only matters when the server has died.
-COMMAND_TIMEOUT = 2.0
+COMMAND_TIMEOUT = 10.0  # s a shared-memory command may take before PyBullet drops the client
+RECONNECT_PERIOD = 1.0  # s between reconnection attempts after the client was dropped
 
 
 # --- System V shared-memory segments (Linux: /proc/sysvipc/shm) ------------------------
@@ -564,6 +565,7 @@ class SharedMemoryPyBulletBackend(PyBulletBackend):
                  *, timeout: float = 10.0, **kwargs):
         self.key = int(key)
         self.timeout = float(timeout)
+        self._reconnect_tried = 0.0
         super().__init__(None, body_name, joint_names, lower, upper, lock=ShmLock(self.key),
                          body_timeout=self.timeout, **kwargs)
 
@@ -571,6 +573,41 @@ class SharedMemoryPyBulletBackend(PyBulletBackend):
         if self.client_id is None:
             self.client_id = connect_shared_memory(self.key, self.timeout, lock=self._lock)
         super().open()
+
+    def _reconnect(self) -> None:
+        """PyBullet drops a shared-memory client whose command waited past COMMAND_TIMEOUT
+        (a sim starved of CPU): connect again, at most every RECONNECT_PERIOD s, and find
+        the body again. Raises BackendError while that fails."""
+        now = time.monotonic()
+        if now - self._reconnect_tried < RECONNECT_PERIOD:
+            raise BackendError(f"lost the simulation (PyBullet dropped the client); "
+                               f"reconnecting every {RECONNECT_PERIOD:g} s")
+        self._reconnect_tried = now
+        cid, self.client_id = self.client_id, None
+        try:
+            with self._lock:
+                p.disconnect(physicsClientId=cid)
+        except Exception:  # noqa: BLE001 - it is gone already
+            pass
+        self.client_id = connect_shared_memory(self.key, 0.0, lock=self._lock)
+        super().open()
+
+    def _connected(self) -> bool:
+        try:
+            with self._lock:
+                return bool(p.isConnected(physicsClientId=self.client_id))
+        except p.error:
+            return False
+
+    def read(self) -> JointReading:
+        if self.client_id is not None and not self._connected():
+            self._reconnect()
+        return super().read()
+
+    def write(self, positions) -> None:
+        if self.client_id is not None and not self._connected():
+            self._reconnect()
+        super().write(positions)
 
     def close(self) -> None:
         super().close()
