@@ -46,8 +46,10 @@ from . import stability as st
 STANCES = ("lying", "foot_a", "foot_b", "both_feet")
 STANDING = ("foot_a", "foot_b", "both_feet")
 # Two snakes joined into a quadruped (requbis_ros.core.quadruped, which checks them):
-# all four feet down, or the named leg lifted (front/rear, left/right).
-QUADRUPED_STANCES = ("four_feet", "lift_fl", "lift_fr", "lift_rl", "lift_rr")
+# all four feet down, or the named leg lifted (front/rear, left/right); the ``_bent``
+# twins leave the spine joints free (the joined bipeds on the way to the quadruped).
+QUADRUPED_STANCES = tuple(s + bent for bent in ("", "_bent")
+                          for s in ("four_feet", "lift_fl", "lift_fr", "lift_rl", "lift_rr"))
 INTERPOLATIONS = ("linear", "minimum_jerk", "smoothstep")
 # Peak of d/ds of the time profile (the factor on |dq| / T for the peak joint speed).
 PEAK_RATE = {"linear": 1.0, "minimum_jerk": 1.875, "smoothstep": 1.5}

@@ -27,7 +27,11 @@ femur (link 1 / 6), ankle pitch, and the 112 mm foot whose rounded post (radius
 ``LINK_HEIGHT / 2``) touches the ground. Positive knee and ankle angles turn the leg down.
 
 Stances (``keyframes.QUADRUPED_STANCES``): ``four_feet`` and ``lift_<leg>``, plus ``lying``
-(both snakes on the ground, not checked for stability).
+(both snakes on the ground, not checked for stability). Each standing stance has a
+``_bent`` twin (``four_feet_bent``, ``lift_<leg>_bent``): the same feet on the ground with
+the spine joints free, as when the joined bipeds stand (their spines at 80 deg) on the way
+to the quadruped (``config/keyframes/bipeds_to_quadruped.yaml``); the plain stances hold
+the spines at 0.
 """
 
 from __future__ import annotations
@@ -49,9 +53,24 @@ SPINE = 3  # joint 3 of each snake, held at 0
 SPINE_TOLERANCE = math.radians(2.0)  # a measured start pose may sag this much under load
 
 LIFT_STANCES = {f"lift_{leg}": leg for leg in ("fl", "fr", "rl", "rr")}
-STANCES = ("lying", "four_feet") + tuple(LIFT_STANCES)
-STANDING = ("four_feet",) + tuple(LIFT_STANCES)
+BENT = "_bent"  # suffix: the stance with the spine joints free
+_STRAIGHT = ("four_feet",) + tuple(LIFT_STANCES)
+BENT_STANCES = tuple(x + BENT for x in _STRAIGHT)
+STANCES = ("lying",) + _STRAIGHT + BENT_STANCES
+STANDING = _STRAIGHT + BENT_STANCES
 assert set(STANDING) == set(kf.QUADRUPED_STANCES)
+
+
+def straight(stance: str | None) -> str | None:
+    """The stance without its ``_bent`` suffix (the feet on the ground are the same)."""
+    if stance is not None and stance.endswith(BENT):
+        return stance[:-len(BENT)]
+    return stance
+
+
+def lifted_leg(stance: str | None) -> str | None:
+    """The leg a (bent or straight) lift stance holds up, else None."""
+    return LIFT_STANCES.get(straight(stance))
 
 POST_R = m.LINK_HEIGHT / 2.0  # radius of the foot post (as in the URDF)
 COXA = m.NORMAL_LINK  # hip -> knee
@@ -292,16 +311,26 @@ def _plane_through(points: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def _fit_plane(fr, feet: Sequence[str], up0: np.ndarray, iterations: int = 6):
-    """Iterate: the lowest point of each of three feet along -up, the plane through them."""
+    """Iterate: the lowest point of each of three feet along -up, the plane through them.
+
+    A flat foot has several lowest points; when the first ones found are in line (e.g.
+    three flat feet side by side), the widest triangle of lowest points is taken."""
     up = up0
     res = None
     for _ in range(iterations):
-        low = []
+        low, ties = [], []
         for leg in feet:
             lg = LEGS[leg]
             pts = _foot_points(fr[lg.snake][lg.foot], lg.foot, up)
-            low.append(pts[np.argmin(pts @ up)])
-        res = _plane_through(np.array(low))
+            h = pts @ up
+            low.append(pts[np.argmin(h)])
+            ties.append(pts[h <= h.min() + 1e-6])
+        low = np.array(low)
+        if float(np.linalg.norm(_cross(low[1] - low[0], low[2] - low[0]))) < 1e-6:
+            best = max(((a, b, c) for a in ties[0] for b in ties[1] for c in ties[2]),
+                       key=lambda t: float(np.linalg.norm(_cross(t[1] - t[0], t[2] - t[0]))))
+            low = np.array(best)
+        res = _plane_through(low)
         if res is None:
             return None
         if float(res[0] @ up) > 1.0 - 1e-12:
@@ -324,6 +353,7 @@ def base_for_stance(q_a, q_b, stance: str, xy_yaw: tuple[float, float, float] = 
     """
     if stance not in STANCES:
         raise ValueError(f"unknown quadruped stance {stance!r}; use one of {list(STANCES)}")
+    stance = straight(stance)  # a bent stance rests on the same feet
     q_a, q_b = _as_q(q_a, SNAKE_A), _as_q(q_b, SNAKE_B)
     fr = frames(q_a, q_b)
     up0 = np.array([0.0, 0.0, 1.0])
@@ -502,15 +532,17 @@ class QuadCheckReport:
 
 def _stance_for(before: str | None, after: str | None, end: bool) -> str | None:
     """The stance a sample is checked in: at a keyframe its own; on the way between two
-    stances, the one with fewer feet (a lift is checked on three feet from its start)."""
+    stances, the one with fewer feet (a lift is checked on three feet from its start),
+    bent (spine free) if either end is."""
     if end or before == after:
         return after
     cands = [s for s in (before, after) if s is not None]
-    lifts = [s for s in cands if s in LIFT_STANCES]
+    bent = BENT if any(s in BENT_STANCES for s in cands) else ""
+    lifts = [straight(s) for s in cands if lifted_leg(s)]
     if lifts:
-        return lifts[0]
+        return lifts[0] + bent
     # between lying and four feet: standing wherever the feet carry the body
-    return "four_feet" if "four_feet" in cands else after
+    return "four_feet" + bent if "four_feet" in map(straight, cands) else after
 
 
 def check_sequence(seq: kf.KeyframeSequence, start: Mapping[str, np.ndarray] | None = None,
@@ -521,13 +553,13 @@ def check_sequence(seq: kf.KeyframeSequence, start: Mapping[str, np.ndarray] | N
     failure (keyframe index and reason), as :func:`keyframes.check_sequence` does:
 
     joint limits (keyframes and samples every ``dt``), the spine joints at 0 whenever the
-    quadruped stands, the servos' speed (``speed_fraction`` of no-load), the static margin
-    (>= ``min_margin``) of the CoM over the stance's feet (four, or the three of a lift,
-    checked from the start of the motion into the lift to the end of the motion out of
-    it), no other link on the ground, and the gravity torques against the servos' stall
-    torque (``torque_fraction``). Samples on the way between ``lying`` and ``four_feet``
-    are checked standing where the four feet can carry the body and skipped where another
-    link still rests on the ground.
+    quadruped stands (not in the ``_bent`` stances), the servos' speed (``speed_fraction``
+    of no-load), the static margin (>= ``min_margin``) of the CoM over the stance's feet
+    (four, or the three of a lift, checked from the start of the motion into the lift to
+    the end of the motion out of it), no other link on the ground, and the gravity
+    torques against the servos' stall torque (``torque_fraction``). Samples on the way
+    between ``lying`` and ``four_feet`` are checked standing where the four feet can carry
+    the body and skipped where another link still rests on the ground.
     """
     missing = [s for s in SNAKES if s not in seq.snakes]
     if missing:
@@ -574,7 +606,8 @@ def check_sequence(seq: kf.KeyframeSequence, start: Mapping[str, np.ndarray] | N
             stance = _stance_for(before, stances[i], k == n)
             if stance not in STANDING:
                 continue
-            if any(abs(q[s][SPINE]) > SPINE_TOLERANCE for s in SNAKES):
+            if stance not in BENT_STANCES and any(abs(q[s][SPINE]) > SPINE_TOLERANCE
+                                                  for s in SNAKES):
                 raise kf.KeyframeCheckError(
                     i, f"stance {stance} with a spine joint (joint_3) "
                        f"{max(abs(math.degrees(q[s][SPINE])) for s in SNAKES):.1f} deg off 0", t)
@@ -589,7 +622,7 @@ def check_sequence(seq: kf.KeyframeSequence, start: Mapping[str, np.ndarray] | N
             rep.margins.append((t, i, stance, mg))
             if mg < rep.min_margin:
                 rep.min_margin, rep.min_margin_at = mg, i
-            if stance in LIFT_STANCES:
+            if lifted_leg(stance):
                 rep.min_margin_three = min(rep.min_margin_three, mg)
             if mg < min_margin:
                 raise kf.KeyframeCheckError(
