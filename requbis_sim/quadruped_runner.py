@@ -150,13 +150,14 @@ def run_sequence(world: World, seq: kf.KeyframeSequence, start=None, settle: flo
                  control_rate: float = 100.0, observe_every: float = 0.05,
                  check: bool = True, start_stance: str | None = "lying",
                  stop_on_fall: bool = True, margins: bool = False,
-                 **check_kwargs) -> QuadRun:
+                 max_tilt: float = math.radians(45), **check_kwargs) -> QuadRun:
     """Play a two-snake sequence from the present pose (or ``start``: {snake: q}), hold
     the last keyframe ``settle`` s; ground truth observations every ``observe_every`` s.
     ``check``: :func:`quadruped.check_sequence` first (raises, nothing moves).
-    A fall: the body's roll/pitch past 45 deg, or, while the stance is standing, any link
-    but a foot on the ground. ``margins``: also evaluate the model margin of the measured
-    pose at each standing observation (slower)."""
+    A fall: the body's roll/pitch past ``max_tilt`` (45 deg; the joined bipeds stand with
+    their body pitched 40 deg), or, while the stance is standing, any link but a foot on
+    the ground. ``margins``: also evaluate the model margin of the measured pose at each
+    standing observation (slower)."""
     q0 = {s: world.joint_positions(s) for s in qd.SNAKES} if start is None else \
         {s: np.asarray(start[s], float) for s in qd.SNAKES}
     res = QuadRun()
@@ -185,7 +186,7 @@ def run_sequence(world: World, seq: kf.KeyframeSequence, start=None, settle: flo
             if margins and standing:
                 obs.margin = qd.quadruped_stability(obs.q[A], obs.q[B], obs.body).margin
             res.observations.append(obs)
-            why = fall_check(obs, standing)
+            why = fall_check(obs, standing, max_tilt)
             if why and not res.fell:
                 res.fell, res.fall_reason, res.fall_time = True, why, t
                 if stop_on_fall:

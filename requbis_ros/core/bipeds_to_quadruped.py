@@ -368,7 +368,7 @@ def swing_report(plan: Plan) -> dict:
             continue
         q0 = {s: ks[i - 1].q(s) for s in qd.SNAKES}
         q1 = {s: ks[i].q(s) for s in qd.SNAKES}
-        low, pen = segment_clearance(q0, q1, plan.body, leg, n=10)
+        low, pen = segment_clearance(q0, q1, plan.body, leg, n=6)
         lo0, pe0 = out.get(leg, (math.inf, -math.inf))
         out[leg] = (min(lo0, low), max(pe0, pen))
     return out
