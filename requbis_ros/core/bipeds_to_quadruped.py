@@ -12,7 +12,7 @@ any one foot leaves 39 mm).
 The sequence, with the spines at 80 deg until the last phase (stances ``*_bent``):
 
 1. one leg at a time (rr, fr, fl, rl: one side, then the other front first, which keeps
-   the three-foot margin highest, 13.8 mm at worst): the ankle tips the toe up (the foot
+   the three-foot margin highest, 13.3 mm at worst): the ankle tips the toe up (the foot
    pivots on its heel edge: a flat foot toe to toe with the other cannot rise straight:
    the knee and ankle axes lie across the foot, the femur hangs vertical over the heel,
    so a knee or ankle turn moves the heel level at first, and the hip's yaw rolls the
@@ -24,6 +24,14 @@ The sequence, with the spines at 80 deg until the last phase (stances ``*_bent``
 2. with the four posts planted where :func:`quadruped.home_pose` wants them, the body
    pitches level, the spines straighten (80 -> 0 deg) and the body comes down from 143 to
    80 mm (inverse kinematics at ``body_steps`` keyframes), ending in ``home_pose()``.
+
+Model check (:func:`quadruped.check_sequence`): 29.8 s, min margin 13.3 mm (three feet,
+the last lift), worst static torque 43 % of stall (snake_a's knee 5 holding the front while
+rr swings), peak joint speed 12 % of no-load. Options weighed first: lowering the joined
+body onto its centre links is not possible with the feet flat (the knee would need ~150
+deg: a flat foot and a flat spine force the coxa level), and flattening the spine on four
+flat feet stops at 17-20 deg (knees at their 110 deg limit); stepping from the biped
+stance itself needs neither.
 
 The posts land rolled (the hip's yaw axis leans 40 deg with the body), on the lower end of
 their lowest line: the targets put that end on the ground (``press`` below it, so that
@@ -278,7 +286,6 @@ class Plan:
     notes: list = field(default_factory=list)
     body: np.ndarray | None = None  # the joined bipeds' body frame (world, model)
     home_body: np.ndarray | None = None  # the quadruped's body frame at the end
-    swing_clearance: dict = field(default_factory=dict)  # leg -> (lowest foot, deepest)
 
 
 def build(p: Params = Params()) -> Plan:
