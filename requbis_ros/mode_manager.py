@@ -75,6 +75,8 @@ MODE_STANCES = {"snake": ("lying",), "biped": ("foot_a", "foot_b", "both_feet"),
                 mg.TRANSITION: ("foot_a", "foot_b", "both_feet", "lying"),
                 mg.FAULT: ("foot_a", "foot_b", "both_feet", "lying")}
 START_STANCE = {"snake": "lying", "biped": "both_feet", "quadruped": "four_feet"}
+# the same for two-snake (joined) sequences: two bipeds side by side stand on four flat feet
+JOINED_START_STANCE = {"snake": "lying", "biped": "four_feet_bent", "quadruped": "four_feet"}
 PARAMS = {  # name: (default, number?)
     "snakes": (["snake_a", "snake_b"], False),
     "initial_mode": ("snake", False),
@@ -362,7 +364,9 @@ class ModeManager(Node):
         takes a second or two: the node keeps serving meanwhile); :meth:`_play` sends it."""
         seq = self._sequence(step.sequence)
         starts = {name: self._fresh_q(self.snakes[name]) for name in step.snakes}
-        stances = {name: START_STANCE.get(run.from_modes.get(name, "")) for name in starts}
+        joined = set(seq.snakes) == set(qd.SNAKES)
+        stances = {name: (JOINED_START_STANCE if joined else START_STANCE).get(
+            run.from_modes.get(name, "")) for name in starts}
         run.seq, run.seq_start, run.targets = seq, None, {}
         run.check = self._checker.submit(self._check_sequence, seq, starts, stances)
 

@@ -88,13 +88,15 @@ def test_refusals_with_reasons():
         mg.plan(q, "snake", [A])
 
 
-def test_direct_biped_to_quadruped_is_refused_with_the_reason(monkeypatch):
+def test_direct_biped_to_quadruped_attaches_first(monkeypatch):
     s = state("biped", "biped")
-    with pytest.raises(mg.ModeRefused, match="not possible on this hardware"):
-        mg.plan(s, "quadruped")
-    monkeypatch.setattr(mg, "DIRECT_BIPED_TO_QUADRUPED", "bipeds_to_quadruped")
     (t,) = mg.plan(s, "quadruped")
-    assert t.name == "bipeds->quadruped" and t.steps[1].sequence == "bipeds_to_quadruped"
+    assert t.name == "bipeds->quadruped" and t.target == "quadruped" and t.attached_after
+    assert [st.kind for st in t.steps] == ["stop_gait", "attach", "keyframes"]
+    assert t.steps[2].sequence == "bipeds_to_quadruped"
+    monkeypatch.setattr(mg, "DIRECT_BIPED_TO_QUADRUPED", None)
+    with pytest.raises(mg.ModeRefused, match="not available: lie down to snake first"):
+        mg.plan(s, "quadruped")
 
 
 def test_fault_and_recovery():

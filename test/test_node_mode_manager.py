@@ -219,13 +219,24 @@ def test_two_agents_stand_up_in_parallel_and_lie_down(robot):
                     and robot.stab["snake_a"].last.stance == "both_feet", 10)
     st = robot.stab["snake_a"].last
     assert 0.0 < st.margin < 0.2 and len(st.support_polygon.points) >= 3 and st.com.z > 0.05
-    r = robot.request("quadruped")
-    assert not r.accepted and "not possible on this hardware" in r.message
     r = robot.request("snake")
     assert r.accepted and "biped->snake [snake_a]" in r.message and "[snake_b]" in r.message
     robot.wait_modes({"snake_a": "snake", "snake_b": "snake"})
     assert np.abs(robot.q["snake_a"]).max() < 1e-6  # straight again
     robot.run_until(lambda: robot.stab["snake_a"].last.stance == "lying", 10)
+
+
+def test_two_bipeds_join_directly_into_a_quadruped(robot):
+    assert robot.request("biped").accepted
+    robot.wait_modes({"snake_a": "biped", "snake_b": "biped"})
+    r = robot.request("quadruped")
+    assert r.accepted and "bipeds->quadruped" in r.message, r.message
+    m = robot.wait_modes({"snake_a": "quadruped", "snake_b": "quadruped"}, 120)
+    assert m.attached and robot.attach_calls == [("snake_a", True)]
+    assert "bipeds->quadruped done" in m.last_result
+    seq = kf.load_sequence("bipeds_to_quadruped")
+    for s, role in zip(SNAKES, ("snake_a", "snake_b")):  # ends in the creep's stance
+        assert np.allclose(robot.q[s], seq.keyframes[-1].q(role), atol=1e-9)
 
 
 def test_snakes_out_of_alignment_are_refused_at_once(robot):

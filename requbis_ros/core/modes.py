@@ -18,9 +18,10 @@ Transitions (name: from -> to, snakes, steps):
   ``snakes_to_quadruped``;
 - ``quadruped->snakes``: quadruped -> both snake: stop the gait, keyframes
   ``quadruped_to_snakes``, detach;
-- ``bipeds->quadruped``: both bipeds -> quadruped directly (the paper's future work):
-  only when :data:`DIRECT_BIPED_TO_QUADRUPED` names its keyframes (see the README for why
-  this hardware cannot: it is refused with the reason otherwise);
+- ``bipeds->quadruped``: both bipeds (side by side, aligned) -> quadruped directly, the
+  paper's future work: stop both gaits, attach while both stand, keyframes
+  ``bipeds_to_quadruped`` (requbis_ros/core/bipeds_to_quadruped.py: each leg steps out to
+  the creep's stance, then the body levels and comes down);
 - ``recover``: fault -> snake, per snake (both when joined): stop the gait, keyframes
   ``recover`` (lie down straight from wherever the snake is), detach when joined.
 
@@ -38,11 +39,11 @@ MODES = ("snake", "biped", "quadruped")
 TRANSITION = "transition"
 FAULT = "fault"
 
-# the direct biped + biped -> quadruped transition: None while this hardware cannot do it
-DIRECT_BIPED_TO_QUADRUPED: str | None = None
+# the direct biped + biped -> quadruped transition's keyframes (None: not possible)
+DIRECT_BIPED_TO_QUADRUPED: str | None = "bipeds_to_quadruped"
 DIRECT_BIPED_TO_QUADRUPED_WHY = (
-    "the direct biped + biped -> quadruped transition is not possible on this hardware "
-    "(see the README, 'Biped to quadruped'): lie down to snake first")
+    "the direct biped + biped -> quadruped transition is not available: lie down to snake "
+    "first")
 
 
 class ModeRefused(ValueError):
@@ -142,9 +143,11 @@ def plan(state: RobotState, mode: str, snakes: Sequence[str] = ()) -> list[Trans
         if all(m == "biped" for m in modes.values()):
             if DIRECT_BIPED_TO_QUADRUPED is None:
                 raise ModeRefused(DIRECT_BIPED_TO_QUADRUPED_WHY)
+            # side by side in the same pose, the bipeds' centre links are in the joined pose:
+            # the rack engages while both stand, then the joined pair walks into the stance
             return [Transition("bipeds->quadruped", state.snakes, "quadruped", (
-                _stop(state.snakes), Step("keyframes", state.snakes, DIRECT_BIPED_TO_QUADRUPED),
-                Step("attach", state.snakes)), True)]
+                _stop(state.snakes), Step("attach", state.snakes),
+                Step("keyframes", state.snakes, DIRECT_BIPED_TO_QUADRUPED)), True)]
         desc = ", ".join(f"{s} is {m}" for s, m in modes.items())
         raise ModeRefused(f"quadruped is not allowed from here ({desc}): both snakes must be "
                           f"snake (or both biped)")
