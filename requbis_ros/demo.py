@@ -1,13 +1,24 @@
-"""The demo: both simulated snakes crawl, commanded through ROS, and a GIF is written.
+"""The demo: the whole mission in simulation, headless and unattended.
 
     make demo                      # or: python -m requbis_ros.demo --out output/demo
 
-It starts the whole suite with ``bringup`` (sim, two drivers, gait) as separate processes,
-then, as a plain ROS client, asks ``/set_gait`` for each phase (linear progression, then
-rolling) on both snakes and measures each snake's displacement from
-``/<snake>/ground_truth``. The sim renders the world with PyBullet's TinyRenderer (headless)
-into ``--out``/frames (its ``record_dir`` parameter). Output (in ``--out``, default
-``output/demo``): ``demo.gif``, ``summary.json`` and the frames.
+It starts the whole suite with ``bringup`` (sim, two drivers, gait, mode manager) as
+separate processes and then, as a plain ROS client, plays the mission through the same
+services a user calls: both snakes crawl (``/set_gait``); both stand up (``/set_mode
+biped``) and walk as bipeds at the same time; both lie down (``/set_mode snake``); the sim
+places snake_b beside snake_a (``/sim/align_snakes``: the paper assumes their relative
+location is known); they join (``/set_mode quadruped``) and creep; they split
+(``/set_mode snake``). A progress line is printed for each step. All measurements are
+from ground truth (``/<snake>/ground_truth``) and the nodes' own topics
+(``/<snake>/joint_states``, ``/<snake>/stability``, ``/quadruped/stability``,
+``/mode_state``).
+
+Output (in ``--out``, default ``output/demo``): ``demo.gif`` (the sim's TinyRenderer frames,
+``frames/``), ``quadruped_leg.png`` (ankle, knee and hip of leg 1 in quadruped walking, as
+the paper's figure), ``biped_leg.png`` (the joints of one leg in biped walking),
+``stability_margin.png`` (the model's margin over the run), ``summary.json`` and
+``summary.md`` (the metrics of every step). Exit status 1 when a step fails (the summary is
+still written, with the failure).
 """
 
 from __future__ import annotations
@@ -23,53 +34,121 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from requbis_msgs.srv import SetGait
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from requbis_msgs.msg import ModeState, Stability
+from requbis_msgs.srv import SetGait, SetMode
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
 
+from requbis_ros.core import model
 from requbis_ros.core.urdf import SNAKES
 
-PHASES = (("linear_progression", 20.0), ("rolling", 12.0))
+STALL = 30.0  # wall s without sim time moving: the sim is gone
+WALL_PER_SIM = 20.0  # wall s per sim s a step may take at most (a real-time factor of 0.05)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-class DemoClient(Node):
-    """Commands gaits and records ground truth; all time is sim time."""
+@dataclass(frozen=True)
+class Step:
+    name: str  # progress label
+    kind: str  # gait | mode | align
+    arg: str = ""  # gait or mode name
+    seconds: float = 0.0  # sim s to play a gait
+    snakes: tuple[str, ...] = SNAKES  # who gets the gait (quadruped_creep: one name)
+
+
+MISSION = (
+    Step("crawl", "gait", "linear_progression", 15.0),
+    Step("stand up", "mode", "biped"),
+    Step("walk as two bipeds", "gait", "biped_walk", 30.0),
+    Step("lie down", "mode", "snake"),
+    Step("align", "align"),
+    Step("join", "mode", "quadruped"),
+    Step("walk as a quadruped", "gait", "quadruped_creep", 60.0, (SNAKES[0],)),
+    Step("split", "mode", "snake"),
+)
+
+
+class MissionClient(Node):
+    """Commands the mission and records everything it needs; all time is sim time."""
 
     def __init__(self):
         super().__init__("demo", parameter_overrides=[Parameter("use_sim_time", value=True)])
         self.poses: dict[str, np.ndarray] = {}
+        self.joints: dict[str, list] = {s: [] for s in SNAKES}  # (t, q)
+        self.margins: dict[str, list] = {s: [] for s in (*SNAKES, "quadruped")}  # (t, m)
+        self.mode: ModeState | None = None
         for s in SNAKES:
-            self.create_subscription(PoseStamped, f"/{s}/ground_truth", self._pose_cb(s), 10)
+            self.create_subscription(PoseStamped, f"/{s}/ground_truth", self._pose_cb(s),
+                                     qos_profile_sensor_data)
+            self.create_subscription(JointState, f"/{s}/joint_states", self._joints_cb(s),
+                                     qos_profile_sensor_data)
+        for s in self.margins:
+            self.create_subscription(Stability, f"/{s}/stability", self._margin_cb(s), 10)
+        self.create_subscription(ModeState, "/mode_state", self._mode_cb, LATCHED)
         self.set_gait = self.create_client(SetGait, "/set_gait")
+        self.set_mode = self.create_client(SetMode, "/set_mode")
+        self.align = self.create_client(Trigger, "/sim/align_snakes")
+
+    def now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
 
     def _pose_cb(self, snake):
         def cb(msg: PoseStamped):
             p = msg.pose.position
             self.poses[snake] = np.array([p.x, p.y, p.z])
-
         return cb
 
-    def now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+    def _joints_cb(self, snake):
+        names = model.joint_names(snake)
 
-    def spin_until(self, cond, timeout: float, what: str) -> None:
+        def cb(msg: JointState):
+            pos = dict(zip(msg.name, msg.position))
+            if all(n in pos for n in names):
+                self.joints[snake].append((self.now(), [pos[n] for n in names]))
+        return cb
+
+    def _margin_cb(self, key):
+        def cb(msg: Stability):
+            if math.isfinite(msg.margin):
+                self.margins[key].append((self.now(), msg.margin, msg.stance))
+        return cb
+
+    def _mode_cb(self, msg: ModeState):
+        self.mode = msg
+
+    def modes(self) -> dict:
+        return dict(zip(self.mode.snakes, self.mode.modes)) if self.mode else {}
+
+    def spin_until(self, cond, timeout: float, what: str, proc=None) -> None:
+        """Spin until ``cond()``; fail after ``timeout`` wall s, or sooner if sim time
+        stands still for STALL s (a slow machine only makes it take longer)."""
         deadline = time.monotonic() + timeout
+        last_sim, last_move = self.now(), time.monotonic()
         while not cond():
-            if time.monotonic() > deadline:
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(f"bringup exited with code {proc.returncode}")
+            now = time.monotonic()
+            if self.now() != last_sim:
+                last_sim, last_move = self.now(), now
+            elif now - last_move > STALL:
+                raise TimeoutError(f"sim time stood still for {STALL:.0f} s waiting for {what}")
+            if now > deadline:
                 raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
-            rclpy.spin_once(self, timeout_sec=0.05)
+            rclpy.spin_once(self, timeout_sec=0.02)
 
-    def call_set_gait(self, snake: str, gait: str, speed: float = 1.0) -> None:
-        req = SetGait.Request(snake=snake, gait=gait, speed=speed)
-        fut = self.set_gait.call_async(req)
-        self.spin_until(fut.done, 10.0, f"/set_gait {snake} {gait}")
-        res = fut.result()
-        if not res.success:
-            raise RuntimeError(f"/set_gait {snake} {gait} refused: {res.message}")
+    def call(self, client, req, what: str):
+        fut = client.call_async(req)
+        self.spin_until(fut.done, 30.0, what)
+        return fut.result()
 
 
 def start_bringup(shm_key: int, rtf: float, frames: pathlib.Path, fps: float) -> subprocess.Popen:
@@ -90,49 +169,178 @@ def stop_bringup(proc: subprocess.Popen) -> int:
     return proc.returncode
 
 
-def run(out: pathlib.Path, fps: float, rtf: float, phases=PHASES) -> dict:
+def play(node: MissionClient, step: Step, proc) -> dict:
+    """Run one step; return its metrics (raises RuntimeError / TimeoutError on failure)."""
+    t0 = node.now()
+    start = {s: node.poses[s].copy() for s in SNAKES}
+    out: dict = {"step": step.name, "start_s": round(t0, 2)}
+    if step.kind == "gait":
+        for s in step.snakes:
+            r = node.call(node.set_gait, SetGait.Request(snake=s, gait=step.arg, speed=1.0),
+                          f"/set_gait {s} {step.arg}")
+            if not r.success:
+                raise RuntimeError(f"/set_gait {s} {step.arg} refused: {r.message}")
+        node.spin_until(lambda: node.now() - t0 >= step.seconds or any(
+            m == "fault" for m in node.modes().values()),
+            step.seconds * WALL_PER_SIM + 60, f"{step.arg} for {step.seconds:.0f} s", proc)
+        for s in step.snakes:
+            node.call(node.set_gait, SetGait.Request(snake=s, gait="stop", speed=1.0),
+                      f"/set_gait {s} stop")
+        if any(m == "fault" for m in node.modes().values()):
+            raise RuntimeError(f"fault during {step.arg}: {node.mode.last_result}")
+    elif step.kind == "mode":
+        before = node.mode.last_result if node.mode else ""
+        r = node.call(node.set_mode, SetMode.Request(mode=step.arg, snakes=[]),
+                      f"/set_mode {step.arg}")
+        if not r.accepted:
+            raise RuntimeError(f"/set_mode {step.arg} refused: {r.message}")
+        if not r.message.startswith("already"):  # a transition runs: wait for its result
+            node.spin_until(lambda: node.mode is not None and not node.mode.transition
+                            and node.mode.last_result != before,
+                            60 * WALL_PER_SIM + 60, f"mode {step.arg}", proc)
+        if set(node.modes().values()) != {step.arg}:
+            raise RuntimeError(f"/set_mode {step.arg}: {node.mode.last_result}")
+        out["result"] = node.mode.last_result
+    elif step.kind == "align":
+        r = node.call(node.align, Trigger.Request(), "/sim/align_snakes")
+        if not r.success:
+            raise RuntimeError(f"/sim/align_snakes: {r.message}")
+        node.spin_until(lambda: node.now() - t0 > 1.0, 60, "the snakes to settle", proc)
+    out["sim_s"] = round(node.now() - t0, 2)
+    for s in SNAKES:
+        d = node.poses[s] - start[s]
+        out[f"{s}_moved_m"] = round(float(math.hypot(d[0], d[1])), 3)
+    lows = [m for key in node.margins for (t, m, _) in node.margins[key] if t >= t0]
+    if lows:
+        out["min_margin_mm"] = round(1000 * min(lows), 1)
+    return out
+
+
+def run(out: pathlib.Path, fps: float, rtf: float, mission=MISSION) -> dict:
     frames = out / "frames"
     shutil.rmtree(frames, ignore_errors=True)
     frames.mkdir(parents=True)
     shm_key = random.randint(20000, 60000)
     proc = start_bringup(shm_key, rtf, frames.resolve(), fps)
     rclpy.init()
-    node = DemoClient()
-    summary: dict = {"phases": []}
+    node = MissionClient()
+    summary: dict = {"real_time_factor": rtf, "steps": [], "ok": False}
     try:
-        node.spin_until(lambda: all(s in node.poses for s in SNAKES) and
-                        node.set_gait.service_is_ready(), 60.0, "the sim and the gait node")
-        for gait, duration in phases:
-            start = {s: node.poses[s].copy() for s in SNAKES}
-            for s in SNAKES:
-                node.call_set_gait(s, gait)
-            t0 = node.now()
-            print(f"[demo] {gait}: both snakes for {duration:.0f} s of sim time", flush=True)
-            while node.now() - t0 < duration:
-                if proc.poll() is not None:
-                    raise RuntimeError(f"bringup exited with code {proc.returncode}")
-                rclpy.spin_once(node, timeout_sec=0.02)
-            for s in SNAKES:
-                node.call_set_gait(s, "stop")
-            phase = {"gait": gait, "sim_seconds": duration}
-            for s in SNAKES:
-                d = node.poses[s] - start[s]
-                phase[s] = {"dx_m": float(d[0]), "dy_m": float(d[1]),
-                            "distance_m": float(math.hypot(d[0], d[1]))}
-                print(f"[demo] {gait}: {s} moved dx={d[0]:+.3f} m dy={d[1]:+.3f} m "
-                      f"({math.hypot(d[0], d[1]):.3f} m)", flush=True)
-            summary["phases"].append(phase)
+        node.spin_until(lambda: all(s in node.poses for s in SNAKES) and node.mode is not None
+                        and node.set_gait.service_is_ready()
+                        and node.set_mode.service_is_ready(), 90.0, "the suite", proc)
+        for i, step in enumerate(mission, 1):
+            print(f"[demo] step {i}/{len(mission)}: {step.name} ...", flush=True)
+            wall = time.monotonic()
+            try:
+                m = play(node, step, proc)
+            except (RuntimeError, TimeoutError) as e:
+                summary["steps"].append({"step": step.name, "failed": str(e)})
+                summary["failure"] = f"step {i} ({step.name}): {e}"
+                raise
+            m["wall_s"] = round(time.monotonic() - wall, 1)
+            summary["steps"].append(m)
+            moved = ", ".join(f"{s} {m[f'{s}_moved_m']:.3f} m" for s in SNAKES)
+            print(f"[demo] step {i}/{len(mission)}: {step.name} done in {m['sim_s']:.1f} s "
+                  f"sim ({moved})", flush=True)
+        summary["ok"] = True
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
         code = stop_bringup(proc)
+        write_outputs(out, frames, fps, node, summary, mission)
     if code not in (0, None):
         raise RuntimeError(f"bringup exited with code {code}")
-    n = write_gif(out / "demo.gif", frames, fps)
-    summary["gif"] = str(out / "demo.gif")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"[demo] wrote {out / 'demo.gif'} ({n} frames) and {out / 'summary.json'}")
     return summary
+
+
+def _spans(summary: dict) -> list[tuple[str, float, float]]:
+    steps = [s for s in summary["steps"] if "start_s" in s]
+    return [(s["step"], s["start_s"], s["start_s"] + s.get("sim_s", 0.0)) for s in steps]
+
+
+def write_outputs(out: pathlib.Path, frames: pathlib.Path, fps: float, node: MissionClient,
+                  summary: dict, mission) -> None:
+    try:
+        n = write_gif(out / "demo.gif", frames, fps)
+        summary["gif"] = {"path": str(out / "demo.gif"), "frames": n}
+    except RuntimeError as e:
+        summary["gif"] = {"error": str(e)}
+    summary["plots"] = write_plots(out, node, _spans(summary))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.md").write_text(markdown(summary))
+    print(f"[demo] wrote {out}/: demo.gif, {', '.join(summary['plots'])}, summary.json, "
+          f"summary.md", flush=True)
+
+
+def markdown(summary: dict) -> str:
+    cols = ["step", "sim_s", "wall_s", "snake_a_moved_m", "snake_b_moved_m", "min_margin_mm",
+            "result"]
+    lines = ["# ReQuBiS mission (simulation)", "",
+             f"Real-time factor {summary['real_time_factor']}; "
+             f"{'completed' if summary['ok'] else 'FAILED: ' + summary.get('failure', '')}", "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for s in summary["steps"]:
+        row = [str(s.get(c, s.get("failed", "") if c == "result" else "")) for c in cols]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_plots(out: pathlib.Path, node: MissionClient, spans) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    by_name = {name: (a, b) for name, a, b in spans}
+
+    def joint_plot(fname, title, span, joints, labels):
+        if span is None or not node.joints[SNAKES[0]]:
+            return
+        t = np.array([x[0] for x in node.joints[SNAKES[0]]])
+        q = np.degrees(np.array([x[1] for x in node.joints[SNAKES[0]]]))
+        sel = (t >= span[0]) & (t <= span[1])
+        if sel.sum() < 2:
+            return
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        for j, label in zip(joints, labels):
+            ax.plot(t[sel] - span[0], q[sel, j], label=label)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("joint angle (deg)")
+        ax.set_title(title)
+        ax.legend(loc="upper right", fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
+        written.append(fname)
+
+    joint_plot("quadruped_leg.png", "Quadruped walking: leg 1 (snake_a joints 0-2)",
+               by_name.get("walk as a quadruped"), (0, 1, 2),
+               ("ankle (joint_0)", "knee (joint_1)", "hip (joint_2)"))
+    joint_plot("biped_leg.png", "Biped walking: the joints of one leg (snake_a)",
+               by_name.get("walk as two bipeds"), (0, 1, 2, 3),
+               ("ankle (joint_0)", "knee (joint_1)", "hip yaw (joint_2)", "centre (joint_3)"))
+    if any(node.margins.values()):
+        fig, ax = plt.subplots(figsize=(10, 3.5))
+        for key, vals in node.margins.items():
+            if vals:
+                ax.plot([v[0] for v in vals], [1000 * v[1] for v in vals], label=key, lw=1)
+        for i, (name, a, b) in enumerate(spans):
+            ax.axvspan(a, b, color=f"C{i % 10}", alpha=0.08)
+            ax.text((a + b) / 2, 1.0, name, transform=ax.get_xaxis_transform(), ha="center",
+                    va="top", fontsize=7, rotation=90)
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set_xlabel("sim time (s)")
+        ax.set_ylabel("static stability margin (mm)")
+        ax.set_title("The model's static stability margin over the mission")
+        ax.legend(loc="lower right", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "stability_margin.png", dpi=110)
+        plt.close(fig)
+        written.append("stability_margin.png")
+    return written
 
 
 def write_gif(path: pathlib.Path, frames: pathlib.Path, fps: float) -> int:
@@ -151,16 +359,17 @@ def write_gif(path: pathlib.Path, frames: pathlib.Path, fps: float) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", default="output/demo", help="output folder (default output/demo)")
-    ap.add_argument("--fps", type=float, default=5.0, help="GIF frames per sim second")
+    ap.add_argument("--fps", type=float, default=4.0, help="GIF frames per sim second")
     ap.add_argument("--real-time-factor", type=float, default=0.3,
                     help="sim pacing (1 = real time, 0 = as fast as possible); default 0.3, "
                          "at which a 2-core machine keeps every node's control rate")
     args = ap.parse_args(argv)
     try:
-        run(pathlib.Path(args.out), args.fps, args.real_time_factor)
+        s = run(pathlib.Path(args.out), args.fps, args.real_time_factor)
     except (RuntimeError, TimeoutError) as e:
         print(f"[demo] failed: {e}", file=sys.stderr)
         return 1
+    print(f"[demo] mission complete: {len(s['steps'])} steps", flush=True)
     return 0
 
 

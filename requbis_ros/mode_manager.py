@@ -157,6 +157,7 @@ class _Run:
     seq: kf.KeyframeSequence | None = None
     seq_start: float | None = None  # node clock s at which the keyframes start
     check: object = None  # concurrent.futures.Future of the sequence's model check
+    stop_by: float | None = None  # node clock s by which the gaits must have stopped
     targets: dict = field(default_factory=dict)  # snake -> last keyframe q
 
     def describe(self) -> str:
@@ -329,6 +330,7 @@ class ModeManager(Node):
 
     def _start_step(self, run: _Run, step: mg.Step) -> None:
         run.futures, run.deadline = [], time.monotonic() + self.p["service_timeout"]
+        run.stop_by = None
         if step.kind == "stop_gait":
             if self._gait_client.service_is_ready():
                 run.futures = [self._gait_client.call_async(SetGait.Request(
@@ -431,12 +433,18 @@ class ModeManager(Node):
                         f"{math.degrees(err[j]):.0f} deg off (blocked, or a servo at its "
                         f"torque limit)")
             return True
-        waiting = not all(f.done() for f in run.futures)
-        if step.kind == "stop_gait" and not waiting:  # legged gaits stop at a double support
-            waiting = any(self.snakes[n].gait not in (None, "stop") for n in step.snakes)
-        if waiting:
+        if not all(f.done() for f in run.futures):
             if time.monotonic() > run.deadline:
-                raise StepFailed(f"{step}: not done within {self.p['service_timeout']:.0f} s")
+                raise StepFailed(f"{step}: no answer within {self.p['service_timeout']:.0f} s")
+            return False
+        if step.kind == "stop_gait" and any(self.snakes[n].gait not in (None, "stop")
+                                            for n in step.snakes):
+            # a legged gait stops at its next double support: seconds of the node clock
+            if run.stop_by is None:
+                run.stop_by = self._now() + self.p["service_timeout"]
+            if self._now() > run.stop_by:
+                raise StepFailed(f"{step}: the gait did not stop within "
+                                 f"{self.p['service_timeout']:.0f} s")
             return False
         for f in run.futures:
             r = f.result()

@@ -255,6 +255,8 @@ def test_snakes_out_of_alignment_are_refused_at_once(robot):
     assert r.accepted, r.message
     robot.wait_modes({"snake_a": "quadruped", "snake_b": "quadruped"})
     assert robot.attach_calls == [("snake_a", True)] and robot.mode_state().attached
+    r = robot.request("biped", ["snake_b"])  # not allowed from the present state
+    assert not r.accepted and "biped is not allowed from quadruped" in r.message, r.message
     robot.truth.clear()  # the join held; the fake's ground truth is not a quadruped's
     r = robot.request("snake")
     assert r.accepted and "quadruped->snakes" in r.message
@@ -286,10 +288,14 @@ def test_a_driver_fault_mid_transition_holds_and_recovers(robot):
     assert "snake->biped failed: driver fault on snake_a" in m.last_result
     assert "overload" in m.last_result
     assert robot.modes()["snake_b"] == "snake"  # the other agent is unaffected
-    held = robot.traj["snake_a"].last  # the node holds the pose it had
-    assert len(held.points) == 1
-    assert np.abs(np.array(held.points[0].positions) - robot.q["snake_a"]).max() < 0.05
-    assert np.abs(robot.q["snake_a"] - STAND).max() > 0.3  # it stopped before the end
+    # the node holds the pose it last read: a one-point trajectory, which the joints reach
+    robot.run_until(lambda: len(robot.traj["snake_a"].last.points) == 1, 10, "the hold")
+    held = np.array(robot.traj["snake_a"].last.points[0].positions)
+    robot.run_until(lambda: np.abs(robot.q["snake_a"] - held).max() < 1e-9, 10, "held")
+    t0 = robot.t
+    robot.run_until(lambda: robot.t - t0 > 2.0, 10)
+    assert np.abs(robot.q["snake_a"] - held).max() < 1e-9  # and stay there
+    assert np.abs(held - STAND).max() > 0.3  # it stopped before the end
     r = robot.request("biped", ["snake_a"])
     assert not r.accepted and "snake_a is in fault" in r.message and "recover" in r.message
     r = robot.request("snake", ["snake_a"])  # the error is still there: recovery fails
