@@ -10,4 +10,4 @@ mode_manager:
     service_timeout: 10.0      # s (wall) for /set_gait and /<snake>/set_attachment answers
     point_period: 0.05         # s between the points of a keyframe trajectory
     lead_time: 0.1             # s from publishing a trajectory to its start
-    stability_rate: 5.0        # Hz of /<snake>/stability; 0 = off
+    stability_rate: 2.0        # Hz of /<snake>/stability (up to 50 ms of model a snake); 0 = off

@@ -30,7 +30,8 @@ Parameters: ``snakes`` ([snake_a, snake_b]), ``initial_mode`` (snake), ``settle_
 (0.5 s after a keyframe sequence), ``tracking_tolerance_deg`` (10), ``fall_tilt_deg`` (45),
 ``joint_state_timeout`` (1.0 s, node and wall clock), ``service_timeout`` (10 s, wall),
 ``point_period`` (0.05 s between trajectory points), ``lead_time`` (0.1 s from the
-publication to the trajectory's start), ``stability_rate`` (5 Hz, 0 = off),
+publication to the trajectory's start), ``stability_rate`` (2 Hz, 0 = off; the model
+costs up to 50 ms a snake),
 ``keyframe_dir`` ('' = the installed share/requbis_ros/config/keyframes, else the
 repository's), and the standard ``use_sim_time``.
 """
@@ -69,6 +70,7 @@ from requbis_ros.nodes import as_number
 NODE_NAME = "mode_manager"
 DIAG_ERROR = 2
 ALIGN_POSITION, ALIGN_ANGLE = 0.005, math.radians(3.0)  # before attaching (the paper: 5 mm)
+STANCE_GAP = 0.005  # m a stance foot may be off the floor by the model (servo sag)
 FALL_PERIOD = 0.2  # s (wall) between two fall checks of a snake: the model costs ~6 ms
 # the stance a snake rests in, per mode: where a sequence starts, what stability evaluates
 MODE_STANCES = {"snake": ("lying",), "biped": ("foot_a", "foot_b", "both_feet"),
@@ -87,7 +89,7 @@ PARAMS = {  # name: (default, number?)
     "service_timeout": (10.0, True),
     "point_period": (0.05, True),
     "lead_time": (0.1, True),
-    "stability_rate": (5.0, True),
+    "stability_rate": (2.0, True),
     "keyframe_dir": ("", False),
 }
 
@@ -572,22 +574,38 @@ class ModeManager(Node):
         return qd.resolve_stance(*qs)
 
     def _publish_stability(self) -> None:
+        """The model's stability of each snake (and of the joined quadruped) for the stance
+        its joint angles rest in. Several stances may fit the measured angles within the
+        model's tolerance (a servo's sag lifts a foot by a millimetre or two); a body on
+        the floor settles on the one that holds it, so the most stable one is published."""
         stamp = self.get_clock().now().to_msg()
         for name, s in self.snakes.items():
             if s.q is None:
                 continue
-            stance, pose = kf.resolve_stance(s.q, MODE_STANCES.get(self.state.mode(name),
-                                                                   MODE_STANCES[mg.FAULT]))
-            if stance == "lying":
-                pose = kf.base_for_stance(s.q, "lying")
-            r = None if pose is None else stab.evaluate(model.centre_of_mass(s.q, pose.base),
-                                                        pose.contacts)
-            s.stability_pub.publish(_stability_msg(stamp, f"{name}_support", stance, r))
+            best = (None, None)
+            for stance in MODE_STANCES.get(self.state.mode(name), MODE_STANCES[mg.FAULT]):
+                try:
+                    pose = kf.base_for_stance(s.q, stance)
+                except ValueError:
+                    continue
+                r = stab.evaluate(model.centre_of_mass(s.q, pose.base), pose.contacts)
+                if best[1] is None or r.margin > best[1].margin:
+                    best = (stance, r)
+            s.stability_pub.publish(_stability_msg(stamp, f"{name}_support", *best))
         if self._joined():
-            pose = self._quad_pose()
-            self._quad_pub.publish(_stability_msg(
-                stamp, "quadruped_support", pose.stance if pose else None,
-                pose.stability if pose else None))
+            qs = [self.snakes[n].q for n in self.state.snakes]
+            if any(q is None for q in qs):
+                return
+            best = (None, None)
+            for stance in ("four_feet",) + tuple(qd.LIFT_STANCES):
+                try:
+                    pose = qd.base_for_stance(*qs, stance)
+                except (qd.QuadrupedError, ValueError):
+                    continue
+                if pose.gap <= STANCE_GAP and (best[1] is None
+                                               or pose.stability.margin > best[1].margin):
+                    best = (stance, pose.stability)
+            self._quad_pub.publish(_stability_msg(stamp, "quadruped_support", *best))
 
 
 def _stability_msg(stamp, frame: str, stance: str | None, r) -> Stability:
