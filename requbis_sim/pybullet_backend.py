@@ -574,40 +574,49 @@ class SharedMemoryPyBulletBackend(PyBulletBackend):
             self.client_id = connect_shared_memory(self.key, self.timeout, lock=self._lock)
         super().open()
 
-    def _reconnect(self) -> None:
-        """PyBullet drops a shared-memory client whose command waited past COMMAND_TIMEOUT
-        (a sim starved of CPU): connect again, at most every RECONNECT_PERIOD s, and find
-        the body again. Raises BackendError while that fails."""
+    def _reconnect(self, error: BackendError) -> None:
+        """After a failed call: PyBullet drops a shared-memory client whose command waited
+        past COMMAND_TIMEOUT (a sim starved of CPU), and the sim may restart. If the client
+        is gone, connect again (at most every RECONNECT_PERIOD s) and find the body again;
+        re-raises ``error`` (or the reason the reconnection failed) meanwhile."""
+        if self.client_id is not None:
+            try:
+                with self._lock:
+                    if p.isConnected(physicsClientId=self.client_id):
+                        raise error  # connected: a real failure of that call
+            except p.error:
+                pass
         now = time.monotonic()
         if now - self._reconnect_tried < RECONNECT_PERIOD:
-            raise BackendError(f"lost the simulation (PyBullet dropped the client); "
-                               f"reconnecting every {RECONNECT_PERIOD:g} s")
+            raise error
         self._reconnect_tried = now
         cid, self.client_id = self.client_id, None
-        try:
-            with self._lock:
-                p.disconnect(physicsClientId=cid)
-        except Exception:  # noqa: BLE001 - it is gone already
-            pass
+        if cid is not None:
+            try:
+                with self._lock:
+                    p.disconnect(physicsClientId=cid)
+            except Exception:  # noqa: BLE001 - it is gone already
+                pass
         self.client_id = connect_shared_memory(self.key, 0.0, lock=self._lock)
         super().open()
 
-    def _connected(self) -> bool:
-        try:
-            with self._lock:
-                return bool(p.isConnected(physicsClientId=self.client_id))
-        except p.error:
-            return False
-
     def read(self) -> JointReading:
-        if self.client_id is not None and not self._connected():
-            self._reconnect()
-        return super().read()
+        try:
+            if self.client_id is None:
+                raise BackendError("lost the simulation (no shared-memory client)")
+            return super().read()
+        except BackendError as e:
+            self._reconnect(e)
+            return super().read()
 
     def write(self, positions) -> None:
-        if self.client_id is not None and not self._connected():
-            self._reconnect()
-        super().write(positions)
+        try:
+            if self.client_id is None:
+                raise BackendError("lost the simulation (no shared-memory client)")
+            super().write(positions)
+        except BackendError as e:
+            self._reconnect(e)
+            super().write(positions)
 
     def close(self) -> None:
         super().close()
