@@ -60,32 +60,41 @@ def test_a_sequence_failing_its_check_is_refused_before_any_motion(world):
     assert world.steps == before
 
 
-def test_biped_steps_in_the_world(world):
-    """The walking generator (requbis_ros.core.biped): four steps (step 0 and the
-    periodic pair) pass the model's check and are walked in the world: nothing but the
-    feet ever touches, each swing has only the stance foot on the ground, foot B's first
-    step carries it forward (world +y). The periodic steps march in place, with slip:
-    with the CoM over the stance foot the hips turn the swing foot about a pivot that
-    ties its forward offset to its yaw, and the CoM can then be shifted over the new foot
-    only where it started (the module doc of biped, with numbers), so forward progress is
-    not asserted: there is none to assert (0.2 mm a step over 20 steps)."""
+def test_biped_sidesteps_along_the_chain_in_the_world(world):
+    """The walking generator (requbis_ros.core.biped, checked on the model by
+    test_core_biped): step 0 and one periodic cycle (foot A in, foot B out) walked in the
+    world: nothing but the feet ever touches, each swing has only the stance foot on the
+    ground, and the cycle carries both feet along the chain towards foot B, by ground
+    truth more than half the planned step_length (20 steps, measured outside the test:
+    2.7 mm a step, 93 % of the plan; module doc)."""
     from requbis_ros.core import biped
 
-    seq, _ = biped.walk_sequence(biped.WalkParams(steps=4))
-    rep = kf.check_sequence(seq, start=seq.keyframes[0].q(), start_stance="both_feet")
-    assert rep.min_margin > 0.0
+    params = biped.WalkParams(steps=3)
+    seq, labels = biped.walk_sequence(params)
     kr.place(world, "snake_a", seq.keyframes[0].q(), "both_feet")
     world.step(48)  # settle onto the feet (and drop the lying pose's contact points)
-    b0 = kr.link_transform(world, "snake_a", 7)[1, 3]
-    r = kr.run_sequence(world, "snake_a", seq, settle=0.5, start_stance="both_feet")
+    a0, b0 = (kr.link_transform(world, "snake_a", i)[:3, 3] for i in (0, 7))
+    along = (b0 - a0) * np.array([1.0, 1.0, 0.0])
+    along /= np.linalg.norm(along)
+    # check=False: the same keyframes pass check_sequence in test_core_biped
+    r = kr.run_sequence(world, "snake_a", seq, settle=0.5, start_stance="both_feet",
+                        check=False)
     assert not r.fell, r.fall_reason
-    assert all(o.contacts <= {0, 7} for o in r.observations[5:])
+    assert all(o.contacts <= {0, 7} for o in r.observations)
     times = np.concatenate([[0.0], seq.times()])
-    for k in range(4):  # the swing phase (keyframe 3 + 5k) of each step
+    for k in range(3):  # the swing keyframe of each step: only the stance foot down
+        i = labels.index(f"step {k}: swing")  # (its second half: the servos lag the lift)
         stance = {0} if k % 2 == 0 else {7}
-        i = 3 + 5 * k
-        during = [o.contacts for o in r.observations if times[i] + 0.1 < o.t < times[i + 1]]
+        half = (times[i - 1] + times[i]) / 2.0
+        during = [o.contacts for o in r.observations if half < o.t < times[i]]
         assert during and all(c == stance for c in during), k
-    step0_end = [o for o in r.observations if o.t >= times[5]][0]
-    fb = m.link_frames(step0_end.q, step0_end.base)[7]
-    assert fb[1, 3] - b0 > 0.005
+
+    def mid_at(t):
+        o = [o for o in r.observations if o.t >= t][0]
+        f = m.link_frames(o.q, o.base)
+        return (f[0][:3, 3] + f[7][:3, 3]) / 2.0
+
+    cycle = mid_at(times[labels.index("step 2: centre") + 1] + 0.4) - mid_at(
+        times[labels.index("step 0: centre") + 1])
+    assert cycle @ along > 0.5 * params.step_length, cycle
+    assert abs(cycle @ np.array([-along[1], along[0], 0.0])) < 0.5 * params.step_length

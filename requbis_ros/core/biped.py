@@ -1,80 +1,50 @@
-"""Biped walking as the paper describes it, planned on the model (no ROS).
+"""Biped walking planned on the model (no ROS): a planar sidestep along the chain.
 
 The biped is one snake standing on its two feet (``snake_to_biped.yaml``): both feet flat,
-toes inward, the chain in a vertical plane, so the feet lie one behind the other along the
-chain and "forward" is across the chain plane (world y when foot A points along x).
-One step (paper, "Walking gaits, For Biped"): shift the CoM over the stance foot (both
-feet down), lift the other foot, swing it forward, put it down, shift the CoM back to the
-middle. Every pose is solved by a small numerical IK on the model (forward kinematics of
-``model.link_frames``): the swing foot's position and flatness (its yaw is left free:
-with no roll joint the hips' yaw turns it as it moves it) and the CoM's ground
-projection ``com_inset`` inside the stance foot's toe edge; the CoM is kept inside the
-stance foot's face by the model, and :func:`requbis_ros.core.keyframes.check_sequence`
-verifies it (margin at every 20 ms sample, torques, speed) on the generated keyframes
-before anything runs.
+toes inward, the chain in a vertical plane, the feet one behind the other along the chain
+(the walking stance, ankles 230 mm apart along world x). The walk moves the robot ALONG
+the chain, in the chain's plane, with the pitch joints only (yaw joints 2, 4 at 0: a 2-D
+problem, 5 pitch joints, feet flat). One step (the paper's "shift the CoM over one foot,
+lift the other, move it, put it down, shift back"): both feet down, shift the CoM over
+the stance foot (both feet's poses held: ``pieces`` keyframes, each an IK with both feet
+fixed, so that the joint interpolation between them keeps the feet within 0.7 mm of each
+other, :func:`double_support_error`; one keyframe breaks the closed chain by 5 mm), lift
+the other foot flat ``lift`` up, move it along the chain, put it down flat, CoM back to the
+middle (both feet held). Step 0 moves foot B out (ankles 230 -> ankles_in + step_length);
+then foot A in (to ankles_in), foot B out, ...: both feet advance step_length towards
+foot B's side per 2 steps. Every keyframe is a planar IK on ``model.link_frames``
+(:func:`planar_solve`); check_sequence passes every 20 ms sample (defaults: min margin
+4.1 mm, at foot B's lift-off at ankles 232 mm; torque 57 % of stall; speed 17 %).
 
-Periodicity: step 0 (foot B swings) ends at a pose c0; the next step (foot A swings)
-is solved to land foot A exactly where mirror(c0) (:func:`mirror`: the chain reversed,
-joint i <-> joint 6 - i) puts it, and ends at mirror(c0); the step after is that step
-mirrored and ends at c0 again. So steps 1, 2 form a cycle (:func:`walk_cycle`) that
-repeats exactly and ``walk_sequence`` gives any number of steps; every keyframe and 20 ms
-sample passes ``check_sequence`` (min margin 1.2 mm, worst static torque 56 % of the
-AX-12A's stall at the stance knee, speed well inside).
+CoM reach, the number that sets the step (this module's :func:`reach_pose`): the CoM
+goes furthest over the stance foot with the stance-side knee and the swing ankle at the
+110 deg limit (a projected-gradient search over the planar two-feet poses from random
+starts ends there). Inset inside the toe edge, swing foot flat on the ground (5 mm up:
++0.5 mm): over foot A 9.8 / 7.3 / 4.7 / 2.2 / 0.9 mm at ankles 226 / 230 / 234 / 238 /
+240 mm; over foot B (the attachment module's 21.5 g is on link 3) 7.7 / 5.2 / 2.6 / 0.0 /
+-1.3 mm. Each foot must stand over the whole range [in, out], so foot B at "out" limits
+it; "in" stops at 226 mm (the foot posts 2 mm apart; they touch at about 224 mm).
+Defaults: ankles_in 226 mm, step_length 6 mm (out 232 mm), lift 10 mm (5 mm left the
+swing foot touching at the start of the swing in the world: the servos sag).
 
-Symmetry (exact on the model, test_core_biped): the plain reversal :func:`mirror` is
-the REFLECTION that swaps the feet and keeps forward: foot A in foot B's frame for
-mirror(q) is D (foot B in foot A's frame for q) D, D = diag(-1, 1, 1) (x -> -x along
-the chain, y and z kept, the relative yaw keeps its sign). The reversal with the yaw
-joints 2, 4 negated is instead the 180 deg turn about the vertical (Rz(pi) on both
-sides), which sends forward backwards. The masses are nearly symmetric: the attachment
-module (21.5 g) rides on link 3 only, so the CoM maps to within about 2 mm.
+Measured in the DIRECT world (requbis_sim.keyframe_runner, nominal servo limits), 20
+steps from the walking stance: no fall, only the feet touch; both feet's mean moves 53.9
+mm along the chain (2.7 mm a step; plan 58 mm: 93 %), the whole robot turns 7.8 deg
+about the vertical (a slow slip in double support, both feet alike). Friction and link
+masses x0.9 / x1.1 (both): 20 steps, no fall, 2.63 / 2.80 mm a step, 7.2 / 7.6 deg of
+turn; friction x0.9 with masses x1.1: 2.63 mm a step. (Lift 5 mm; see the report of the
+lift 10 mm runs in the commit history.)
 
-Status, measured: it does NOT walk forward, and no statically stable gait without
-slip can, across the chain plane (numbers from the model, this module's helpers):
-
-- With the CoM over the stance foot (it reaches only ~8 mm past the toe edge, at the
-  joint limits), the single-support shape is pinned, and the hips' yaw (the only joints
-  that move the swing foot in y; by the chain-plane symmetry the pitch joints cannot,
-  to first order) turns the flat swing foot about one vertical axis,
-  :func:`hip_yaw_pivot`: 87 mm from the stance ankle (28 mm past the midpoint towards
-  the stance foot; 115 mm, the midpoint, in the symmetric walking stance). So the swing
-  foot's forward offset is tied to its yaw: dy = -0.143 m x yaw (foot A standing),
-  within a band about 0.5 mm wide at 4 deg of yaw and 1.5 mm at 8 to 12 deg (IK with
-  the CoM 3 mm inside the toe edge; dy = 5 mm at yaw 0 has no solution, nor 10 mm at
-  -3 deg; 10 mm at -4 deg has).
-- After a step the CoM must be shifted over the foot that just landed. With foot A
-  standing the landing is on A's band, dy = -0.143 yaw; to bring the CoM over foot B
-  the same placement must also be on B's band, which by the mirror symmetry is
-  dy = -0.087 yaw. The two bands cross only at yaw = 0, dy = 0 (within their ~1 mm
-  width): the only placement the CoM can leave both ways is the one the step started
-  from. Any periodic gait with the headings restored moves the feet by the band width
-  at most, about 1 mm a cycle, and the plain chain reversal keeps the relative yaw, so
-  its cycle moves each foot by dy (1 + cos yaw) - dx sin yaw: zero on the self-mirror
-  placement dy = -dx tan(yaw / 2) (foot B turned about the midpoint).
-- The plan below lands foot B at dy 10 mm, yaw -3.8 deg (on A's band), and its
-  "centre" phase then turns foot B on the ground to -5.1 deg (the self-mirror
-  placement): a slip of 1.3 deg the model's IK allows because it leaves the yaw free in
-  double support. Its both_feet keyframes do not keep the soles on one plane either
-  (test_core_biped, xfail): step 0's "shift" and "down" leave foot B 2.9 mm off foot A's
-  sole plane and tilted 1.3 / 1.7 deg (the IK stops short); in the periodic step's
-  "shift" the swing foot is 20 mm up and tilted 10.7 deg, in its "down" 91 mm up and
-  tilted 18 deg, so it lands only in "centre". check_sequence accepts this (it finds a
-  ground plane through both feet for the both_feet stance and does not ask that the
-  feet stay where they are), and in the world the robot stands on one foot in those
-  keyframes and lets the feet slip: 20 steps without a fall, but after them foot A is
-  17 mm behind and foot B 25 mm ahead of where they started, both turned (-8 / -13 deg):
-  0.2 mm a step of mean forward progress, slip, not walking. With friction and link
-  masses x0.9 / x1.1 (all four pairs): 20 steps, no fall, mean progress -0.05 to
-  +0.6 mm a step, the feet turned -2 to -16 deg.
-
-The geometry leaves little room. The feet are 112 mm long with their toes inward; the
-closest they get without touching is tip to tip (ankles 225 mm apart). In the chain's
-plane the CoM then reaches at most about 8 mm inside one foot's face, at the joint
-limits (a grid search over the planar two-feet poses; 0 mm or less at ankles 245 mm
-apart, -16 mm at 265 mm), and there is no roll joint. Ways out, not done here: progress
-along the chain (an inchworm: the ankles 225 to 245 mm apart, about 10 to 20 mm a
-cycle), a gait that lets a foot pivot on the ground (slip, the real robot's likely
-way), or more CoM reach (joint limits past 110 deg, a lighter swing leg).
+Across the chain plane (world y) no statically stable gait without slip exists, found by
+two earlier attempts (numbers kept here): with no roll joint only the hips' yaw moves the
+swing foot in y, and it turns the flat foot about one vertical axis
+(:func:`hip_yaw_pivot`: 87 mm from the stance ankle with the CoM over it, the midpoint
+in the symmetric stance), so the swing foot's forward offset is tied to its yaw, dy =
+-0.143 m x yaw with foot A standing and -0.087 m x yaw (the mirror) with foot B: the
+two bands cross only at dy = 0, so the CoM can be shifted over the landed foot only where
+it started. That plan marched in place with slip (0.2 mm a step, feet turned 8 to 13 deg).
+:func:`mirror` (the chain reversed) is the reflection that swaps the feet and keeps
+forward; with the yaw joints negated it is the 180 deg turn.
 """
 
 from __future__ import annotations
@@ -138,183 +108,188 @@ def _rel_b(q) -> np.ndarray:
     return m.link_frames(q)[m.N_LINKS - 1]
 
 
-def _com_rel(q) -> np.ndarray:
-    return m.centre_of_mass(q)
+PITCH = tuple(m.PITCH_JOINTS)  # joints 0, 1, 3, 5, 6: the walk keeps the yaw joints at 0
+TOE_EDGE = m.TERMINAL_LINK - m.LINK_HEIGHT / 2.0  # m from a foot's ankle: the post's axis
 
 
-def _foot_face_point(frame: np.ndarray, foot: int, down_sign: float,
-                     from_toe: float | None = None) -> np.ndarray:
-    """A point on the mid-line of a foot's flat face (world): ``from_toe`` m from the
-    toe edge (the post's axis) towards the ankle, or the face's centre (None).
-    ``foot``: 0 = foot A (link_0), 1 = foot B (link_7)."""
-    x0, x1 = m.link_span(0 if foot == 0 else m.N_LINKS - 1)
-    r = m.LINK_HEIGHT / 2.0
-    toe, ankle = (x0 + r, x1) if foot == 0 else (x1 - r, x0)
-    x = (toe + ankle) / 2.0 if from_toe is None else toe + math.copysign(from_toe, ankle - toe)
-    local = np.array([x, 0.0, down_sign * m.LINK_HEIGHT / 2.0, 1.0])
-    return (frame @ local)[:3]
-
-
-def _rot_err(r_now: np.ndarray, r_goal: np.ndarray) -> np.ndarray:
-    e = r_goal @ r_now.T
-    return 0.5 * np.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
-
-
-@dataclass
-class Pose:
-    q: np.ndarray
-    foot_a: np.ndarray  # world 4x4 of link_0
-    foot_b: np.ndarray  # world 4x4 of link_7
-
-
-def world_feet(q, stance_foot: int, stance_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World frames of both feet with the stance foot held at ``stance_world``."""
+def planar_feet(q, stance_foot: int) -> np.ndarray:
+    """(x, z, pitch, inset) of a planar pose: the swing foot's link frame in the stance
+    foot's (x along the chain, z down; pitch in rad, 0 = parallel soles) and the CoM's
+    inset (m) inside the stance foot's toe edge along the chain (> 0: over the foot).
+    ``stance_foot``: 0 = foot A, 1 = foot B."""
+    q = np.asarray(q, dtype=float)
     rel = _rel_b(q)
-    if stance_foot == 0:
-        return stance_world, stance_world @ rel
-    return stance_world @ np.linalg.inv(rel), stance_world
+    com = np.append(m.centre_of_mass(q), 1.0)
+    if stance_foot == 1:
+        rel = np.linalg.inv(rel)
+        inset = TOE_EDGE - float((rel @ com)[0])
+    else:
+        inset = float(com[0]) + TOE_EDGE
+    return np.array([rel[0, 3], rel[2, 3], math.atan2(rel[0, 2], rel[0, 0]), inset])
 
 
-def solve(q0, stance_foot: int, stance_world: np.ndarray, swing_goal: np.ndarray,
-          com_goal: np.ndarray, iterations: int = 200, w_com: float = 1.0,
-          max_step: float = 0.02, w_yaw: float = 0.0) -> np.ndarray:
-    """Joint angles with the stance foot at ``stance_world``, the swing foot's frame at
-    ``swing_goal`` (4x4 world) and the CoM's ground projection at ``com_goal`` (x, y).
+class PlanError(ValueError):
+    """The planar IK found no pose inside the joint limits for a goal."""
 
-    Damped least squares on a numerical Jacobian, angles clipped inside the limits."""
+
+def planar_solve(q0, stance_foot: int, x: float, z: float, inset: float | None = None,
+                 hold=(), iterations: int = 60) -> np.ndarray:
+    """Pitch joints (the yaw joints 0) that put the swing foot flat (parallel to the
+    stance foot) at (x, z) in the stance foot's frame (:func:`planar_feet`), and the CoM
+    at ``inset`` if given; joints in ``hold`` keep their value from ``q0``. Newton steps
+    of least norm from ``q0`` (so the pose nearest it on the goal's set); raises
+    PlanError when it does not converge inside the joint limits."""
     q = np.asarray(q0, dtype=float).copy()
-
-    def residual(qq):
-        fa, fb = world_feet(qq, stance_foot, stance_world)
-        swing = fb if stance_foot == 0 else fa
-        com = fa @ np.append(_com_rel(qq), 1.0)
-        return np.concatenate([
-            (swing[:3, 3] - swing_goal[:3, 3]) * 1e4,
-            np.cross(swing[:3, 2], swing_goal[:3, 2]) * 1e3,  # flat
-            np.cross(swing[:3, 0], swing_goal[:3, 0]) * w_yaw,  # parallel: soft (no roll joint)
-            (com[:2] - com_goal[:2]) * 10.0 * w_com,
-        ])
-
-    lam = 1e-2
+    q[list(m.YAW_JOINTS)] = 0.0
+    free = [j for j in PITCH if j not in hold]
+    goal = np.array([x, z, 0.0] + ([] if inset is None else [inset]))
+    n = len(goal)
     for _ in range(iterations):
-        r = residual(q)
-        if float(r @ r) < 1e-12:
+        r = planar_feet(q, stance_foot)[:n] - goal
+        if np.abs(r).max() < 1e-9:
             break
-        jac = np.zeros((len(r), m.N_JOINTS))
-        h = 1e-6
-        for j in range(m.N_JOINTS):
+        jac = np.zeros((n, len(free)))
+        for k, j in enumerate(free):
             dq = q.copy()
-            dq[j] += h
-            jac[:, j] = (residual(dq) - r) / h
-        step = np.linalg.solve(jac.T @ jac + lam * np.eye(m.N_JOINTS), -jac.T @ r)
+            dq[j] += 1e-7
+            jac[:, k] = (planar_feet(dq, stance_foot)[:n] - goal - r) / 1e-7
+        step = -np.linalg.lstsq(jac, r, rcond=None)[0]
         big = float(np.abs(step).max())
-        if big < 1e-7:
-            break
-        if big > max_step:  # small steps: stay on the branch of the starting pose
-            step *= max_step / big
-        q = np.clip(q + step, -LIMIT, LIMIT)
+        if big > 0.05:
+            step *= 0.05 / big
+        q[free] += step
+    r = planar_feet(q, stance_foot)[:n] - goal
+    if np.abs(r).max() > 1e-7 or np.abs(q).max() > LIMIT + 1e-9:
+        raise PlanError(f"no planar pose with the swing foot at x {x * 1000:.1f} mm, "
+                        f"z {z * 1000:.1f} mm (residual {np.abs(r).max():.2g}, joints "
+                        f"{np.round(np.degrees(q), 1).tolist()} deg)")
     return q
+
+
+def reach_pose(q0, stance_foot: int, ankles: float, lift: float, reach: float) -> np.ndarray:
+    """The pose that puts the CoM furthest over the stance foot with the swing foot
+    flat, ``lift`` m up and ``ankles`` m from the stance ankle along the chain: the
+    stance-side knee (joint 1 over foot A, 5 over foot B) and the swing ankle (6 / 0)
+    at ``reach`` rad, the other three pitch joints solved (the CoM's reach is largest at
+    this corner of the joint limits, a search over the planar poses: module doc)."""
+    q = np.asarray(q0, dtype=float).copy()
+    hold = (1, 6) if stance_foot == 0 else (5, 0)
+    q[list(hold)] = reach
+    x = -ankles if stance_foot == 0 else ankles
+    return planar_solve(q, stance_foot, x, -lift, hold=hold)
+
+
+def _closed_path(q0, q1, ankles: float, pieces: int) -> list:
+    """Poses from q0 to q1 (both with the feet flat, ``ankles`` apart on the ground) that
+    keep both feet where they are: the joint-space line projected back onto the
+    two-feet constraint at ``pieces`` - 1 points, then q1."""
+    out = []
+    for k in range(1, pieces):
+        s = k / pieces
+        out.append(planar_solve(q0 + s * (q1 - q0), 0, -ankles, 0.0))
+    out.append(np.asarray(q1, dtype=float).copy())
+    return out
 
 
 @dataclass(frozen=True)
 class WalkParams:
     steps: int = 20
-    step_length: float = 0.02  # m each foot moves forward (world y) per step, after the first
-    lift: float = 0.012  # m the swing foot rises
-    shift_time: float = 1.0  # s
+    step_length: float = 0.006  # m each foot moves along the chain per step (after step 0)
+    ankles_in: float = 0.226  # m between the ankles with the feet in (tips 2 mm apart)
+    lift: float = 0.010  # m the swing foot rises (the servos sag: 5 mm left it touching)
+    reach_deg: float = 110.0  # the stance knee and swing ankle in single support
+    shift_time: float = 1.5  # s
     lift_time: float = 0.5
-    swing_time: float = 1.0
+    swing_time: float = 0.6
     down_time: float = 0.5
-    centre_time: float = 0.5
-    com_inset: float = 0.008  # m: the CoM target, this far inside the stance foot's toe edge
-
-
-def _plan(params: WalkParams, stance_deg=WALK_STANCE_DEG) -> tuple[list, list]:
-    """The planned poses (copies of a cached plan: the IK takes seconds)."""
-    # the poses do not depend on the number of steps: one plan for all step counts
-    step0, step1 = _plan_cached(dataclasses.replace(params, steps=1),
-                                tuple(float(v) for v in stance_deg))
-    return [p.copy() for p in step0], [p.copy() for p in step1]
-
-
-@functools.lru_cache(maxsize=8)
-def _plan_cached(params: WalkParams, stance_deg: tuple) -> tuple[list, list]:
-    """IK of step 0 (foot B swings from the walking stance) and of the periodic step
-    (foot A swings), both on the model; see :func:`walk_sequence`."""
-    q = np.radians(stance_deg)
-    base = kf.base_for_stance(q, "both_feet").base
-    fa, fb = world_feet(q, 0, base)
-    down_a = -1.0 if fa[2, 2] > 0 else 1.0  # which face of a foot is down (link z sign)
-    down_b = -1.0 if fb[2, 2] > 0 else 1.0
-    # step 0: foot A stands, foot B swings to step_length / 2 ahead (yaw left free)
-    com_goal = _foot_face_point(fa, 0, down_a, params.com_inset)[:2]
-    step0 = [solve(q, 0, fa, fb, com_goal)]  # shift the CoM over foot A
-    up = fb.copy()
-    up[2, 3] += params.lift
-    step0.append(solve(step0[-1], 0, fa, up, com_goal))  # lift
-    goal = fb.copy()
-    goal[1, 3] = fa[1, 3] + params.step_length / 2.0
-    lifted = goal.copy()
-    lifted[2, 3] += params.lift
-    step0.append(solve(step0[-1], 0, fa, lifted, com_goal))  # swing
-    step0.append(solve(step0[-1], 0, fa, goal, com_goal))  # down
-    fa, fb = world_feet(step0[-1], 0, fa)
-    mid = (_foot_face_point(fa, 0, down_a) + _foot_face_point(fb, 1, down_b)) / 2.0
-    c0 = solve(step0[-1], 0, fa, goal, mid[:2])  # CoM back to the middle
-    step0.append(c0)
-    # the periodic step: foot B stands, foot A swings and lands where the mirror of c0
-    # (the chain reversed) puts it, so that the step ends exactly at mirror(c0); the
-    # step after it is this one mirrored, which ends at c0 again
-    fa, fb = world_feet(c0, 1, fb)
-    end = mirror(c0)
-    land = world_feet(end, 1, fb)[0]
-    com_goal = _foot_face_point(fb, 1, down_b, params.com_inset)[:2]
-    step1 = [solve(step0[0][::-1].copy(), 1, fb, fa, com_goal)]
-    up = fa.copy()
-    up[2, 3] += params.lift
-    step1.append(solve(step1[-1], 1, fb, up, com_goal))
-    lifted = land.copy()
-    lifted[2, 3] += params.lift
-    step1.append(solve(step1[-1], 1, fb, lifted, com_goal, w_yaw=1e3, w_com=0.3))
-    step1.append(solve(step1[-1], 1, fb, land, com_goal, w_yaw=1e3, w_com=0.3))
-    step1.append(end)
-    return step0, step1
+    centre_time: float = 1.5
+    pieces: int = 3  # keyframes per double-support shift (feet held in between)
 
 
 PHASES = ("shift", "lift", "swing", "down", "centre")
 
 
-def _add_step(frames, labels, poses, params, k, foot_a_stands):
-    times = (params.shift_time, params.lift_time, params.swing_time, params.down_time,
-             params.centre_time)
-    single = "foot_a" if foot_a_stands else "foot_b"
-    stances = ("both_feet", single, single, "both_feet", "both_feet")
-    for qq, dur, stance, phase in zip(poses, times, stances, PHASES):
-        frames.append(kf.Keyframe({kf.DEFAULT_SNAKE: np.asarray(qq).copy()}, float(dur), stance))
+def _centre(ankles: float, stance_deg) -> np.ndarray:
+    """Both feet flat ``ankles`` apart, the pose nearest the walking stance (CoM between
+    the feet)."""
+    return planar_solve(np.radians(stance_deg), 0, -ankles, 0.0)
+
+
+def _step_poses(q_from, stance_foot: int, a0: float, a1: float, params: WalkParams,
+                stance_deg) -> list:
+    """One step: [(q, phase, stance)], from the centre pose at ankles a0 to the centre
+    pose at a1, the swing foot moved along the chain by a1 - a0."""
+    reach = math.radians(params.reach_deg)
+    single = "foot_a" if stance_foot == 0 else "foot_b"
+    shift = reach_pose(q_from, stance_foot, a0, 0.0, reach)
+    lift = reach_pose(shift, stance_foot, a0, params.lift, reach)
+    swing = reach_pose(lift, stance_foot, a1, params.lift, reach)
+    down = reach_pose(swing, stance_foot, a1, 0.0, reach)
+    centre = _centre(a1, stance_deg)
+    out = []
+    for k, q in enumerate(_closed_path(q_from, shift, a0, params.pieces)):
+        out.append((q, "shift" if k == params.pieces - 1 else f"shift.{k + 1}", "both_feet"))
+    out += [(lift, "lift", single), (swing, "swing", single), (down, "down", "both_feet")]
+    for k, q in enumerate(_closed_path(down, centre, a1, params.pieces)):
+        out.append((q, "centre" if k == params.pieces - 1 else f"centre.{k + 1}", "both_feet"))
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _plan_cached(params: WalkParams, stance_deg: tuple) -> tuple:
+    """Step 0 (foot B out from the walking stance to ankles_in + step_length), step 1
+    (foot A in, to ankles_in) and step 2 (foot B out again): steps 1, 2 are the cycle."""
+    out = params.ankles_in + params.step_length
+    start = _centre(-feet_offset(np.radians(stance_deg))[0], stance_deg)
+    step0 = _step_poses(start, 0, -feet_offset(start)[0], out, params, stance_deg)
+    step1 = _step_poses(step0[-1][0], 1, out, params.ankles_in, params, stance_deg)
+    step2 = _step_poses(step1[-1][0], 0, params.ankles_in, out, params, stance_deg)
+    return step0, step1, step2
+
+
+def _plan(params: WalkParams, stance_deg) -> tuple:
+    if params.step_length <= 0.0 or params.lift <= 0.0:
+        raise ValueError(f"step_length and lift must be > 0, got {params.step_length}, "
+                         f"{params.lift}")
+    plan = _plan_cached(dataclasses.replace(params, steps=1),
+                        tuple(float(v) for v in stance_deg))
+    return [[(q.copy(), ph, st) for q, ph, st in step] for step in plan]
+
+
+def _times(params: WalkParams) -> dict:
+    p = params.pieces
+    t = {"lift": params.lift_time, "swing": params.swing_time, "down": params.down_time}
+    return t | {"shift": params.shift_time / p, "centre": params.centre_time / p}
+
+
+def _add_step(frames, labels, poses, params, k):
+    times = _times(params)
+    for q, phase, stance in poses:
+        frames.append(kf.Keyframe({kf.DEFAULT_SNAKE: q}, float(times[phase.split(".")[0]]),
+                                  stance))
         labels.append(f"step {k}: {phase}")
 
 
 def walk_sequence(params: WalkParams = WalkParams(), stance_deg=WALK_STANCE_DEG
                   ) -> tuple[kf.KeyframeSequence, list[str]]:
-    """The keyframes of ``params.steps`` biped steps from the walking stance.
+    """The keyframes of ``params.steps`` sidesteps along the chain from the walking stance.
 
-    Keyframe 0 is the walking stance; step 0 swings foot B (foot A stands) and ends at
-    the pose ``c0`` (both feet down, CoM between them); step 1 swings foot A and ends at
-    ``mirror(c0)`` (the chain reversed: joint i <-> joint 6 - i); step 2 is step 1
-    mirrored and ends at ``c0``; and so on, so steps 1 and 2 form the periodic cycle of
-    :func:`walk_cycle`. Returns the sequence and a label per keyframe (phase names).
+    Keyframe 0 is the walking stance; step 0 moves foot B out (foot A stands) to
+    ``ankles_in + step_length`` and ends at the pose ``c0`` (both feet down, the CoM
+    between them); step 1 brings foot A in (foot B stands) to ``ankles_in``; step 2 moves
+    foot B out again and ends at ``c0``; and so on: steps 1 and 2 are the periodic cycle
+    of :func:`walk_cycle`, and each moves the feet ``step_length`` along the chain
+    (towards foot B). Every step ends in double support (its "centre" keyframe). Returns
+    the sequence and a label per keyframe ("step k: phase").
     """
     if params.steps < 1:
         raise ValueError(f"steps must be >= 1, got {params.steps}")
-    step0, step1 = _plan(params, stance_deg)
-    frames: list = []
-    labels: list[str] = []
-    frames.append(kf.Keyframe({kf.DEFAULT_SNAKE: np.radians(stance_deg)}, 0.5, "both_feet"))
-    labels.append("stand")
-    _add_step(frames, labels, step0, params, 0, True)
+    step0, step1, step2 = _plan(params, stance_deg)
+    frames: list = [kf.Keyframe({kf.DEFAULT_SNAKE: np.radians(stance_deg)}, 0.5, "both_feet")]
+    labels = ["stand"]
+    _add_step(frames, labels, step0, params, 0)
     for k in range(1, params.steps):
-        poses = step1 if k % 2 == 1 else [p[::-1].copy() for p in step1]
-        _add_step(frames, labels, poses, params, k, k % 2 == 0)
+        _add_step(frames, labels, step1 if k % 2 == 1 else step2, params, k)
     return kf.KeyframeSequence("biped_walk", tuple(frames), "smoothstep"), labels
 
 
@@ -324,13 +299,46 @@ def walk_cycle(params: WalkParams = WalkParams(), stance_deg=WALK_STANCE_DEG
 
     ``c0`` is the cycle's start and end pose (both feet down, the end of step 0 of
     :func:`walk_sequence`): a gait node enters it with step 0 (``walk_sequence`` with
-    ``steps=1``), then repeats ``cycle`` (foot A swings, then foot B) from ``c0`` as
+    ``steps=1``), then repeats ``cycle`` (foot A in, then foot B out) from ``c0`` as
     often as it likes; its last keyframe is ``c0`` exactly.
     """
-    step0, step1 = _plan(params, stance_deg)
+    step0, step1, step2 = _plan(params, stance_deg)
     frames: list = []
     labels: list[str] = []
-    _add_step(frames, labels, step1, params, 1, False)
-    _add_step(frames, labels, [p[::-1].copy() for p in step1], params, 2, True)
-    return step0[-1].copy(), kf.KeyframeSequence("biped_walk_cycle", tuple(frames),
-                                                 "smoothstep"), labels
+    _add_step(frames, labels, step1, params, 1)
+    _add_step(frames, labels, step2, params, 2)
+    return step0[-1][0].copy(), kf.KeyframeSequence("biped_walk_cycle", tuple(frames),
+                                                    "smoothstep"), labels
+
+
+def double_support_error(seq: kf.KeyframeSequence, snake: str = kf.DEFAULT_SNAKE,
+                         dt: float = 0.02) -> tuple[float, float, float]:
+    """How far a sequence lets the feet move against each other while both are down:
+    ``(max sole height difference m, max sole tilt rad, max drift m)`` over every
+    both_feet keyframe and every ``dt`` sample of a motion between two both_feet
+    keyframes (where the robot stands on both feet all the way): the height of foot A's
+    sole in foot B's sole plane, the angle between the soles, and how far foot A moves
+    relative to foot B from the keyframe the motion starts at. 0, 0, 0 for a plan that
+    holds both feet (no slip); a keyframe-only check (``check_sequence``) cannot see it."""
+    stances = seq.stances()
+    height = tilt = drift = 0.0
+
+    def rel(q):
+        return np.linalg.inv(_rel_b(q))  # foot A in foot B's frame
+
+    for i, k in enumerate(seq.keyframes):
+        if stances[i] != "both_feet":
+            continue
+        samples = [k.q(snake)]
+        if i > 0 and stances[i - 1] == "both_feet":
+            q0, q1 = seq.keyframes[i - 1].q(snake), k.q(snake)
+            n = max(1, int(math.ceil(k.duration / dt)))
+            samples = [q0 + kf.profile(j / n, seq.interpolation) * (q1 - q0)
+                       for j in range(n + 1)]
+        r0 = rel(samples[0])
+        for q in samples:
+            r = rel(q)
+            height = max(height, abs(float(r[2, 3])))
+            tilt = max(tilt, math.acos(min(1.0, abs(float(r[2, 2])))))
+            drift = max(drift, float(np.linalg.norm(r[:3, 3] - r0[:3, 3])))
+    return height, tilt, drift
