@@ -14,7 +14,8 @@ middle (both feet held). Step 0 moves foot B out (ankles 230 -> ankles_in + step
 then foot A in (to ankles_in), foot B out, ...: both feet advance step_length towards
 foot B's side per 2 steps. Every keyframe is a planar IK on ``model.link_frames``
 (:func:`planar_solve`); check_sequence passes every 20 ms sample (defaults: min margin
-4.1 mm, at foot B's lift-off at ankles 232 mm; torque 57 % of stall; speed 17 %).
+4.1 mm, on foot B as foot A lifts off at ankles 232 mm; torque 57 % of stall at
+joint 5; speed 17 %).
 
 CoM reach, the number that sets the step (this module's :func:`reach_pose`): the CoM
 goes furthest over the stance foot with the stance-side knee and the swing ankle at the
@@ -27,13 +28,14 @@ it; "in" stops at 226 mm (the foot posts 2 mm apart; they touch at about 224 mm)
 Defaults: ankles_in 226 mm, step_length 6 mm (out 232 mm), lift 10 mm (5 mm left the
 swing foot touching at the start of the swing in the world: the servos sag).
 
-Measured in the DIRECT world (requbis_sim.keyframe_runner, nominal servo limits), 20
-steps from the walking stance: no fall, only the feet touch; both feet's mean moves 53.9
-mm along the chain (2.7 mm a step; plan 58 mm: 93 %), the whole robot turns 7.8 deg
-about the vertical (a slow slip in double support, both feet alike). Friction and link
-masses x0.9 / x1.1 (both): 20 steps, no fall, 2.63 / 2.80 mm a step, 7.2 / 7.6 deg of
-turn; friction x0.9 with masses x1.1: 2.63 mm a step. (Lift 5 mm; see the report of the
-lift 10 mm runs in the commit history.)
+Measured in the DIRECT world (requbis_sim.keyframe_runner, nominal servo limits; the
+script that measures it: place the walking stance, run walk_sequence(steps=20), compare
+the feet's ground-truth x), 20 steps from the walking stance, defaults: no fall, only
+the feet touch; both feet's mean moves 56.3 mm along the chain (2.8 mm a step; the plan
+58 mm: 97 %), and the whole robot turns 8.5 deg about the vertical (a slow slip in
+double support, both feet alike: no relative yaw). With lift 5 mm: 2.7 mm a step, 7.8
+deg; friction and link masses x0.9 / x1.1 (both), x0.9 / x1.1 (friction / masses):
+20 steps, no fall, 2.63 / 2.80 / 2.63 mm a step, 7.2 / 7.6 / 7.0 deg of turn.
 
 Across the chain plane (world y) no statically stable gait without slip exists, found by
 two earlier attempts (numbers kept here): with no roll joint only the hips' yaw moves the
