@@ -33,9 +33,10 @@ script that measures it: place the walking stance, run walk_sequence(steps=20), 
 the feet's ground-truth x), 20 steps from the walking stance, defaults: no fall, only
 the feet touch; both feet's mean moves 56.3 mm along the chain (2.8 mm a step; the plan
 58 mm: 97 %), and the whole robot turns 8.5 deg about the vertical (a slow slip in
-double support, both feet alike: no relative yaw). With lift 5 mm: 2.7 mm a step, 7.8
-deg; friction and link masses x0.9 / x1.1 (both), x0.9 / x1.1 (friction / masses):
-20 steps, no fall, 2.63 / 2.80 / 2.63 mm a step, 7.2 / 7.6 / 7.0 deg of turn.
+double support, both feet alike: no relative yaw). Friction and link masses x0.9 /
+x1.1 (both): 20 steps, no fall, 2.66 / 2.73 mm a step, 7.6 / 8.1 deg of turn. With lift
+5 mm: 2.7 mm a step, 7.8 deg; x0.9 / x1.1 (both) and x0.9 / x1.1 (friction / masses):
+2.63 / 2.80 / 2.63 mm a step, 7.2 / 7.6 / 7.0 deg of turn, all 20 steps without a fall.
 
 Across the chain plane (world y) no statically stable gait without slip exists, found by
 two earlier attempts (numbers kept here): with no roll joint only the hips' yaw moves the
