@@ -6,7 +6,8 @@
   model's minimum static margin over those strides, three feet down), nominal world;
 - ``biped.steps_without_fall`` over an attempt of 20 steps (a fall: base roll or pitch past
   45 deg off the model's stance, or a link other than a foot on the ground) and
-  ``biped.step_m`` (the feet's midpoint, forward, per step);
+  ``biped.step_m`` (the feet's midpoint per step along the walk, the chain's direction
+  from foot A to foot B);
 - ``transform.<name>.success_rate`` and ``transform.<name>.duration_s`` for snake_to_biped,
   biped_to_snake, snakes_to_quadruped and quadruped_to_snakes, each over 10 runs with the
   friction and every link's mass scaled randomly by +-10 % (seeded). A run succeeds when
@@ -163,8 +164,8 @@ def bench_biped_walk(steps: int = 20) -> dict:
         end = kr.link_transform(w, "snake_a", 0), kr.link_transform(w, "snake_a", 7)
         mid0 = (start[0][:3, 3] + start[1][:3, 3]) / 2
         mid1 = (end[0][:3, 3] + end[1][:3, 3]) / 2
-        # forward: across the chain plane (the walk's +y at the start: link_0's y axis)
-        fwd = start[0][:3, 1] * np.array([1.0, 1.0, 0.0])
+        # forward: the sidestep walks along the chain, towards foot B's side
+        fwd = (start[1][:3, 3] - start[0][:3, 3]) * np.array([1.0, 1.0, 0.0])
         fwd /= np.linalg.norm(fwd)
         return {"biped.steps_without_fall": float(n),
                 "biped.step_m": float((mid1 - mid0) @ fwd) / max(n, 1)}

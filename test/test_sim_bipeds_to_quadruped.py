@@ -3,7 +3,6 @@ creep home pose, in a DIRECT PyBullet world (no ROS) with the servos' real limit
 by ground truth (requbis_sim.bipeds_world): no fall, only feet ever touch, every swing
 lifts its foot, it ends on four feet in home_pose, level at the gait's 80 mm."""
 
-import math
 
 import pybullet as p
 import pytest
@@ -23,7 +22,7 @@ def client():
 
 def test_bipeds_side_by_side_join_and_become_the_quadruped(client):
     o = bw.run(client)
-    assert o.align_mm < qr.ALIGN_LIMIT * 1000
+    assert o.align_mm < 5.0  # the mechanism joins within 5 mm
     r = o.run
     assert not r.fell, f"{r.fall_reason} at {r.fall_time} s"
     assert all(ob.non_feet() == [] for ob in r.observations), "only feet touch"
@@ -37,8 +36,8 @@ def test_bipeds_side_by_side_join_and_become_the_quadruped(client):
 
 
 def test_bipeds_out_of_line_are_not_joined(client):
-    w = bw.place_bipeds(client, gap=0.008)
-    with pytest.raises(ValueError, match="out of alignment"):
+    w = bw.place_bipeds(client, gap=0.02)  # beyond the magnets' 10 mm reach
+    assert qr.alignment_error(w) > 0.005
+    with pytest.raises(ValueError, match="no joint after"):
         qr.join(w)
-    assert p.getNumConstraints(physicsClientId=client) == 0
-    assert math.isfinite(qr.alignment_error(w))
+    assert w.attachment_state().joint is None
