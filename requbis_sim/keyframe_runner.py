@@ -136,12 +136,7 @@ def model_tilt(obs: Observation, stances) -> float | None:
     """Angle (rad) between link_0's measured z axis and the z axis the model gives it for
     the measured joint angles resting in one of ``stances`` (the base's roll/pitch
     error), or None when the model has no standing pose for them."""
-    _, pose = kf.resolve_stance(obs.q, stances)
-    if pose is None:
-        return None
-    # the world's vertical seen from link_0, measured and modelled (independent of yaw)
-    up_model, up_meas = pose.base[2, :3], obs.base[2, :3]
-    return math.acos(min(1.0, max(-1.0, float(up_model @ up_meas))))
+    return kf.stance_tilt(obs.q, stances, 0, obs.base[:3, :3])
 
 
 def fall_check(obs: Observation, standing: bool, max_tilt: float = math.radians(45.0)) -> str:
