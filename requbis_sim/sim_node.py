@@ -640,8 +640,11 @@ def main(args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (RuntimeError, ValueError, ParameterException) as e:
-        get_logger("sim").fatal(str(e))
-        rc = 1
+        if rclpy.ok():
+            get_logger("sim").fatal(str(e))
+            rc = 1
+        # else: SIGINT/SIGTERM shut the context down while the node started or spun (rclpy
+        # then fails to create the executor's guard condition): a clean stop
     except Exception:
         if rclpy.ok():
             raise
