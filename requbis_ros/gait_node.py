@@ -430,7 +430,8 @@ class GaitNode(Node):
                 self._publish(s, ns, t)
             elif s.legged is not None:
                 if s.legged.end is not None and t >= s.legged.end:
-                    s.legged, s.gait = None, "stop"  # it stands at its rest pose: holding
+                    self._publish(s, ns, t)  # the rest pose, held from now on
+                    s.legged, s.gait = None, "stop"
                     s.gait_pub.publish(String(data="stop"))
                     self.get_logger().info(f"{s.name}: stopped at a double support")
                 else:
@@ -463,7 +464,11 @@ class GaitNode(Node):
             now = self._now()
             end = snake.legged.stop_at_rest(now[1] if now else snake.legged.t0)
             left = max(0.0, end - (now[1] if now else end))
-            who = " and ".join(s.name for s in self._snakes.values() if s.legged is snake.legged)
+            mates = [s for s in self._snakes.values() if s.legged is snake.legged]
+            if now is not None:  # the plan now ends at the rest pose: replace the one sent
+                for s in mates:
+                    self._publish(s, *now)
+            who = " and ".join(s.name for s in mates)
             return f"{who}: {snake.gait} stops at its next double support, in {left:.1f} s"
         if snake.motion is None:
             if snake.pending is not None:
