@@ -27,6 +27,7 @@ import math
 import os
 import re
 import sys
+import multiprocessing
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +67,26 @@ DEFAULTS = {
     "max_speed": 0.0,
 }
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+
+
+def plan_legged(name: str):
+    """The keyframes of a legged gait (run in a worker process: seconds of model work)."""
+    if name == "biped_walk":
+        # (entry: step 0 from the stance, the 2-step cycle); steps=1 for both: one IK
+        return (biped.walk_sequence(biped.WalkParams(steps=1))[0],
+                biped.walk_cycle(biped.WalkParams(steps=1))[1])
+    # two strides: the second mirrors the leg order (the drift cancels)
+    return qd.creep_sequence(qd.CreepParams(), strides=2)[0]
+
+
+def _plan_worker(conn) -> None:
+    """The planning process: sends (gait, plan or the exception) for every legged gait."""
+    for name in LEGGED:
+        try:
+            conn.send((name, plan_legged(name)))
+        except Exception as e:  # noqa: BLE001 - the node reports it
+            conn.send((name, RuntimeError(str(e))))
+    conn.close()
 
 
 class ConfigError(Exception):
@@ -275,21 +296,25 @@ class GaitNode(Node):
         return cb
 
     def _plan_legged(self) -> None:
-        """Plan the legged gaits (seconds of inverse kinematics and model checks) in the
-        background; a request before its plan is ready is refused with the reason."""
-        plans = {
-            # (entry: step 0 from the stance, the 2-step cycle); steps=1 for both: one IK
-            "biped_walk": lambda: (biped.walk_sequence(biped.WalkParams(steps=1))[0],
-                                   biped.walk_cycle(biped.WalkParams(steps=1))[1]),
-            # two strides: the second mirrors the leg order (the drift cancels)
-            "quadruped_creep": lambda: qd.creep_sequence(qd.CreepParams(), strides=2)[0],
-        }
-        for name, plan in plans.items():
-            try:
-                self._legged[name] = plan()
-            except Exception as e:  # noqa: BLE001 - reported on every request for it
-                self._legged[name] = e
-                self.get_logger().error(f"{name} cannot be planned: {e}")
+        """Plan the legged gaits (seconds of inverse kinematics and model checks) in a
+        daemon process, so that this node's timers keep their rate (a thread would hold
+        the GIL) and a SIGINT does not wait for it; a request before its plan is ready is
+        refused with the reason."""
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process running rclpy
+        receiver, sender = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=_plan_worker, args=(sender,), name="plan_legged", daemon=True)
+        proc.start()
+        sender.close()
+        try:
+            for _ in LEGGED:
+                name, result = receiver.recv()
+                self._legged[name] = result
+                if isinstance(result, Exception):
+                    self.get_logger().error(f"{name} cannot be planned: {result}")
+        except (EOFError, OSError):
+            for name in LEGGED:
+                self._legged.setdefault(name, RuntimeError("the planning process ended"))
+        proc.join(timeout=5.0)
 
     def _legged_gait(self, gait: str, snake: str) -> LeggedGait:
         """The LeggedGait of ``gait`` for ``snake`` (raises ValueError with the reason)."""
