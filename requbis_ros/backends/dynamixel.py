@@ -602,7 +602,10 @@ class DynamixelBackend(ServoBackend):
             params = bytearray((ct.ADDR_GOAL_POSITION, 4))
             for s, (dxl_id, centre, direction, zero, inv_rpt, top) in zip(self.servos,
                                                                           self._tick_conv):
-                if not s.in_loop:
+                if not s.in_loop or self._resync[s.index]:
+                    # a servo that came back keeps goal = present (set by _restore) until
+                    # the driver has taken the resync and holds it there: a goal computed
+                    # before that (e.g. a reconnect inside this call) would be stale
                     continue
                 goal = round(centre + (direction * q[s.index] + zero) * inv_rpt)
                 if not 0 <= goal <= top:  # cannot happen inside the table's limits
