@@ -1,11 +1,15 @@
-# Parameters of the sim node (requbis_sim/sim_node.py documents each one).
+# Parameters of the sim node (requbis_sim/sim_node.py documents each one). Read at start.
 #   ros2 run requbis_ros sim --ros-args --params-file config/sim.yaml
 sim:
   ros__parameters:
-    gui: false                 # true: PyBullet GUI (GUI_SERVER); needs a display
+    gui: false                 # true: PyBullet GUI; needs a display
     physics_rate: 240.0        # Hz; sim time advances 1/physics_rate per step
+    servo_rate: 120.0          # Hz of the servo states (the control period): 2 physics steps
+    clock_rate: 20.0           # Hz (sim time) of /clock: each message wakes every node on sim time
     real_time_factor: 1.0      # sim s per wall s; 0 = as fast as possible
-    shm_key: 12347             # PyBullet shared memory: uses shm_key and shm_key + 1
+    lockstep: true             # step on only when every driver has answered the last states
+    lockstep_timeout: 1.0      # wall s to wait for a driver before stepping on without it
+    attachment_timeout: 3.0    # sim s for the rack's joint to form or go
     snakes: [snake_a, snake_b]
     ground_truth_rate: 50.0    # Hz (sim time) of /<snake>/ground_truth; 0 = off
     # Coulomb friction against the floor, per link (link_0..7) or one value for all.

@@ -1,7 +1,7 @@
 """Launch the ReQuBiS suite: the simulation (default) or the real robot (real:=true).
 
     ros2 launch requbis_ros requbis.launch.py [gui:=true] [real_time_factor:=1.0]
-        [shm_key:=12347] [gait:=false]
+        [lockstep:=false] [gait:=false]
     ros2 launch requbis_ros requbis.launch.py real:=true port_snake_a:=/dev/ttyUSB0
         [port_snake_b:=/dev/ttyUSB1] [attachment_port_snake_a:=/dev/ttyACM0]
         [latency_timer:=1.0] [gait:=false]
@@ -9,8 +9,8 @@
 The node list is requbis_ros.nodes.node_specs, shared with ``requbis_ros.bringup`` (the
 launcher for machines without ``ros2 launch``), so both start the same processes with the
 same namespaces and parameters: each gets share/requbis_ros/config/<file>.yaml when it
-exists, then the overrides. Simulation: sim, a pybullet driver per snake, gait and the
-mode manager, on sim time; empty real_time_factor / shm_key keep the values of the yaml
+exists, then the overrides. Simulation: sim, a sim driver per snake, gait and the mode
+manager, on sim time; empty real_time_factor / lockstep keep the values of the yaml
 files. Real robot: no sim, a dynamixel driver (config/driver_dynamixel.yaml) for each
 snake with a non-empty port_<snake>, gait for those snakes and the mode manager when both
 have one, use_sim_time false; empty latency_timer keeps the yaml's. If any node exits,
@@ -38,7 +38,7 @@ def _nodes(context, *args, **kwargs):
             real=True,
             gui=parse_bool(arg("gui")) or None,  # refused by node_specs when true
             real_time_factor=parse_optional(arg("real_time_factor"), float),
-            shm_key=parse_optional(arg("shm_key"), int),
+            lockstep=parse_optional(arg("lockstep"), parse_bool),
             gait=parse_bool(arg("gait")),
             ports={s: arg(f"port_{s}") for s in SNAKES if arg(f"port_{s}").strip()},
             attachment_ports={s: arg(f"attachment_port_{s}") for s in SNAKES
@@ -49,7 +49,7 @@ def _nodes(context, *args, **kwargs):
         specs = node_specs(
             gui=parse_bool(arg("gui")),
             real_time_factor=parse_optional(arg("real_time_factor"), float),
-            shm_key=parse_optional(arg("shm_key"), int),
+            lockstep=parse_optional(arg("lockstep"), parse_bool),
             gait=parse_bool(arg("gait")),
             ports={s: arg(f"port_{s}") for s in SNAKES if arg(f"port_{s}").strip()},
         )
@@ -80,9 +80,9 @@ def generate_launch_description():
         DeclareLaunchArgument("real_time_factor", default_value="",
                               description="sim pacing: 1 real time, 0 as fast as possible; "
                                           "empty: config/sim.yaml"),
-        DeclareLaunchArgument("shm_key", default_value="",
-                              description="PyBullet shared-memory key of sim and drivers; "
-                                          "empty: the yaml files"),
+        DeclareLaunchArgument("lockstep", default_value="",
+                              description="the sim waits for the drivers each control period "
+                                          "(false: its own clock); empty: config/sim.yaml"),
         DeclareLaunchArgument("gait", default_value="true",
                               description="start the gait node"),
         DeclareLaunchArgument("real", default_value="false",

@@ -194,7 +194,7 @@ def bench_gaits(cycles: float, rtf: float) -> dict:
 
 
 def bench_rtf(seconds: float) -> dict:
-    from requbis_sim.sim_node import World
+    from requbis_sim.world import World
 
     # raw PyBullet stepping of the same world, same motor commands, no ROS
     raw = World.benchmark_raw(seconds=seconds)

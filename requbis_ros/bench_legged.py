@@ -30,7 +30,7 @@ from requbis_ros.core import model as m
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
-from requbis_sim.sim_node import World
+from requbis_sim.world import World
 
 FRICTION = 0.5
 SEED = 20261214

@@ -1,6 +1,6 @@
 """Start the suite as separate processes, for machines without ``ros2 launch``.
 
-    ros2 run requbis_ros bringup [--gui] [--real-time-factor X] [--shm-key K] [--no-gait]
+    ros2 run requbis_ros bringup [--gui] [--real-time-factor X] [--no-lockstep] [--no-gait]
                                  [--sim-param NAME:=VALUE ...] [--driver-param NAME:=VALUE ...]
     ros2 run requbis_ros bringup --real --port snake_a:=/dev/ttyUSB0 [--port snake_b:=...]
                                  [--attachment-port snake_a:=/dev/ttyACM0 ...] [--no-gait]
@@ -196,8 +196,8 @@ def main(argv=None) -> int:
     ap.add_argument("--gui", action="store_true", help="PyBullet GUI (needs a display)")
     ap.add_argument("--real-time-factor", type=float, metavar="X",
                     help="sim pacing: 1 real time, 0 as fast as possible (default: sim.yaml)")
-    ap.add_argument("--shm-key", type=int, metavar="K",
-                    help="PyBullet shared-memory key of the sim and drivers (default: yaml)")
+    ap.add_argument("--no-lockstep", action="store_true",
+                    help="the sim runs on its own clock, not waiting for the drivers")
     ap.add_argument("--no-gait", action="store_true", help="do not start the gait node")
     ap.add_argument("--sim-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="another sim parameter, e.g. anisotropic_friction:=[0.1,1.0,1.0]")
@@ -223,7 +223,8 @@ def main(argv=None) -> int:
         if not args.real and (args.port or args.attachment_port):
             raise ValueError("--port and --attachment-port need --real")
         specs = node_specs(gui=True if args.gui else None,
-                           real_time_factor=args.real_time_factor, shm_key=args.shm_key,
+                           real_time_factor=args.real_time_factor,
+                           lockstep=False if args.no_lockstep else None,
                            gait=not args.no_gait,
                            sim_overrides=dict(parse_assignment(a) for a in args.sim_param),
                            driver_overrides=dict(parse_assignment(a) for a in args.driver_param),

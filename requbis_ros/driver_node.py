@@ -3,14 +3,16 @@
 A ROS 2 managed (lifecycle) node. It follows joint trajectories like ros2_control's
 joint_trajectory_controller (:mod:`requbis_ros.core.trajectory`) and publishes the joints'
 states; the servos are reached through a backend chosen by the ``backend`` parameter
-(:mod:`requbis_ros.backends`): ``pybullet`` (the sim node's world) or ``dynamixel`` (the
-real robot's Protocol 1.0 bus, :mod:`requbis_ros.backends.dynamixel`).
+(:mod:`requbis_ros.backends`): ``sim`` (the sim node's servos over its topics,
+:mod:`requbis_ros.backends.sim_bridge`; ``pybullet`` is an old name of it) or
+``dynamixel`` (the real robot's Protocol 1.0 bus, :mod:`requbis_ros.backends.dynamixel`).
 
 Lifecycle (``ros2 lifecycle set /<snake>/driver configure|activate|deactivate|cleanup|
 shutdown``):
 
-- configure: make and open the backend (pybullet: connect to the sim; dynamixel: open the
-  port, ping and verify every servo, check / set return delay and status return level).
+- configure: make and open the backend (sim: wait for the sim's joint states, up to
+  ``connect_timeout``; dynamixel: open the port, ping and verify every servo, check / set
+  return delay and status return level).
 - activate: torque on holding the present positions (read back), start the control ticks.
 - deactivate: stop the ticks, torque off. cleanup: close the backend.
 - shutdown, SIGINT / SIGTERM and every error exit: torque off (best effort, each servo;
@@ -29,31 +31,34 @@ Topics and services (relative names, see below for the namespace):
 - ``joint_states`` (out, sensor_msgs/JointState) every control tick while active. Only
   the joints actually read in that tick are in the message (a servo that did not answer
   is left out, never republished with its old value); the stamp is the node clock at the
-  tick (sim time under ``use_sim_time``), or with the dynamixel backend the time of the
-  bus reads (the middle of the read phase) on the node clock.
+  tick: with the sim backend the sim time of the sim's state, with the dynamixel backend
+  the time of the bus reads (the middle of the read phase) on the node clock.
 - ``set_attachment`` (requbis_msgs/srv/SetAttachment): deploy / retract the attachment
-  rack through the backend (dynamixel: the board on ``attachment_port``; pybullet: the
+  rack through the backend (dynamixel: the board on ``attachment_port``; sim: the
   simulated rack, which refuses to deploy unless the other snake is aligned and answers
-  when the sim has made or removed the joint, see :mod:`requbis_sim.attachment_sim`).
+  when the sim has made or removed the joint, see :mod:`requbis_sim.servos`).
 - ``attached`` (out, std_msgs/Bool, latched: transient local, depth 1): whether the snake
-  is joined to the other (pybullet: the joint exists in the world, so both snakes' drivers
+  is joined to the other (sim: the joint exists in the world, so both snakes' drivers
   say so whoever deployed; dynamixel: the board's last known rack state, deployed = true).
   Published when it changes: after ``set_attachment`` and from a 2 Hz poll of the backend
   (steady clock); nothing while the backend cannot tell.
 - ``rearm`` (std_srvs/srv/Trigger): write the torque limit back to servos that shut
   themselves down (overload / overheat), holding their present position.
-- ``/diagnostics`` (out, diagnostic_msgs/DiagnosticArray): the driver's state and the
-  backend's statuses (dynamixel: the bus and each servo: voltage, temperature, load,
-  error bits, communication errors), every 1/``diagnostics_rate`` s and at once when a
-  level changes.
+- ``/diagnostics`` (out, diagnostic_msgs/DiagnosticArray): the driver's state, its control
+  loop (``loop_hz``, missed ticks; WARN when more than 1 % of the ticks of the last
+  ``LOOP_WINDOW`` s were missed) and the backend's statuses (dynamixel: the bus and each
+  servo: voltage, temperature, load, error bits, communication errors; sim: the bridge),
+  every 1/``diagnostics_rate`` s (wall) and at once when a level changes.
 
 Namespace: ``ros2 run requbis_ros driver --ros-args -p snake:=snake_a`` (root namespace)
 and ``... -r __ns:=/snake_a`` both give ``/snake_a/joint_trajectory`` etc.: in the root
 namespace the topics and services get the prefix ``<snake>/``.
 
-Parameters: ``snake`` (snake_a), ``backend`` (pybullet), ``rate`` (100 Hz control ticks on
-the node clock), ``autostart`` (true), ``diagnostics_rate`` (10 Hz); pybullet:
-``shm_key`` (12347), ``connect_timeout`` (10 s); dynamixel: ``port`` (/dev/ttyUSB0),
+Parameters: ``snake`` (snake_a), ``backend`` (sim), ``rate`` (100 Hz control ticks with the
+dynamixel backend; with the sim backend the sim's states pace the ticks, at its
+``servo_rate``), ``autostart`` (true), ``diagnostics_rate`` (10 Hz), ``connect_timeout``
+(10 s); sim: ``state_timeout`` (2 s without a state from the sim: reported, the loop
+waits on); dynamixel: ``port`` (/dev/ttyUSB0),
 ``baud_rate`` (1000000), ``servos`` (servo table file, "" = config/servos.yaml),
 ``latency_timer`` (16 ms: the USB adapter latency the timeouts assume, as the SDK's
 LATENCY_TIMER; 1 with the FTDI udev rule), ``return_delay_time`` (0, 2 us units),
@@ -62,33 +67,40 @@ differ), ``ping_retries`` (3), ``read_retries`` (1), ``drop_after`` (3 cycles),
 ``reprobe_period`` (1 s), ``reconnect_max_backoff`` (2 s), ``busy_wait`` (0 = wait in
 select only; N = poll the port from N us before a reply is due: a few % more loop rate on
 a machine with a spare core, less on a loaded one), ``attachment_port`` ("" = no board),
-``attachment_timeout`` (10 s; also pybullet's: wall s for the joint to form or go); and the
+``attachment_timeout`` (10 s; also the sim's: wall s to wait for its answer); and the
 standard ``use_sim_time``.
 
+Threads: the control loop runs in a thread of its own, paced by the backend (the sim's
+states) or by ``rate`` (steady clock); the node's executor (single-threaded: trajectories,
+lifecycle, parameters, rearm, diagnostics) never runs a tick, so neither a burst of
+trajectories nor a slow service call delays one; ``set_attachment`` (seconds long) and the
+``attached`` poll run on a second node, ``<name>_attachment``, spun by a third thread.
+
 Every tick: read the backend, publish the joint states, sample the trajectory, write the
-setpoint. A sampled setpoint outside the joint limits (possible only through cubic Hermite
-overshoot between valid points) is refused: the trajectory is dropped and the last
-setpoint held. When servos come back (re-probed, re-armed, port reconnected) the running
+setpoint (with a paced backend every tick: the sim waits for it). A sampled setpoint
+outside the joint limits (possible only through cubic Hermite overshoot between valid
+points) is refused: the trajectory is dropped and the last setpoint held. When servos
+come back (re-probed, re-armed, port reconnected, the sim restarted) the running
 trajectory is dropped and the present positions held. Backend errors are logged
 (throttled) and the node keeps running.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import sys
+import threading
 import time
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.duration import Duration
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.logging import get_logger
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -104,14 +116,18 @@ from requbis_ros.backends import (
     BackendError,
     DiagStatus,
     ServoBackend,
-    make_backend,
 )
+from requbis_ros.backends.factory import make_backend
 from requbis_ros.core import model
-from requbis_ros.nodes import as_number
 from requbis_ros.core.trajectory import TrajectoryError, TrajectoryFollower, parse_trajectory
+from requbis_ros.nodes import as_number
+from requbis_ros.waiting import SWITCH_INTERVAL
 
 THROTTLE_S = 2.0  # s between repeats of the same backend error in the log
 ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachment state
+LOOP_WINDOW = 2.0  # wall s over which the control loop's rate and missed ticks are judged
+MISSED_WARN = 0.01  # fraction of missed ticks in that window that makes it a WARN
+LEVEL_CHECK_S = 0.1  # wall s between the loop's looks at the diagnostic levels
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SUCCESS = TransitionCallbackReturn.SUCCESS
@@ -133,7 +149,7 @@ DYNAMIXEL_PARAMETERS = {
     "reconnect_max_backoff": (2.0, "dynamixel: longest wait between reconnects (s)", True),
     "busy_wait": (0.0, "dynamixel: us of polling before a reply is due (0 = off)", True),
     "attachment_port": ("", "dynamixel: attachment board port ('' = none)", False),
-    "attachment_timeout": (10.0, "s for a rack motion (pybullet: wall s for the joint)", True),
+    "attachment_timeout": (10.0, "wall s for a rack motion (sim: for the sim's answer)", True),
 }
 
 
@@ -166,6 +182,53 @@ def diagnostic_status(prefix: str, d: DiagStatus) -> DiagnosticStatus:
         values=[KeyValue(key=str(k), value=str(v)) for k, v in d.values.items()])
 
 
+class LoopStats:
+    """Ticks and missed ticks of the control loop, over the last LOOP_WINDOW wall s.
+
+    A tick is missed when its period passed without one: with the driver's own pacing, a
+    tick that came more than a period late; with a paced backend, a state of the sim the
+    loop never read (a gap of more than one period between the states' times, the period
+    being the shortest gap seen)."""
+
+    def __init__(self):
+        self.ticks = 0
+        self.missed = 0
+        self._recent: collections.deque = collections.deque()  # (wall, missed, busy s)
+        self._recent_missed = 0
+        self._period_ns: int | None = None
+        self._last_ns: int | None = None
+
+    def tick(self, missed: int = 0, clock_ns: int | None = None, busy: float = 0.0) -> None:
+        if clock_ns is not None:
+            if self._last_ns is not None and clock_ns > self._last_ns:
+                gap = clock_ns - self._last_ns
+                self._period_ns = gap if self._period_ns is None else min(self._period_ns, gap)
+                missed += max(0, round(gap / self._period_ns) - 1)
+            elif self._last_ns is not None and clock_ns < self._last_ns:
+                self._period_ns = None  # the sim restarted
+            self._last_ns = clock_ns
+        now = time.monotonic()
+        self.ticks += 1
+        self.missed += missed
+        self._recent.append((now, missed, busy))
+        self._recent_missed += missed
+        while self._recent[0][0] < now - LOOP_WINDOW:
+            self._recent_missed -= self._recent.popleft()[1]
+
+    def missed_fraction(self) -> float:
+        """Of the ticks due in the last window, the fraction missed."""
+        n = len(self._recent)
+        return self._recent_missed / (n + self._recent_missed) if n else 0.0
+
+    def window(self) -> tuple[float, float, float]:
+        """(ticks per second, missed fraction, longest tick in s) of the last window."""
+        recent = list(self._recent)
+        if len(recent) < 2:
+            return 0.0, 0.0, 0.0
+        span = max(time.monotonic() - recent[0][0], 1e-9)
+        return len(recent) / span, self.missed_fraction(), max(b for _, _, b in recent)
+
+
 class DriverNode(LifecycleNode):
     def __init__(self, backend: ServoBackend | None = None, **kwargs):
         """``backend``: use this one instead of making it from the parameters (tests)."""
@@ -178,16 +241,18 @@ class DriverNode(LifecycleNode):
             return as_number(name, value) if number else value
 
         self.snake = str(declare("snake", "snake_a", "URDF prefix of the snake"))
-        self.backend_name = str(declare("backend", "pybullet",
-                                        "servo backend: pybullet, dynamixel"))
-        self.rate = declare("rate", 100.0, "control ticks per second (node clock)", True)
+        self.backend_name = str(declare("backend", "sim", "servo backend: sim, dynamixel"))
+        self.rate = declare("rate", 100.0, "control ticks per second (dynamixel)", True)
         self.autostart = bool(declare("autostart", True, "configure and activate at start"))
-        diag_rate = declare("diagnostics_rate", 10.0, "/diagnostics messages per second", True)
+        diag_rate = declare("diagnostics_rate", 1.0, "/diagnostics messages per wall s", True)
         self._options = {
             "snake": self.snake,
-            "shm_key": int(declare("shm_key", 12347, "pybullet: the sim's shared-memory key")),
+            "context": self.context,
             "connect_timeout": declare("connect_timeout", 10.0,
                                        "s to wait for the backend to open", True),
+            "state_timeout": declare("state_timeout", 2.0,
+                                     "sim: s without a state from the sim that is an error",
+                                     True),
         }
         for name, (default, text, number) in DYNAMIXEL_PARAMETERS.items():
             self._options[name] = declare(name, default, text, number)
@@ -202,10 +267,18 @@ class DriverNode(LifecycleNode):
         self.backend: ServoBackend | None = None
         self.active = False
         self.last_error = ""
-        self._timer = None
         self._setpoint: np.ndarray | None = None
         self._written: np.ndarray | None = None
         self.follower: TrajectoryFollower | None = None
+        self._follower_lock = threading.Lock()  # the trajectory callback vs the loop
+        self._io_lock = threading.RLock()  # the loop's backend I/O vs rearm and transitions
+        self._loop_thread: threading.Thread | None = None
+        self._running = False
+        self._tick_ns: int | None = None  # the backend's time of the last tick (paced)
+        self._stop = threading.Event()
+        self.stats = LoopStats()
+        self._diag_lock = threading.Lock()
+        self._next_level_check = 0.0
         self._diag_levels: tuple = ()
         self._diag_prefix = f"{self.get_fully_qualified_name()}: "
         self._use_sim_time = bool(self.get_parameter("use_sim_time").value)
@@ -217,18 +290,37 @@ class DriverNode(LifecycleNode):
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._traj_sub = self.create_subscription(
             JointTrajectory, f"{prefix}joint_trajectory", self._on_trajectory, 10)
-        # the attachment's motion takes up to seconds: its own group, off the control ticks
-        self._attach_group = MutuallyExclusiveCallbackGroup()
-        self._attach_srv = self.create_service(
-            SetAttachment, f"{prefix}set_attachment", self._on_set_attachment,
-            callback_group=self._attach_group)
-        self._attached_pub = self.create_publisher(Bool, f"{prefix}attached", LATCHED)
-        self._attached: bool | None = None  # last published
-        self._attached_timer = self.create_timer(
-            ATTACHED_POLL_S, self._poll_attached, callback_group=self._attach_group,
-            clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._rearm_srv = self.create_service(Trigger, f"{prefix}rearm", self._on_rearm)
-        self._diag_timer = self.create_timer(1.0 / diag_rate, self._publish_diagnostics)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_timer = self.create_timer(1.0 / diag_rate, self._publish_diagnostics,
+                                             clock=steady)
+        # set_attachment waits for the rack's motion (up to seconds): a node and thread of
+        # its own, so that it holds up neither the ticks nor this node's callbacks
+        # (not the process's -p arguments: its clock would subscribe /clock for nothing)
+        self._attach_node = rclpy.create_node(f"{self.get_name()}_attachment",
+                                              namespace=self.get_namespace(),
+                                              context=self.context, use_global_arguments=False,
+                                              start_parameter_services=False)
+        self._attach_node.create_service(SetAttachment, f"{prefix}set_attachment",
+                                         self._on_set_attachment)
+        self._attached_pub = self._attach_node.create_publisher(Bool, f"{prefix}attached",
+                                                                LATCHED)
+        self._attached: bool | None = None  # last published
+        self._attach_node.create_timer(ATTACHED_POLL_S, self._poll_attached, clock=steady)
+        self._attach_executor = SingleThreadedExecutor(context=self.context)
+        self._attach_executor.add_node(self._attach_node)
+        self._attach_thread = threading.Thread(target=self._spin_attachment,
+                                               name="driver-attachment", daemon=True)
+        self._attach_thread.start()
+
+    def _spin_attachment(self) -> None:
+        try:
+            self._attach_executor.spin()
+        except (ExternalShutdownException, ShutdownException):
+            pass
+        except Exception:  # noqa: BLE001 - the context shut down under the executor
+            if self.context.ok():
+                raise
 
     # -- lifecycle transitions --
 
@@ -237,6 +329,10 @@ class DriverNode(LifecycleNode):
             self.backend = self._given_backend or make_backend(
                 self.backend_name, self.joint_names, model.joint_limits()[0],
                 model.joint_limits()[1], **self._options)
+            if self.backend.paced:
+                self.get_logger().info(f"{self.snake}: waiting for the backend "
+                                       f"{self.backend_name} (up to "
+                                       f"{self._options['connect_timeout']:g} s)")
             self.backend.open()
         except (BackendError, ValueError) as e:
             return self._fail("configure", e)
@@ -248,25 +344,28 @@ class DriverNode(LifecycleNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            self.backend.torque(True)  # holds the present positions
-            present = self.backend.read().positions
+            with self._io_lock:
+                self.backend.torque(True)  # holds the present positions
+                present = self.backend.read().positions
         except BackendError as e:
             self._torque_off()
             return self._fail("activate", e, close=False)
         self._setpoint = np.clip(present, self.lower, self.upper)
         self._written = None
-        self.follower = TrajectoryFollower(self._setpoint)  # holds the present positions
+        with self._follower_lock:
+            self.follower = TrajectoryFollower(self._setpoint)  # holds the present positions
         self.active = True
-        self._timer = self.create_timer(1.0 / self.rate, self._tick)
+        self._start_loop()
+        pace = ("paced by the backend" if self.backend.paced else f"{self.rate:g} Hz")
         self.get_logger().info(
-            f"{self.snake}: backend {self.backend_name}, {self.rate:g} Hz, topics "
+            f"{self.snake}: backend {self.backend_name}, ticks {pace}, topics "
             f"{self._traj_sub.topic_name} -> {self._state_pub.topic_name}; holding "
             f"{np.round(self._setpoint, 3).tolist()}")
         self._publish_diagnostics()
         return SUCCESS
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._stop_ticks()
+        self._stop_loop()
         self._torque_off()
         self.get_logger().info(f"{self.snake}: deactivated, torque off")
         self._publish_diagnostics()
@@ -295,17 +394,29 @@ class DriverNode(LifecycleNode):
 
     # -- helpers --
 
-    def _stop_ticks(self) -> None:
+    def _start_loop(self) -> None:
+        self._running = True
+        self._stop.clear()
+        self._loop_thread = threading.Thread(target=self._loop, name="driver-loop",
+                                             daemon=True)
+        self._loop_thread.start()
+
+    def _stop_loop(self) -> None:
         self.active = False
-        if self._timer is not None:
-            self.destroy_timer(self._timer)
-            self._timer = None
+        self._running = False
+        self._stop.set()
+        thread, self._loop_thread = self._loop_thread, None
+        if thread is not None and thread is not threading.current_thread():
+            if self.backend is not None:
+                self.backend.wake()
+            thread.join(timeout=5.0)
 
     def _torque_off(self) -> None:
         if self.backend is None:
             return
         try:
-            self.backend.torque(False)
+            with self._io_lock:
+                self.backend.torque(False)
         except BackendError as e:
             self.get_logger().warn(f"torque off failed: {e}")
 
@@ -316,7 +427,7 @@ class DriverNode(LifecycleNode):
 
     def release(self) -> None:
         """Stop, torque off if the backend wants it at exit (real servos), close; idempotent."""
-        self._stop_ticks()
+        self._stop_loop()
         if self.backend is None:
             return
         if self.backend.torque_off_at_exit:
@@ -324,6 +435,10 @@ class DriverNode(LifecycleNode):
         self._close()
 
     def _now(self) -> float:
+        """Now, for a trajectory stamped zero: the time of the last tick with a paced
+        backend (the sim's time, which /clock only follows at its rate), else the clock."""
+        if self._tick_ns is not None and self.backend is not None and self.backend.paced:
+            return self._tick_ns * 1e-9
         return self.get_clock().now().nanoseconds * 1e-9
 
     # -- callbacks --
@@ -343,69 +458,139 @@ class DriverNode(LifecycleNode):
         except TrajectoryError as e:
             self.get_logger().error(f"trajectory refused: {e}")
             return
-        self.follower.set(traj)
+        with self._follower_lock:
+            if self.follower is not None:
+                self.follower.set(traj)
         self.get_logger().debug(
             f"trajectory accepted: {len(times)} points for {names}, start {start:.3f} s")
 
-    def _tick(self) -> None:
-        if not self.active or self.backend is None:
-            return
-        now = self.get_clock().now()
-        reading = None
-        try:
-            reading = self.backend.read()
-        except BackendError as e:
-            self._log_events()
-            self.get_logger().error(f"read failed: {e}", throttle_duration_sec=THROTTLE_S)
-        else:
-            fresh = reading.fresh_mask()
-            if fresh.any():
-                idx = np.nonzero(fresh)[0]
-                msg = JointState()
-                stamp = now
-                if not self._use_sim_time:
-                    age = max(0.0, time.monotonic() - reading.stamp)
-                    stamp = now - Duration(nanoseconds=int(age * 1e9))
-                msg.header.stamp = stamp.to_msg()
-                msg.name = [self.joint_names[i] for i in idx]
-                msg.position = reading.positions[idx].tolist()
-                msg.velocity = reading.velocities[idx].tolist()
-                msg.effort = reading.efforts[idx].tolist()
-                self._publish(self._state_pub, msg)
-            self._log_events()
-            resync = self.backend.take_resync()
-            if resync is not None and np.any(resync):
-                held = self._setpoint.copy()
-                held[resync] = np.clip(reading.positions[resync], self.lower[resync],
-                                       self.upper[resync])
-                self.follower.hold(held)
-                self._setpoint = held
-                self._written = None
-                names = [self.joint_names[i] for i in np.nonzero(resync)[0]]
-                self.get_logger().warn(f"servos of {names} are back: trajectory cancelled, "
-                                       "holding the present positions")
+    # -- the control loop (its own thread) --
 
-        setpoint = self.follower.sample(now.nanoseconds * 1e-9)
-        bad = ~np.isfinite(setpoint) | (setpoint < self.lower) | (setpoint > self.upper)
-        if np.any(bad):
-            i = int(np.nonzero(bad)[0][0])
-            self.get_logger().error(
-                f"trajectory dropped: its setpoint {self.joint_names[i]} = {setpoint[i]:.4f} "
-                f"rad leaves the limits [{self.lower[i]:.4f}, {self.upper[i]:.4f}] (Hermite "
-                "overshoot between points); holding the last setpoint")
-            self.follower.hold(self._setpoint)
-            setpoint = self._setpoint
-        self._setpoint = setpoint
-        if self._written is not None and np.array_equal(setpoint, self._written):
-            pass  # the servos hold their goals; nothing new to send
-        else:
+    def _loop(self) -> None:
+        backend = self.backend
+        try:
+            if backend.paced:
+                while self._running:
+                    try:
+                        reading = backend.read()
+                    except BackendError as e:
+                        if self._running:
+                            self._log_events()
+                            self.get_logger().error(f"read failed: {e}",
+                                                    throttle_duration_sec=THROTTLE_S)
+                        continue
+                    t1 = time.monotonic()
+                    self._tick(reading)
+                    self.stats.tick(clock_ns=reading.clock_ns, busy=time.monotonic() - t1)
+                return
+            period = 1.0 / self.rate
+            next_t = time.monotonic()
+            while self._running:
+                next_t += period
+                delay = next_t - time.monotonic()
+                missed = 0
+                if delay > 0:
+                    if self._stop.wait(delay):
+                        break
+                elif delay < -period:  # a whole period late: those ticks are lost
+                    missed = int(-delay / period)
+                    next_t = time.monotonic()
+                t1 = time.monotonic()
+                self._tick(None)
+                self.stats.tick(missed=missed, busy=time.monotonic() - t1)
+        except Exception as e:  # noqa: BLE001 - a loop that dies must say so
+            if self._running and self.context.ok():
+                self.last_error = f"control loop stopped: {e!r}"
+                self.get_logger().fatal(self.last_error)
+                self._publish_diagnostics()
+
+    def _tick(self, reading) -> None:
+        with self._io_lock:
+            if self.backend is None or not self._running:
+                return
+            self._tick_io(reading)
+        now = time.monotonic()
+        if now >= self._next_level_check:  # a level change goes out within LEVEL_CHECK_S
+            self._next_level_check = now + LEVEL_CHECK_S
+            self._publish_diagnostics(only_if_changed=True)
+
+    def _tick_io(self, reading) -> None:
+        """One tick: read, the goal out (first: with the sim, the lockstep waits for it),
+        then the joint states."""
+        backend = self.backend
+        now_ns = self.get_clock().now().nanoseconds
+        if reading is None:
             try:
-                self.backend.write(setpoint)
+                reading = backend.read()
             except BackendError as e:
-                self.get_logger().error(f"write failed: {e}", throttle_duration_sec=THROTTLE_S)
-            else:
-                self._written = setpoint.copy()
-        self._publish_diagnostics(only_if_changed=True)
+                self._log_events()
+                self.get_logger().error(f"read failed: {e}", throttle_duration_sec=THROTTLE_S)
+        if reading is not None and reading.clock_ns is not None:
+            now_ns = self._tick_ns = reading.clock_ns
+        resync = backend.take_resync() if reading is not None else None
+        if resync is not None and np.any(resync):
+            held = self._setpoint.copy()
+            held[resync] = np.clip(reading.positions[resync], self.lower[resync],
+                                   self.upper[resync])
+            with self._follower_lock:
+                self.follower.hold(held)
+            self._setpoint = held
+            self._written = None
+            names = [self.joint_names[i] for i in np.nonzero(resync)[0]]
+            self.get_logger().warn(f"servos of {names} are back: trajectory cancelled, "
+                                   "holding the present positions")
+        self._write_setpoint(backend, now_ns)
+        if reading is not None:
+            self._publish_joint_states(reading, now_ns)
+            self._log_events()
+
+    def _write_setpoint(self, backend: ServoBackend, now_ns: int) -> None:
+        with self._follower_lock:
+            setpoint = self.follower.sample(now_ns * 1e-9)
+            bad = ~np.isfinite(setpoint) | (setpoint < self.lower) | (setpoint > self.upper)
+            if np.any(bad):
+                i = int(np.nonzero(bad)[0][0])
+                self.get_logger().error(
+                    f"trajectory dropped: its setpoint {self.joint_names[i]} = "
+                    f"{setpoint[i]:.4f} rad leaves the limits [{self.lower[i]:.4f}, "
+                    f"{self.upper[i]:.4f}] (Hermite overshoot between points); holding the "
+                    "last setpoint")
+                self.follower.hold(self._setpoint)
+                setpoint = self._setpoint
+        self._setpoint = setpoint
+        if not backend.paced and self._written is not None and \
+                np.array_equal(setpoint, self._written):
+            return  # the servos hold their goals; nothing new to send
+        try:
+            backend.write(setpoint)
+        except BackendError as e:
+            self.get_logger().error(f"write failed: {e}", throttle_duration_sec=THROTTLE_S)
+        else:
+            self._written = setpoint.copy()
+
+    def _publish_joint_states(self, reading, now_ns: int) -> None:
+        """The joints read in this tick, stamped with the reading's time on the node clock
+        (the sim's states: their sim time; the bus: now less the reading's age)."""
+        if reading.clock_ns is not None or self._use_sim_time:
+            stamp_ns = now_ns
+        else:
+            stamp_ns = now_ns - int(max(0.0, time.monotonic() - reading.stamp) * 1e9)
+        msg = JointState()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        if reading.fresh is None:
+            msg.name = self.joint_names
+            msg.position = reading.positions.tolist()
+            msg.velocity = reading.velocities.tolist()
+            msg.effort = reading.efforts.tolist()
+        else:
+            idx = np.nonzero(reading.fresh_mask())[0]
+            if not idx.size:
+                return
+            msg.name = [self.joint_names[i] for i in idx]
+            msg.position = reading.positions[idx].tolist()
+            msg.velocity = reading.velocities[idx].tolist()
+            msg.effort = reading.efforts[idx].tolist()
+        self._publish(self._state_pub, msg)
 
     def _log_events(self) -> None:
         for level, text in self.backend.take_events():
@@ -415,6 +600,8 @@ class DriverNode(LifecycleNode):
                 self.get_logger().warn(text)
             else:
                 self.get_logger().info(text)
+
+    # -- services --
 
     def _on_set_attachment(self, req: SetAttachment.Request, res: SetAttachment.Response):
         backend = self.backend
@@ -450,7 +637,8 @@ class DriverNode(LifecycleNode):
         if self.backend is None:
             res.success, res.message = False, "the driver is not configured"
         else:
-            res.success, res.message = self.backend.rearm()
+            with self._io_lock:
+                res.success, res.message = self.backend.rearm()
         text = f"rearm: {res.message}"
         if res.success:
             self.get_logger().info(text)
@@ -464,8 +652,7 @@ class DriverNode(LifecycleNode):
     def _driver_status(self) -> DiagStatus:
         state = "active" if self.active else ("inactive" if self.backend is not None
                                               else "unconfigured")
-        values = {"snake": self.snake, "backend": self.backend_name, "state": state,
-                  "rate_hz": self.rate}
+        values = {"snake": self.snake, "backend": self.backend_name, "state": state}
         if self.last_error:
             level, msg = DIAG_ERROR, f"{state}: {self.last_error}"
         elif self.active:
@@ -474,7 +661,27 @@ class DriverNode(LifecycleNode):
             level, msg = DIAG_WARN, f"{state} (not driving the servos)"
         return DiagStatus(level, "driver", msg, f"{self.snake}", values)
 
+    def _loop_level(self) -> int:
+        return DIAG_WARN if self.active and self.stats.missed_fraction() > MISSED_WARN \
+            else DIAG_OK
+
+    def _loop_status(self) -> DiagStatus:
+        hz, missed, busy = self.stats.window()
+        values = {"loop_hz": f"{hz:.1f}", "ticks": self.stats.ticks,
+                  "missed_ticks": self.stats.missed,
+                  "missed_fraction": f"{missed:.4f}", "tick_max_ms": f"{1e3 * busy:.2f}",
+                  "paced_by": "backend" if self.backend and self.backend.paced
+                  else f"rate {self.rate:g} Hz"}
+        if not self.active:
+            return DiagStatus(DIAG_OK, "control loop", "stopped", self.snake, values)
+        if missed > MISSED_WARN:
+            return DiagStatus(DIAG_WARN, "control loop",
+                              f"behind: {100 * missed:.1f} % of the ticks of the last "
+                              f"{LOOP_WINDOW:g} s missed ({hz:.0f} Hz)", self.snake, values)
+        return DiagStatus(DIAG_OK, "control loop", f"{hz:.0f} Hz", self.snake, values)
+
     def _publish_diagnostics(self, only_if_changed: bool = False) -> None:
+        """Every 1/diagnostics_rate s, and from each tick when a level has changed."""
         statuses = [self._driver_status()]
         backend = self.backend
         if backend is not None:
@@ -482,10 +689,12 @@ class DriverNode(LifecycleNode):
                 statuses += backend.diagnostics()
             except Exception as e:  # noqa: BLE001 - diagnostics must never stop the node
                 statuses.append(DiagStatus(DIAG_ERROR, "backend", f"diagnostics failed: {e}"))
-        levels = tuple((d.name, d.level) for d in statuses)
-        if only_if_changed and levels == self._diag_levels:
-            return
-        self._diag_levels = levels
+        levels = (self._loop_level(),) + tuple((d.name, d.level) for d in statuses)
+        with self._diag_lock:
+            if only_if_changed and levels == self._diag_levels:
+                return
+            self._diag_levels = levels
+        statuses.insert(1, self._loop_status())
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.status = [diagnostic_status(self._diag_prefix, d) for d in statuses]
@@ -499,18 +708,22 @@ class DriverNode(LifecycleNode):
                 raise
             # SIGINT shut the context down while a tick was running: nothing to publish to
 
+    def destroy_node(self) -> None:
+        self._attach_executor.shutdown(timeout_sec=1.0)
+        self._attach_thread.join(timeout=5.0)  # before the node goes: it holds handles
+        self._attach_node.destroy_node()
+        super().destroy_node()
+
 
 def main(args=None) -> int:
+    sys.setswitchinterval(SWITCH_INTERVAL)
     rclpy.init(args=args)
     node = None
     rc = 0
     executor = None
     try:
         node = DriverNode()
-        # set_attachment blocks for the rack's motion (up to seconds; in the sim until the
-        # world has made the joint): a second thread keeps the control ticks going
-        # meanwhile (its own callback group). Both backends' calls are thread-safe.
-        executor = MultiThreadedExecutor(num_threads=2)
+        executor = SingleThreadedExecutor()
         if node.autostart:
             if node.trigger_configure() != SUCCESS:
                 raise StartupError(node.last_error or "configure failed")
@@ -530,12 +743,6 @@ def main(args=None) -> int:
     finally:
         if executor is not None:
             executor.shutdown(timeout_sec=2.0)
-            # rclpy 7 (Jazzy) does not wait there for callbacks already handed to the
-            # MultiThreadedExecutor's thread pool: let them finish before the node goes, or
-            # they fail on destroyed handles ("exception was never retrieved" at exit)
-            pool = getattr(executor, "_executor", None)
-            if pool is not None:
-                pool.shutdown(wait=True)
         if node is not None:
             node.release()  # torque off (real servos) + close, also after SIGINT / errors
             try:

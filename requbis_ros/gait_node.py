@@ -39,7 +39,7 @@ from builtin_interfaces.msg import Duration
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 from requbis_msgs.srv import SetGait
 from sensor_msgs.msg import JointState
@@ -54,8 +54,10 @@ from requbis_ros.core import quadruped as qd
 from requbis_ros.core.gait_motion import (LeggedGait, LeggedMotion, SnakeMotion,
                                           check_within_limits, max_speed)
 from requbis_ros.core.gaits import GaitError, SinusoidGait, load_gaits
+from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 NODE_NAME = "gait"
+LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)  # keep the newest only
 STOP_WORDS = ("", "stop")
 # legged gaits: the mode their snakes must be in (when a mode manager publishes /mode_state)
 LEGGED = {"biped_walk": "biped", "quadruped_creep": "quadruped"}
@@ -144,6 +146,7 @@ class _Snake:
     gait: str = "stop"  # name of the gait of `motion` / `legged`
     pending: tuple[str, float] | None = None  # accepted start waiting for pose / clock
     measured: np.ndarray | None = None  # last joint_states positions, joint order
+    states: LatestMessage | None = None  # joint_states, taken when a start needs the pose
     commanded: np.ndarray | None = None  # last commanded positions
 
 
@@ -168,8 +171,11 @@ class GaitNode(Node):
                 traj_pub=self.create_publisher(JointTrajectory, f"/{name}/joint_trajectory", 10),
                 gait_pub=self.create_publisher(String, f"/{name}/gait", latched),
             )
-            self.create_subscription(JointState, f"/{name}/joint_states",
-                                     self._joint_states_cb(s), qos_profile_sensor_data)
+            # taken when a start needs the pose, not each of the driver's ticks (an
+            # executor wake-up per joint state would cost this node a core at 120 Hz)
+            s.states = LatestMessage(self.create_subscription(
+                JointState, f"/{name}/joint_states", self._joint_states_cb(s), LATEST,
+                callback_group=ManualCallbackGroup()))
             s.gait_pub.publish(String(data="stop"))
             self._snakes[name] = s
 
@@ -414,6 +420,8 @@ class GaitNode(Node):
         try:
             g = self._legged_gait(gait, snake.name)
             snakes = [self._snakes[s] for s in g.snakes]
+            for s in snakes:
+                s.states.take()
             missing = [s.name for s in snakes if s.measured is None]
             if missing:
                 raise ValueError(f"no joint states yet from {', '.join(missing)}")
@@ -467,6 +475,7 @@ class GaitNode(Node):
     def _try_start(self, snake: _Snake) -> bool:
         """Start the pending gait from rest if the clock runs and the pose is known."""
         now = self._now()
+        snake.states.take()
         pose = snake.measured if snake.measured is not None else snake.commanded
         if snake.pending is None or now is None or pose is None:
             return False

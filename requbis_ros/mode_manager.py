@@ -53,7 +53,7 @@ from geometry_msgs.msg import Point32, PoseStamped
 from rclpy.duration import Duration as RosDuration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_msgs.msg import ModeState, Stability
 from requbis_msgs.srv import SetAttachment, SetGait, SetMode
 from sensor_msgs.msg import JointState
@@ -66,8 +66,10 @@ from requbis_ros.core import modes as mg
 from requbis_ros.core import quadruped as qd
 from requbis_ros.core import stability as stab
 from requbis_ros.nodes import as_number
+from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 NODE_NAME = "mode_manager"
+LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)  # keep the newest only
 DIAG_ERROR = 2
 ALIGN_POSITION, ALIGN_ANGLE = 0.005, math.radians(3.0)  # before attaching (the paper: 5 mm)
 STANCE_GAP = 0.005  # m a stance foot may be off the floor by the model (servo sag)
@@ -144,6 +146,12 @@ class _Snake:
     driver_error: str = ""  # the driver's latest ERROR on /diagnostics, '' when none
     fall_checked: float = 0.0  # time.monotonic() of the last fall check (5 Hz at most)
     gait: str | None = None  # /<snake>/gait from the gait node (None: never heard)
+    inputs: list = field(default_factory=list)  # LatestMessage of joint states, ground truth
+
+    def take_inputs(self) -> None:
+        """Take the newest joint states and ground truth (their callbacks set q, truth)."""
+        for latest in self.inputs:
+            latest.take()
 
 
 @dataclass
@@ -200,10 +208,14 @@ class ModeManager(Node):
                        self.create_publisher(JointTrajectory, f"/{name}/joint_trajectory", 10),
                        self.create_publisher(Stability, f"/{name}/stability", 10),
                        self.create_client(SetAttachment, f"/{name}/set_attachment"))
-            self.create_subscription(JointState, f"/{name}/joint_states",
-                                     self._on_joint_states(s), qos_profile_sensor_data)
-            self.create_subscription(PoseStamped, f"/{name}/ground_truth",
-                                     self._on_truth(s), qos_profile_sensor_data)
+            # taken at each tick (20 Hz), not at each of the driver's (120 Hz) or the
+            # sim's (50 Hz): an executor wake-up per message would cost this node a core
+            manual = ManualCallbackGroup()
+            s.inputs = [LatestMessage(self.create_subscription(
+                JointState, f"/{name}/joint_states", self._on_joint_states(s), LATEST,
+                callback_group=manual)), LatestMessage(self.create_subscription(
+                    PoseStamped, f"/{name}/ground_truth", self._on_truth(s), LATEST,
+                    callback_group=manual))]
             self.create_subscription(String, f"/{name}/gait", self._on_gait(s), latched)
             self.snakes[name] = s
         self.roles = dict(zip(self.state.snakes, qd.SNAKES))  # who plays snake_a / snake_b
@@ -258,6 +270,8 @@ class ModeManager(Node):
     # -- the service --
 
     def _on_set_mode(self, req: SetMode.Request, res: SetMode.Response) -> SetMode.Response:
+        for s in self.snakes.values():
+            s.take_inputs()
         try:
             transitions = mg.plan(self.state, req.mode, list(req.snakes))
         except mg.ModeRefused as e:
@@ -308,6 +322,8 @@ class ModeManager(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _tick(self) -> None:
+        for s in self.snakes.values():
+            s.take_inputs()
         for run in list(self._runs):
             try:
                 self._advance(run)
@@ -578,6 +594,8 @@ class ModeManager(Node):
         its joint angles rest in. Several stances may fit the measured angles within the
         model's tolerance (a servo's sag lifts a foot by a millimetre or two); a body on
         the floor settles on the one that holds it, so the most stable one is published."""
+        for s in self.snakes.values():
+            s.take_inputs()
         stamp = self.get_clock().now().to_msg()
         for name, s in self.snakes.items():
             if s.q is None:

@@ -3,7 +3,7 @@
 No ROS import: ``requbis_ros.bringup`` (pip-only machines) and ``launch/requbis.launch.py``
 (``ros2 launch``) both build their processes from :func:`node_specs`, so the two cannot
 start different sets of nodes, namespaces or parameters. Two set-ups: the simulation
-(default: sim, a pybullet driver per snake, gait, all on sim time) and the real robot
+(default: sim, a sim driver per snake, gait, all on sim time) and the real robot
 (``real=True``: a dynamixel driver per snake given a serial port, gait, wall-clock time,
 no sim).
 """
@@ -29,7 +29,7 @@ class NodeSpec:
 
 
 def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None,
-               shm_key: int | None = None, gait: bool = True, mode_manager: bool = True,
+               lockstep: bool | None = None, gait: bool = True, mode_manager: bool = True,
                snakes: tuple[str, ...] = SNAKES,
                sim_overrides: dict | None = None, real: bool = False,
                ports: dict[str, str] | None = None,
@@ -38,16 +38,16 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
     """The nodes to start; None leaves a parameter to its file.
 
     Simulation (``real`` False): sim, a driver per snake of ``snakes`` (config/driver.yaml,
-    backend pybullet), the gait node and the mode manager, every node but sim with
-    ``use_sim_time``.
+    backend sim), the gait node and the mode manager, every node but sim with
+    ``use_sim_time``. ``lockstep`` False: the sim runs on its own clock.
     ``sim_overrides``: more sim parameters (name to value), e.g. friction or recording.
 
     Real robot (``real`` True): no sim; a driver for each snake of ``ports`` ({snake: serial
     port of its bus adapter}, at least one) with config/driver_dynamixel.yaml (backend
     dynamixel), its ``port`` and, if given, ``attachment_ports[snake]``; the gait node for
     those snakes; the mode manager when both snakes have a port; ``use_sim_time`` false
-    everywhere. The sim-only options (``gui``,
-    ``real_time_factor``, ``shm_key``, ``sim_overrides``) are refused there.
+    everywhere. The sim-only options (``gui``, ``real_time_factor``, ``lockstep``,
+    ``sim_overrides``) are refused there.
 
     ``driver_overrides``: more driver parameters for every driver (e.g. latency_timer).
     ValueError on a bad combination.
@@ -58,9 +58,10 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
             raise ValueError(f"driver parameter {reserved} is set by the bringup itself"
                              + (" (use the port options)" if "port" in reserved else ""))
     if real:
-        sim_only = {"gui": gui, "real_time_factor": real_time_factor, "shm_key": shm_key,
+        sim_only = {"gui": gui, "real_time_factor": real_time_factor, "lockstep": lockstep,
                     "sim parameters": sim_overrides or None}
-        given = [name for name, value in sim_only.items() if value]
+        given = [name for name, value in sim_only.items() if value is not None and
+                 (value or name == "lockstep")]
         if given:
             raise ValueError(f"{', '.join(given)}: simulation options, not for the real robot")
         ports = dict(ports or {})
@@ -105,15 +106,13 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
         if not math.isfinite(rtf) or rtf < 0:
             raise ValueError(f"real_time_factor must be >= 0, got {real_time_factor!r}")
         sim_params["real_time_factor"] = rtf
-    shm: dict = {}
-    if shm_key is not None:
-        shm["shm_key"] = int(shm_key)
-    sim_params.update(shm)
+    if lockstep is not None:
+        sim_params["lockstep"] = bool(lockstep)
     specs = [NodeSpec("sim", "sim", "requbis_sim.sim_node", "", "sim.yaml", sim_params)]
     for snake in snakes:
         specs.append(NodeSpec(
             f"driver_{snake}", "driver", "requbis_ros.driver_node", snake, "driver.yaml",
-            {"snake": snake, "use_sim_time": True, **shm, **drivers},
+            {"snake": snake, "use_sim_time": True, **drivers},
         ))
     if gait:
         specs.append(NodeSpec("gait", "gait", "requbis_ros.gait_node", "", "gaits.yaml",

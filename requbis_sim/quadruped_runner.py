@@ -22,7 +22,7 @@ from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
-from requbis_sim.sim_node import Spawn, World, attached_spawns
+from requbis_sim.world import Spawn, World, attached_spawns
 
 A, B = qd.SNAKE_A, qd.SNAKE_B
 PB_CENTRE = model.CENTRE_LINK - 1  # PyBullet link index of link_3

@@ -1,427 +1,139 @@
-"""The simulation node: one PyBullet world with both snakes, stepped at a fixed rate.
+"""The simulation node: the only PyBullet client, stepping the world in its own process.
 
-:class:`World` builds and steps the world on any PyBullet client (``p.DIRECT`` in tests and
-benchmarks, the shared-memory server in the node). :class:`SimNode` owns the world of a
-running system: it hosts it with ``p.connect(p.SHARED_MEMORY_SERVER, key=shm_key)`` (or
-``GUI_SERVER`` with ``gui:=true``), so the drivers (one per snake, other processes) read
-joint states and set motor targets with ``p.SHARED_MEMORY`` clients on the same key
-(:mod:`requbis_sim.pybullet_backend`). It is the only process that steps the world.
+The sim owns one world (:class:`requbis_sim.world.World`: ground plane, both snakes, the
+attachment mechanism) on a ``p.DIRECT`` client (``p.GUI`` with ``gui:=true``) and is, per
+snake, what the servo bus is to the real robot's driver (the topic-based pattern of
+ros-controls' topic_based_hardware_interfaces and Isaac Sim's joint bridge):
 
-Topics:
-- ``/clock`` (rosgraph_msgs/Clock), every physics step: sim time = steps / physics_rate.
-  Every other node runs with ``use_sim_time`` in simulation; this node itself never does.
-- ``/<snake>/ground_truth`` (geometry_msgs/PoseStamped, frame ``world``, at
-  ``ground_truth_rate``): the pose of the snake's centre link ``<snake>_link_3``
-  (``model.CENTRE_LINK``), i.e. of that link's URDF frame: origin on the axis of
-  ``<snake>_joint_2`` (the centre link's proximal joint), x along the link towards
-  ``link_4``, z up in the straight pose. Not the link's centre of mass, which lies
-  37.5 mm further along x.
+- ``/<snake>/sim/joint_command`` (in, sensor_msgs/JointState): the servos' goal positions
+  by joint name (all seven), optionally moving speeds in ``velocity`` (rad/s; empty = the
+  no-load speed); ``header.stamp`` = the stamp of the state it answers. A goal is held
+  until the next one, as a servo's goal register is; one outside the joint limits, not
+  finite or naming other joints is refused whole (logged) and nothing changes.
+- ``/<snake>/sim/joint_states`` (out, sensor_msgs/JointState): what the servos measure
+  (position, velocity, effort), stamped with sim time, every control period
+  (``servo_rate``).
+- ``/<snake>/sim/attached`` (out, std_msgs/Bool, latched): the attachment joint exists.
+- ``/<snake>/sim/set_torque`` (std_srvs/SetBool): torque on (the servos hold their present
+  positions) or off (limp).
+- ``/<snake>/sim/set_attachment`` (requbis_msgs/SetAttachment): deploy or retract the rack
+  (:class:`requbis_sim.servos.AttachmentRequest`); answers when the world has made or
+  removed the joint, with the reason it refused, or after ``attachment_timeout`` sim s.
 
-Service ``/sim/align_snakes`` (std_srvs/Trigger): moves snake_b to lie straight in the
-attached pose beside snake_a where it lies now (:meth:`World.place_beside`), the relative
-location the paper assumes known before attaching; refused with the reason unless both
-lie straight.
+Lockstep (``lockstep``, default true): after publishing the states of a control period the
+sim steps on only when every driver taking part has answered them with its goals, the way
+ros2_control runs inside Gazebo; a slow or loaded machine then slows the simulated clock
+instead of changing what the robot does. A driver takes part from its first command on,
+and stops when it turns its torque off, or when it has not answered for
+``lockstep_timeout`` wall seconds (reported; it takes part again with its next command).
+Without lockstep the sim runs on its own clock, as the bus does, and late goals show as
+late or missed ticks on ``/diagnostics``. ``real_time_factor`` paces the physics steps in
+both modes (0: as fast as the machine and, in lockstep, the drivers allow).
 
-Parameters (see ``config/sim.yaml``):
-- ``gui`` (false), ``physics_rate`` (240 Hz), ``real_time_factor`` (1.0; 0 = as fast as
-  possible, the steps are then not paced at all), ``shm_key`` (12347; PyBullet also uses
-  ``shm_key + 1``), ``snakes`` ([snake_a, snake_b]), ``ground_truth_rate`` (50 Hz; 0 = off).
-- ``<snake>.spawn`` = [x, y, z, yaw] of link_0's frame; default: side by side and
-  parallel along +x, y = -0.15 m, +0.15 m, ... (snake_b at +y of snake_a, the side
-  snake_a's rack faces), centred on x = 0, lying on the ground.
-  :func:`attached_spawns` gives the spawns of two snakes in the attached pose.
+Also: ``/clock`` (rosgraph_msgs/Clock) at ``clock_rate`` (sim time = steps / physics_rate;
+the drivers tick on their states' stamps, not on /clock, and every /clock message wakes
+every node on sim time: about 1.3 ms of CPU each here); ``/<snake>/ground_truth``
+(geometry_msgs/PoseStamped, frame ``world``, at ``ground_truth_rate``: the URDF frame of
+``<snake>_link_3``, on the axis of joint 2);
+``/sim/align_snakes`` (std_srvs/Trigger): snake_b to lie straight in the attached pose
+beside snake_a (:meth:`World.place_beside`); ``/diagnostics`` (1 Hz wall): the achieved
+real-time factor and, per snake, ticks answered, late (more than one control period of
+wall time after the state, at a real-time factor > 0), missed (not answered before the
+next period, lockstep off) and lockstep timeouts; ``record_dir``: frames rendered with the
+TinyRenderer every 1/record_fps sim s (the demo's GIF; rendering costs wall time, never
+sim time).
 
-The attachment mechanism (racks, magnets, the joint between the centre links) acts in
-:meth:`World.step`, see :mod:`requbis_sim.attachment_sim`; :meth:`World.attachment_state`
-reads it, :meth:`World.set_rack` commands a rack as a driver does.
-- ``lateral_friction``: Coulomb friction coefficient per link (8 values, link_0..7, or one
-  for all); default 0.5. Bullet multiplies the two bodies' coefficients and the ground
-  plane has 1.0, so this is the effective coefficient against the floor. 0.5 is the middle
-  of what aluminium brackets and servo cases give on a hard floor (about 0.3 to 0.6); the
-  paper gives no value. It is PyBullet's own default too.
-- ``anisotropic_friction``: PyBullet ``changeDynamics(anisotropicFriction=[x, y, z])``
-  scales the friction along each link's local x, y, z axes (x runs along the body). One
-  3-vector for all links or 8 x 3 values (link_0..7, flattened). Default isotropic
-  [1, 1, 1]. Lateral undulation on flat ground only moves the snake forward with low
-  friction along the body and high across it, e.g. [0.1, 1, 1] (real snakes get this from
-  their scales, snake robots from passive wheels).
-- ``self_collision`` (true): links of one snake collide with each other, except a link with
-  its parent (they touch at the joint).
-- ``record_dir`` ('' = off), ``record_fps`` (5), ``record_size`` ([360, 240]): render the
-  world with the TinyRenderer (headless) every 1/record_fps sim seconds into
-  ``record_dir/frame_<n>.png``; the demo makes its GIF from them.
+Parameters (config/sim.yaml), read at start (a change at runtime is refused): ``gui``,
+``physics_rate`` (240 Hz), ``servo_rate`` (120 Hz; physics_rate / servo_rate must be a
+whole number of steps), ``clock_rate`` (20 Hz), ``real_time_factor`` (1.0), ``lockstep``
+(true), ``lockstep_timeout`` (1.0 s), ``attachment_timeout`` (3.0 sim s), ``snakes``,
+``ground_truth_rate`` (50 Hz; 0 = off), ``lateral_friction``, ``anisotropic_friction``,
+``self_collision``, ``<snake>.spawn`` (see :mod:`requbis_sim.world`), ``record_dir``,
+``record_fps`` (5), ``record_size`` ([360, 240]).
+
+Threads: the stepping loop (:meth:`SimNode.run`, the main thread) makes every PyBullet
+call and takes the drivers' commands itself (:class:`requbis_ros.waiting.SubscriptionWaiter`:
+no executor between the loop and its topics); the node's executor (parameters and
+services) runs in a thread of its own, whose service callbacks hand their work to the
+loop and wait for it (so an attachment can take sim time).
 """
 
 from __future__ import annotations
 
+import collections
 import math
 import os
-import tempfile
+import queue
+import sys
 import threading
 import time
-from dataclasses import dataclass
-from typing import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as p
-import pybullet_data
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from requbis_msgs.srv import SetAttachment
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
+from std_srvs.srv import SetBool, Trigger
 
-from requbis_ros.core import model, urdf
+from requbis_ros.core import model
 from requbis_ros.nodes import as_number
+from requbis_ros.waiting import SWITCH_INTERVAL, ManualCallbackGroup, SubscriptionWaiter
 
 from . import attachment_sim
-from .pybullet_backend import ShmLock, release_stale_shm
+from .servos import AttachmentRequest, SnakeServos
+from .world import DEFAULT_LATERAL_FRICTION, DEFAULT_SNAKES, ISOTROPIC, Spawn, World, \
+    default_spawn
 
-DEFAULT_SNAKES = urdf.SNAKES
-DEFAULT_LATERAL_FRICTION = 0.5
-ISOTROPIC = (1.0, 1.0, 1.0)
-SNAKE_SPACING = 0.30  # m between the snakes' centre lines (y)
-
-
-@dataclass(frozen=True)
-class Spawn:
-    """Where a snake starts: link_0's frame at (x, y, z), turned by yaw about z."""
-
-    x: float
-    y: float
-    z: float
-    yaw: float = 0.0
-
-    def as_list(self) -> list[float]:
-        return [self.x, self.y, self.z, self.yaw]
+RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+MAX_LAG = 0.1  # wall s behind the pacing schedule after which it stops catching up
+DIAG_PERIOD = 1.0  # wall s between /diagnostics messages
+ATTACHED_PERIOD = 0.1  # sim s between looks at the attachment joints
+SERVICE_WAIT = 120.0  # wall s a service call waits for the loop before it gives up
+THROTTLE_S = 2.0
 
 
-def default_spawn(index: int) -> Spawn:
-    """Snake ``index`` lying straight along +x, y = -0.15 + 0.30 index, centred on x = 0:
-    snake_b at +y of snake_a, the side its rack faces (model.RACK_SIDES).
-
-    z = half the body height: the boxes (and the feet's posts) then rest on the plane.
-    """
-    half_length = 3 * model.NORMAL_LINK  # link_0's frame to the middle of the body
-    return Spawn(-half_length, -SNAKE_SPACING / 2 + SNAKE_SPACING * index,
-                 model.LINK_HEIGHT / 2)
-
-
-def attached_spawns(first: str = "snake_a", second: str = "snake_b",
-                    at: Spawn | None = None, gap: float = 0.0,
-                    offset: Sequence[float] = (0.0, 0.0, 0.0),
-                    turn: float = 0.0) -> dict[str, Spawn]:
-    """Spawns that put ``second`` where ``first``'s rack joins it, lying straight.
-
-    ``at``: ``first``'s spawn (default: straight along +x centred on x = 0, y = 0). The
-    second's centre module is then in the attached pose (side by side, magnet faces
-    touching; see :func:`requbis_sim.attachment_sim.attached_relative`), moved by ``gap`` m
-    more between the faces, by ``offset`` (x, y, z in ``first``'s frame, m) and turned by
-    ``turn`` rad about z. ``World(client, spawn=attached_spawns())``.
-    """
-    if at is None:
-        at = Spawn(-3 * model.NORMAL_LINK, 0.0, model.LINK_HEIGHT / 2)
-    side_a, side_b = model.rack_side(first), model.rack_side(second)
-    rel_p, rel_r = attachment_sim.attached_relative(side_a, side_b)
-    rel_p = rel_p + np.array([0.0, side_a * gap, 0.0]) + np.asarray(offset, dtype=float)
-    rel_yaw = math.atan2(rel_r[1, 0], rel_r[0, 0]) + turn
-    # the centre link's middle in link_0's frame, straight pose
-    mid = model.link_frames(np.zeros(model.N_JOINTS))[model.CENTRE_LINK][:3, 3] + \
-        model.link_com(model.CENTRE_LINK)
-    c, s = math.cos(at.yaw), math.sin(at.yaw)
-    rot_a = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    centre_a = np.array([at.x, at.y, at.z]) + rot_a @ mid
-    yaw_b = at.yaw + rel_yaw
-    c, s = math.cos(yaw_b), math.sin(yaw_b)
-    rot_b = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    base_b = centre_a + rot_a @ rel_p - rot_b @ mid
-    return {first: at, second: Spawn(*map(float, base_b), yaw_b)}
-
-
-def _per_link(name: str, values, width: int) -> np.ndarray:
-    """``values`` as an (N_LINKS, width) array: one row for all links, or one per link."""
-    a = np.asarray(values, dtype=float).reshape(-1)
-    if a.size == width:
-        a = np.tile(a, model.N_LINKS)
-    if a.size != width * model.N_LINKS:
-        raise ValueError(f"{name}: need {width} or {width * model.N_LINKS} values, got {a.size}")
-    if not np.all(np.isfinite(a)) or np.any(a < 0):
-        raise ValueError(f"{name}: values must be finite and >= 0")
-    return a.reshape(model.N_LINKS, width)
-
-
-class World:
-    """Ground plane and snakes on a PyBullet client; :meth:`load` once, then :meth:`step`.
-
-    The joints start at 0 and the servos hold 0 (position control at the servo limits)
-    until a driver sets other targets.
-    """
-
-    def __init__(self, client_id: int, snakes: Sequence[str] = DEFAULT_SNAKES,
-                 spawn: Mapping[str, Spawn] | None = None, physics_rate: float = 240.0,
-                 lateral_friction=DEFAULT_LATERAL_FRICTION, anisotropic_friction=ISOTROPIC,
-                 self_collision: bool = True, gravity: float = -9.81):
-        if physics_rate <= 0 or not math.isfinite(physics_rate):
-            raise ValueError(f"physics_rate must be > 0, got {physics_rate}")
-        if len(set(snakes)) != len(snakes) or not snakes:
-            raise ValueError(f"snakes must be distinct names, got {list(snakes)}")
-        self.client_id = client_id
-        self.snakes = list(snakes)
-        spawn = dict(spawn or {})
-        self.spawn = {s: spawn.get(s, default_spawn(i)) for i, s in enumerate(self.snakes)}
-        self.physics_rate = float(physics_rate)
-        self.lateral_friction = _per_link("lateral_friction", lateral_friction, 1)[:, 0]
-        self.anisotropic_friction = _per_link("anisotropic_friction", anisotropic_friction, 3)
-        self.self_collision = bool(self_collision)
-        self.gravity = float(gravity)
-        self.bodies: dict[str, int] = {}
-        self.plane: int | None = None
-        self.steps = 0
-        self._pair_list: list | None = None  # the bodies' rack sides: fixed by their URDF
-        self._next_look: list[int] = []  # step of the next look at each pair (a schedule)
-        self._forces: list = []  # the magnets' forces of each pair's last look
-
-    @classmethod
-    def create(cls, client_id: int, **kwargs) -> "World":
-        world = cls(client_id, **kwargs)
-        world.load()
-        return world
-
-    @property
-    def sim_time(self) -> float:
-        return self.steps / self.physics_rate
-
-    def load(self) -> None:
-        c = self.client_id
-        p.setGravity(0, 0, self.gravity, physicsClientId=c)
-        p.setTimeStep(1.0 / self.physics_rate, physicsClientId=c)
-        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
-        self.plane = p.loadURDF("plane.urdf", physicsClientId=c)
-        flags = 0
-        if self.self_collision:
-            flags = p.URDF_USE_SELF_COLLISION | p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
-        lo, hi = model.joint_limits()
-        with tempfile.TemporaryDirectory(prefix="requbis-urdf-") as d:
-            for snake in self.snakes:
-                path = os.path.join(d, f"{snake}.urdf")
-                with open(path, "w") as f:
-                    f.write(urdf.render(snake))
-                s = self.spawn[snake]
-                body = p.loadURDF(path, [s.x, s.y, s.z], p.getQuaternionFromEuler([0, 0, s.yaw]),
-                                  flags=flags, physicsClientId=c)
-                self.bodies[snake] = body
-                self._init_body(body)
-
-    def _init_body(self, body: int) -> None:
-        c = self.client_id
-        effort, speed = model.effort_limits(), model.velocity_limits()
-        for j in range(model.N_JOINTS):
-            p.resetJointState(body, j, 0.0, 0.0, physicsClientId=c)
-            p.setJointMotorControl2(body, j, p.POSITION_CONTROL, targetPosition=0.0,
-                                    force=float(effort[j]), maxVelocity=float(speed[j]),
-                                    physicsClientId=c)
-        if attachment_sim.has_rack(c, body):  # retracted, its SG-90 holding it there
-            p.resetJointState(body, attachment_sim.RACK_JOINT, 0.0, 0.0, physicsClientId=c)
-            attachment_sim.command_rack(c, body, deploy=False)
-        for i in range(model.N_LINKS):  # URDF link_i is PyBullet link i - 1 (base = -1)
-            p.changeDynamics(body, i - 1, lateralFriction=float(self.lateral_friction[i]),
-                             anisotropicFriction=[float(v) for v in self.anisotropic_friction[i]],
-                             physicsClientId=c)
-
-    def step(self, n: int = 1) -> None:
-        """``n`` physics steps; before each the attachment mechanism acts (magnets, joint:
-        :func:`requbis_sim.attachment_sim.step_pair`) between every pair of snakes.
-
-        It looks at a pair (two calls) every 4 steps while their centre links are near
-        (within attachment_sim.NEAR; the magnets' forces, updated at each look, are applied
-        every step), every 6 steps while they are joined and every 24 steps otherwise: on
-        the sim node's shared-memory server every call is a round trip to the server
-        thread, and four more per step made the node 3 to 4 times slower on a loaded
-        2-core machine.
-        """
-        pairs = self._pairs()
-        c = self.client_id
-        for _ in range(n):
-            for i, (a, b, side_a, side_b) in enumerate(pairs):
-                if self.steps >= self._next_look[i]:
-                    every, self._forces[i] = attachment_sim.step_pair(c, a, b, side_a, side_b)
-                    self._next_look[i] = self.steps + every
-                if self._forces[i] is not None:
-                    attachment_sim.push(c, a, b, self._forces[i])
-            p.stepSimulation(physicsClientId=c)
-            self.steps += 1
-
-    def _pairs(self) -> list[tuple[int, int, int, int]]:
-        """(body, body, rack side, rack side) of every pair of snakes with racks."""
-        if self._pair_list is None:
-            c = self.client_id
-            bodies = [self.bodies[s] for s in self.snakes
-                      if attachment_sim.has_rack(c, self.bodies[s])]
-            sides = {b: attachment_sim.rack_state(c, b).side for b in bodies}
-            self._pair_list = [(a, b, sides[a], sides[b])
-                               for i, a in enumerate(bodies) for b in bodies[i + 1:]]
-            self._next_look = [0] * len(self._pair_list)
-            self._forces = [None] * len(self._pair_list)
-        return self._pair_list
-
-    def attachment_state(self, a: str | None = None,
-                         b: str | None = None) -> attachment_sim.PairState:
-        """The attachment of snakes ``a`` and ``b`` (default: the first two), read from the
-        world: racks, alignment both ways, the joint's constraint id (None: not joined)."""
-        a = self.snakes[0] if a is None else a
-        b = (self.snakes[1] if a != self.snakes[1] else self.snakes[0]) if b is None else b
-        return attachment_sim.pair_state(self.client_id, self.bodies[a], self.bodies[b])
-
-    def place_beside(self, first: str | None = None, second: str | None = None,
-                     gap: float = 0.0005, straight_tol: float = math.radians(5.0)) -> str:
-        """Move ``second`` (default the second snake) to lie straight in the attached pose
-        beside ``first`` where it lies now (``gap`` m more between the faces): what the
-        paper assumes before attaching ("the location of one snake is known relative to
-        the other"). Both must lie straight (every joint within ``straight_tol``, link_0
-        level); raises ValueError with the reason otherwise, changing nothing. Returns a
-        description of the move."""
-        first = self.snakes[0] if first is None else first
-        second = (self.snakes[1] if first != self.snakes[1] else self.snakes[0]) \
-            if second is None else second
-        c = self.client_id
-        for snake in (first, second):
-            q = self.joint_positions(snake)
-            j = int(np.argmax(np.abs(q)))
-            if abs(q[j]) > straight_tol:
-                raise ValueError(f"{snake} is not lying straight (joint_{j} at "
-                                 f"{math.degrees(q[j]):.0f} deg): lie down first")
-        pos, orn = p.getBasePositionAndOrientation(self.bodies[first], physicsClientId=c)
-        lpos, lorn = p.getDynamicsInfo(self.bodies[first], -1, physicsClientId=c)[3:5]
-        upos, uorn = p.multiplyTransforms(pos, orn, *p.invertTransform(lpos, lorn))
-        r = np.array(p.getMatrixFromQuaternion(uorn)).reshape(3, 3)
-        if r[2, 2] < math.cos(math.radians(10.0)):
-            raise ValueError(f"{first} is not lying flat (link_0 tilted "
-                             f"{math.degrees(math.acos(min(1.0, r[2, 2]))):.0f} deg)")
-        yaw = math.atan2(r[1, 0], r[0, 0])
-        target = attached_spawns(first, second, at=Spawn(*upos, yaw), gap=gap)[second]
-        body = self.bodies[second]
-        lpos, lorn = p.getDynamicsInfo(body, -1, physicsClientId=c)[3:5]
-        bpos, born = p.multiplyTransforms([target.x, target.y, target.z],
-                                          p.getQuaternionFromEuler([0.0, 0.0, target.yaw]),
-                                          lpos, lorn)
-        p.resetBasePositionAndOrientation(body, bpos, born, physicsClientId=c)
-        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
-        for j in range(model.N_JOINTS):
-            p.resetJointState(body, j, 0.0, 0.0, physicsClientId=c)
-        return (f"{second} placed beside {first}: link_0 at ({target.x:.3f}, {target.y:.3f}) m, "
-                f"yaw {math.degrees(target.yaw):.1f} deg")
-
-    def set_rack(self, snake: str, deploy: bool) -> None:
-        """Command ``snake``'s rack out or in (what its driver does through the backend)."""
-        attachment_sim.command_rack(self.client_id, self.bodies[snake], deploy)
-
-    def render(self, width: int, height: int, distance: float = 1.6) -> np.ndarray:
-        """RGB image (height, width, 3) from PyBullet's TinyRenderer (no display needed),
-        looking at the middle of the snakes from behind and above."""
-        c = self.client_id
-        target = np.mean([self.centre_link_pose(s)[0] for s in self.snakes], axis=0)
-        view = p.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=[float(target[0]), float(target[1]), 0.0], distance=distance,
-            yaw=35.0, pitch=-35.0, roll=0.0, upAxisIndex=2)
-        proj = p.computeProjectionMatrixFOV(fov=50.0, aspect=width / height, nearVal=0.05,
-                                            farVal=10.0)
-        _, _, rgba, _, _ = p.getCameraImage(width, height, view, proj,
-                                            renderer=p.ER_TINY_RENDERER, physicsClientId=c)
-        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
-
-    def centre_link_pose(self, snake: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        """World position and quaternion (x, y, z, w) of ``<snake>_link_3``'s URDF frame."""
-        state = p.getLinkState(self.bodies[snake], model.CENTRE_LINK - 1,
-                               computeForwardKinematics=True, physicsClientId=self.client_id)
-        return tuple(state[4]), tuple(state[5])
-
-    def joint_positions(self, snake: str) -> np.ndarray:
-        states = p.getJointStates(self.bodies[snake], list(range(model.N_JOINTS)),
-                                  physicsClientId=self.client_id)
-        return np.array([s[0] for s in states])
-
-    def command_wave(self, t: float, amplitude: float = 0.5, omega: float = 2.618) -> None:
-        """Servo goals of a travelling wave on joints 1..5 of every snake (terminal joints 0).
-
-        The load of a crawling gait, for benchmarks: one ``setJointMotorControl2`` per joint,
-        as the drivers send.
-        """
-        effort, speed = model.effort_limits(), model.velocity_limits()
-        for body in self.bodies.values():
-            for j in range(model.N_JOINTS):
-                goal = 0.0 if j in (0, model.N_JOINTS - 1) else \
-                    amplitude * math.sin(omega * t + j * 2.0 * math.pi / 3.0)
-                p.setJointMotorControl2(body, j, p.POSITION_CONTROL, targetPosition=goal,
-                                        force=float(effort[j]), maxVelocity=float(speed[j]),
-                                        physicsClientId=self.client_id)
-
-    @classmethod
-    def benchmark_raw(cls, seconds: float = 5.0, warmup: int = 240, **world_kwargs) -> float:
-        """Real-time factor of PyBullet alone stepping this world as fast as it can.
-
-        A DIRECT client, the same bodies and physics rate as the node (``world_kwargs`` as
-        for the constructor), motor commands (:meth:`command_wave`) before every step, no
-        ROS and no shared memory. Runs for ``seconds`` of wall time after ``warmup`` steps.
-        """
-        c = p.connect(p.DIRECT)
-        try:
-            world = cls.create(c, **world_kwargs)
-            for _ in range(warmup):
-                world.command_wave(world.sim_time)
-                world.step()
-            t0, sim0 = time.perf_counter(), world.sim_time
-            while True:
-                for _ in range(24):
-                    world.command_wave(world.sim_time)
-                    world.step()
-                wall = time.perf_counter() - t0
-                if wall >= seconds:
-                    return (world.sim_time - sim0) / wall
-        finally:
-            p.disconnect(physicsClientId=c)
-
-
-def measure_step_rate(steps: int = 2000, warmup: int = 240, **world_kwargs) -> float:
-    """Raw stepping speed of the idle world (steps per wall second) on a DIRECT client.
-
-    Divided by the physics rate, it is the real-time factor the world could reach with
-    nothing else running (no ROS, no shared-memory clients, no motor commands).
-    """
-    c = p.connect(p.DIRECT)
-    try:
-        world = World.create(c, **world_kwargs)
-        world.step(warmup)
-        t0 = time.perf_counter()
-        world.step(steps)
-        return steps / (time.perf_counter() - t0)
-    finally:
-        p.disconnect(physicsClientId=c)
-
-
-# --- the ROS node ---------------------------------------------------------------------
-
-try:  # ROS is optional for World (benchmarks, core tests)
-    import rclpy
-    from geometry_msgs.msg import PoseStamped
-    from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import ParameterException
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.logging import get_logger
-    from rclpy.node import Node
-    from rclpy.parameter import Parameter
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-    from rosgraph_msgs.msg import Clock
-    from std_srvs.srv import Trigger
-except ImportError:  # pragma: no cover - without ROS only World is usable
-    rclpy = None
-    Node = object
-
-
-def _time_msg(ns: int):
-    from builtin_interfaces.msg import Time
-
+def time_msg(ns: int) -> Time:
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 
-class SimNode(Node):
-    """Hosts the world, steps it from its own thread, publishes /clock and ground truth."""
+@dataclass
+class _Bus:
+    """One snake's servo bus: its servos, topics, and how its driver answers."""
 
-    MAX_LAG = 0.1  # s behind the pacing schedule after which it stops trying to catch up
+    servos: SnakeServos
+    names: list[str]
+    state_pub: object
+    attached_pub: object
+    member: bool = False  # in lockstep: the sim waits for this driver's answer
+    answered_ns: int = -1  # stamp of the last state a command answered
+    attached: bool | None = None
+    # counters for /diagnostics (since start)
+    ticks: int = 0  # states published while the driver took part
+    answers: int = 0
+    late: int = 0
+    missed: int = 0
+    timeouts: int = 0
+    refused: int = 0
+    latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2000))
+
+
+class SimNode(Node):
+    """Parameters and services; :meth:`run` steps the world (see the module doc)."""
 
     def __init__(self, **kwargs):
         super().__init__("sim", **kwargs)
@@ -435,11 +147,19 @@ class SimNode(Node):
             value = self.declare_parameter(name, default, desc).value
             return as_number(name, value) if number else value
 
-        self.gui = bool(declare("gui", False, "open the PyBullet GUI (GUI_SERVER)"))
+        self.gui = bool(declare("gui", False, "open the PyBullet GUI"))
         self.physics_rate = declare("physics_rate", 240.0, "physics steps per sim second", True)
+        self.servo_rate = declare("servo_rate", 120.0,
+                                  "servo states (control periods) per sim second", True)
         self.real_time_factor = declare(
             "real_time_factor", 1.0, "sim seconds per wall second; 0 = as fast as possible", True)
-        self.shm_key = int(declare("shm_key", 12347, "PyBullet shared-memory key (and key+1)"))
+        self.lockstep = bool(declare("lockstep", True,
+                                     "step on only when every driver has answered"))
+        self.lockstep_timeout = declare("lockstep_timeout", 1.0,
+                                        "wall s to wait for a driver's answer", True)
+        self.attachment_timeout = declare("attachment_timeout", 3.0,
+                                          "sim s for the rack's joint to form or go", True)
+        clock_rate = declare("clock_rate", 20.0, "/clock messages per sim second", True)
         self.snakes = list(declare("snakes", list(DEFAULT_SNAKES), "URDF prefixes of the snakes"))
         gt_rate = declare("ground_truth_rate", 50.0, "ground-truth poses per sim s; 0=off", True)
         friction = declare("lateral_friction", [DEFAULT_LATERAL_FRICTION] * model.N_LINKS,
@@ -458,146 +178,238 @@ class SimNode(Node):
             if len(v) != 4:
                 raise ValueError(f"{s}.spawn needs [x, y, z, yaw], got {v}")
             spawn[s] = Spawn(*map(float, v))
-        if self.physics_rate <= 0 or not math.isfinite(self.physics_rate):
-            raise ValueError(f"physics_rate must be > 0, got {self.physics_rate}")
+        for name, value, low in (("physics_rate", self.physics_rate, 0.0),
+                                 ("servo_rate", self.servo_rate, 0.0),
+                                 ("lockstep_timeout", self.lockstep_timeout, 0.0),
+                                 ("attachment_timeout", self.attachment_timeout, 0.0),
+                                 ("clock_rate", clock_rate, 0.0)):
+            if not (math.isfinite(value) and value > low):
+                raise ValueError(f"{name} must be > {low:g}, got {value}")
         if self.real_time_factor < 0 or not math.isfinite(self.real_time_factor):
             raise ValueError(f"real_time_factor must be >= 0, got {self.real_time_factor}")
-        self._gt_every = max(1, round(self.physics_rate / gt_rate)) if gt_rate > 0 else 0
+        steps = self.physics_rate / self.servo_rate
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(f"physics_rate / servo_rate must be a whole number of steps, got "
+                             f"{self.physics_rate:g} / {self.servo_rate:g} = {steps:.3g}")
+        self.steps_per_tick = int(round(steps))
+        self._gt_period = 1.0 / gt_rate if gt_rate > 0 else 0.0
+        self._clock_period = 1.0 / clock_rate
+        self._next_clock = 0.0
         if self.record_dir and not (record_fps > 0 and len(self.record_size) == 2
                                     and min(self.record_size) > 0):
             raise ValueError("record_fps must be > 0 and record_size [width, height] > 0")
         self._record_every = max(1, round(self.physics_rate / record_fps)) if self.record_dir \
             else 0
-        self._world_kwargs = dict(snakes=self.snakes, spawn=spawn, physics_rate=self.physics_rate,
-                                  lateral_friction=friction, anisotropic_friction=aniso,
-                                  self_collision=self_collision)
-        World(-1, **self._world_kwargs)  # validate the parameters before starting anything
+        world_kwargs = dict(snakes=self.snakes, spawn=spawn, physics_rate=self.physics_rate,
+                            lateral_friction=friction, anisotropic_friction=aniso,
+                            self_collision=self_collision)
+        World(-1, **world_kwargs)  # validate the parameters before connecting
+        self.add_on_set_parameters_callback(self._on_set_parameters)
 
-        self._clock_pub = self.create_publisher(
-            Clock, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
-        self._requests: list = []  # (function, threading.Event, result box) for the loop
+        self.client_id = p.connect(p.GUI if self.gui else p.DIRECT)
+        if self.client_id < 0:
+            raise RuntimeError("PyBullet could not start" + (" its GUI (no display?)"
+                                                             if self.gui else ""))
+        self.world = World.create(self.client_id, **world_kwargs)
+        lo, hi = model.joint_limits()
+
+        # the servo buses: their commands are taken by the stepping loop, not the executor
+        self._waiter = SubscriptionWaiter(self.context)
+        manual = ManualCallbackGroup()
+        self.buses: dict[str, _Bus] = {}
+        for s in self.snakes:
+            names = model.joint_names(s)
+            self.buses[s] = _Bus(
+                SnakeServos(self.client_id, self.world.bodies[s], names, lo, hi), names,
+                self.create_publisher(JointState, f"/{s}/sim/joint_states", RELIABLE),
+                self.create_publisher(Bool, f"/{s}/sim/attached", LATCHED))
+            self._waiter.add(self.create_subscription(
+                JointState, f"/{s}/sim/joint_command", self._command_cb(s), RELIABLE,
+                callback_group=manual))
+            self.create_service(SetBool, f"/{s}/sim/set_torque", self._torque_cb(s))
+            self.create_service(SetAttachment, f"/{s}/sim/set_attachment",
+                                self._attachment_cb(s))
         self.create_service(Trigger, "/sim/align_snakes", self._on_align)
+        self._clock_pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self._gt_pubs = {s: self.create_publisher(PoseStamped, f"/{s}/ground_truth", 10)
                          for s in self.snakes}
-        self.world: World | None = None
-        self.error: BaseException | None = None
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+        self._requests: queue.SimpleQueue = queue.SimpleQueue()  # (fn, done, box)
+        self._pending: list = []  # (AttachmentRequest, done, box)
+        self._tick_ns = 0  # stamp of the states last published
+        self._tick_wall = 0.0  # when they were published
+        self._wall_period = 0.0  # wall s of a control period at the real-time factor
         self.wall_elapsed = 0.0
-        self._stop = threading.Event()
-        self._ready = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sim-step", daemon=True)
-        self._thread.start()
-        self._ready.wait()
-        if self.error is not None:
-            self._thread.join()
-            raise RuntimeError(f"cannot start the simulation: {self.error}") from self.error
+        self._sim_start = 0.0
+        self._service_executor = SingleThreadedExecutor(context=self.context)
+        self._service_executor.add_node(self)
+        self._services_thread = threading.Thread(target=self._spin_services,
+                                                 name="sim-services", daemon=True)
+        self._services_thread.start()
         self.get_logger().info(
-            f"world up: {', '.join(self.snakes)} on shm_key {self.shm_key}, "
-            f"{self.physics_rate:g} Hz, real_time_factor {self.real_time_factor:g}")
+            f"world up: {', '.join(self.snakes)}, {self.physics_rate:g} Hz physics, servos "
+            f"at {self.servo_rate:g} Hz, real_time_factor {self.real_time_factor:g}, "
+            f"lockstep {'on' if self.lockstep else 'off'}")
 
-    # -- stepping thread (every PyBullet call happens here, GUI included) --
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        names = [q.name for q in params if q.name != "use_sim_time" or q.value]
+        if names:
+            return SetParametersResult(
+                successful=False,
+                reason=f"{', '.join(names)}: read at start; restart the sim to change it")
+        return SetParametersResult(successful=True)
 
-    def _connect(self) -> int:
-        removed = release_stale_shm(self.shm_key)
-        if removed:
-            self.get_logger().warn(f"removed shared memory {removed} left by a dead sim")
-        if self.gui:
-            cid = p.connect(p.GUI_SERVER, key=self.shm_key,
-                            options=f"--shared_memory_key={self.shm_key}")
-        else:
-            cid = p.connect(p.SHARED_MEMORY_SERVER, key=self.shm_key)
-        if cid < 0:
-            raise RuntimeError(f"PyBullet could not start a server on shm_key {self.shm_key}")
-        return cid
-
-    def _run(self) -> None:
-        cid = -1
+    def _spin_services(self) -> None:
         try:
-            cid = self._connect()
-            self.world = World.create(cid, **self._world_kwargs)
-        except BaseException as e:  # noqa: BLE001 - reported to the constructor
-            self.error = e
-            if cid >= 0:
-                p.disconnect(physicsClientId=cid)
-            self._ready.set()
-            return
-        self._ready.set()
-        try:
-            self._loop()
-        except BaseException as e:  # noqa: BLE001
-            if self.context.ok() and not self._stop.is_set():
-                self.error = e
-                self.get_logger().fatal(f"simulation stopped: {e!r}")
-                rclpy.try_shutdown(context=self.context)
-            # else: shutting down (SIGINT): publishing on the closed context failed
-        finally:
-            try:
-                p.disconnect(physicsClientId=cid)  # releases the shared memory
-            except p.error:
-                pass
-            ShmLock.remove_file(self.shm_key)
+            self._service_executor.spin()
+        except (ExternalShutdownException, ShutdownException):
+            pass
+        except Exception as e:  # noqa: BLE001 - reported, the loop stops on the context
+            if self.context.ok():
+                self.get_logger().fatal(f"service thread stopped: {e!r}")
 
-    def _loop(self) -> None:
-        world = self.world
-        period = 1.0 / (self.physics_rate * self.real_time_factor) if self.real_time_factor else 0
+    # -- the stepping loop (every PyBullet call is made here) --
+
+    def run(self) -> None:
+        """Step the world until the context shuts down (SIGINT)."""
+        world, rtf = self.world, self.real_time_factor
+        step_wall = 1.0 / (self.physics_rate * rtf) if rtf else 0.0
+        self._wall_period = step_wall * self.steps_per_tick
         ns_per_step = 1e9 / self.physics_rate
-        t_start = time.monotonic()
-        t_next = t_start
-        window_t, window_steps = t_start, 0
-        while not self._stop.is_set():
-            while self._requests:  # world changes asked for by services, between steps
-                fn, done, box = self._requests.pop(0)
-                try:
-                    box.append((True, fn()))
-                except ValueError as e:
-                    box.append((False, str(e)))
-                done.set()
-            world.step()
-            ns = round(world.steps * ns_per_step)
-            stamp = _time_msg(ns)
-            self._clock_pub.publish(Clock(clock=stamp))
-            if self._gt_every and world.steps % self._gt_every == 0:
+        next_gt = next_attached = 0.0
+        wall0 = next_step = time.monotonic()
+        self._sim_start = world.sim_time
+        window = (wall0, world.sim_time)
+        next_diag = wall0 + DIAG_PERIOD
+        while self.context.ok():
+            now_sim = world.sim_time
+            self._serve_requests(now_sim)
+            stamp_ns = round(world.steps * ns_per_step)
+            stamp = time_msg(stamp_ns)
+            self._publish_states(stamp, stamp_ns)
+            if now_sim >= next_attached:
+                self._publish_attached()
+                next_attached = now_sim + ATTACHED_PERIOD
+            if self._gt_period and now_sim >= next_gt:
                 self._publish_ground_truth(stamp)
-            if self._record_every and world.steps % self._record_every == 0:
-                self._record_frame(world.steps // self._record_every)
+                next_gt = max(next_gt + self._gt_period, now_sim)
+            if self.lockstep:
+                self._wait_for_answers(stamp_ns)
+            for _ in range(self.steps_per_tick):
+                if step_wall:
+                    next_step += step_wall
+                    delay = next_step - time.monotonic()
+                    if delay < -MAX_LAG:
+                        next_step = time.monotonic()  # fell behind: no burst to catch up
+                    self._spin_bus(max(0.0, delay), until=next_step)
+                world.step()
+                if self._record_every and world.steps % self._record_every == 0:
+                    self._record_frame(world.steps // self._record_every)
+            if not step_wall:
+                self._spin_bus(0.0)
             now = time.monotonic()
-            if period:
-                t_next += period
-                delay = t_next - now
-                if delay > 0:
-                    self._stop.wait(delay)
-                elif delay < -self.MAX_LAG:
-                    t_next = now  # fell behind: run on from now, no burst to catch up
-            if now - window_t >= 5.0:
-                rtf = (world.steps - window_steps) / self.physics_rate / (now - window_t)
-                self.get_logger().debug(f"real-time factor {rtf:.2f}")
-                if self.real_time_factor and rtf < 0.8 * self.real_time_factor:
+            self.wall_elapsed = now - wall0
+            if now >= next_diag:
+                window = self._publish_diagnostics(now, window)
+                next_diag = now + DIAG_PERIOD
+
+    def _spin_bus(self, timeout: float, until: float | None = None) -> None:
+        """Take the drivers' commands: wait up to ``timeout`` s (until ``until``, wall),
+        or only take what is there (0)."""
+        self._waiter.spin_once(timeout)
+        while until is not None and self.context.ok():
+            timeout = until - time.monotonic()
+            if timeout <= 0.0:
+                return
+            self._waiter.spin_once(timeout)
+
+    def _wait_for_answers(self, stamp_ns: int) -> None:
+        deadline = self._tick_wall + self.lockstep_timeout
+        while self.context.ok():
+            waiting = [s for s, b in self.buses.items()
+                       if b.member and b.answered_ns != stamp_ns]
+            if not waiting:
+                return
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                for s in waiting:
+                    bus = self.buses[s]
+                    bus.member = False
+                    bus.timeouts += 1
                     self.get_logger().warn(
-                        f"real-time factor {rtf:.2f} < {self.real_time_factor:g}: the machine "
-                        "is too slow for this physics_rate", throttle_duration_sec=30.0)
-                window_t, window_steps = now, world.steps
-            self.wall_elapsed = now - t_start
+                        f"lockstep: {s}'s driver did not answer the states of "
+                        f"{stamp_ns * 1e-9:.3f} s within {self.lockstep_timeout:g} s (wall): "
+                        "stepping on without it until it answers again")
+                return
+            self._waiter.spin_once(remaining)
 
-    def _on_align(self, req, res):
-        """/sim/align_snakes: snake_b to lie beside snake_a in the attached pose (the
-        physics loop does it between two steps; this waits for it)."""
-        done, box = threading.Event(), []
-        self._requests.append((self.world.place_beside, done, box))
-        if not done.wait(10.0):
-            res.success, res.message = False, "the physics loop did not take the request"
-            return res
-        res.success, res.message = box[0]
-        (self.get_logger().info if res.success else self.get_logger().warning)(
-            f"/sim/align_snakes: {res.message}")
-        return res
+    def _command_cb(self, snake: str):
+        bus = self.buses[snake]
+        index = {n: i for i, n in enumerate(bus.names)}
+        n = len(bus.names)
 
-    def _record_frame(self, index: int) -> None:
-        """One rendered frame as <record_dir>/frame_<index>.png (sim time = index / fps).
-        Rendering pauses the stepping thread, so it costs wall time, never sim time."""
-        from PIL import Image
+        def cb(msg: JointState) -> None:
+            stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            now = time.monotonic()
+            if stamp_ns == self._tick_ns:
+                bus.latencies.append(now - self._tick_wall)
+                if self._wall_period and now - self._tick_wall > self._wall_period:
+                    bus.late += 1
+            try:
+                names = list(msg.name)
+                if len(names) != n or len(msg.position) != n or (
+                        names != bus.names and set(names) != set(index)):
+                    raise ValueError(f"need positions for exactly the joints {bus.names}, got "
+                                     f"{len(msg.position)} for {names[:n + 1]}")
+                q = np.asarray(msg.position, dtype=float)
+                v = np.asarray(msg.velocity, dtype=float) if len(msg.velocity) else None
+                if v is not None and len(v) != n:
+                    raise ValueError(f"need {n} moving speeds, got {len(v)}")
+                if names != bus.names:  # another order: by name
+                    order = [index[name] for name in names]
+                    q = q[np.argsort(order)]
+                    v = None if v is None else v[np.argsort(order)]
+                bus.servos.command(q, v)
+            except ValueError as e:
+                bus.refused += 1
+                self.get_logger().error(f"{snake}: command refused: {e}",
+                                        throttle_duration_sec=THROTTLE_S)
+            if not bus.member and bus.servos.torque_on:
+                bus.member = True  # takes part in the lockstep from now on
+            bus.answered_ns = max(bus.answered_ns, stamp_ns)
+            if stamp_ns == self._tick_ns:
+                bus.answers += 1
 
-        os.makedirs(self.record_dir, exist_ok=True)
-        image = self.world.render(*self.record_size)
-        Image.fromarray(image).save(os.path.join(self.record_dir, f"frame_{index:06d}.png"))
+        return cb
+
+    def _publish_states(self, stamp, stamp_ns: int) -> None:
+        for bus in self.buses.values():
+            if bus.member:
+                bus.ticks += 1
+                if not self.lockstep and self._tick_ns and bus.answered_ns < self._tick_ns:
+                    bus.missed += 1
+        self._tick_ns, self._tick_wall = stamp_ns, time.monotonic()
+        for bus in self.buses.values():
+            q, v, e = bus.servos.state()
+            msg = JointState()
+            msg.header.stamp = stamp
+            msg.name = bus.names
+            msg.position, msg.velocity, msg.effort = q.tolist(), v.tolist(), e.tolist()
+            bus.state_pub.publish(msg)
+        if self.world.sim_time >= self._next_clock:  # after: the drivers' states go first
+            self._clock_pub.publish(Clock(clock=stamp))
+            self._next_clock = max(self._next_clock + self._clock_period, self.world.sim_time)
+
+    def _publish_attached(self) -> None:
+        for snake, bus in self.buses.items():
+            body = self.world.bodies[snake]
+            if not attachment_sim.has_rack(self.client_id, body):
+                continue
+            value = attachment_sim.joint_of(self.client_id, body) is not None
+            if value != bus.attached:
+                bus.attached = value
+                bus.attached_pub.publish(Bool(data=value))
 
     def _publish_ground_truth(self, stamp) -> None:
         for snake, pub in self._gt_pubs.items():
@@ -610,50 +422,172 @@ class SimNode(Node):
             o.x, o.y, o.z, o.w = qx, qy, qz, qw
             pub.publish(msg)
 
+    def _record_frame(self, index: int) -> None:
+        """One rendered frame as <record_dir>/frame_<index>.png (sim time = index / fps)."""
+        from PIL import Image
+
+        os.makedirs(self.record_dir, exist_ok=True)
+        image = self.world.render(*self.record_size)
+        Image.fromarray(image).save(os.path.join(self.record_dir, f"frame_{index:06d}.png"))
+
+    # -- requests from the service thread, served between two control periods --
+
+    def _serve_requests(self, now: float) -> None:
+        while True:
+            try:
+                fn, done, box = self._requests.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                result = fn()
+            except ValueError as e:
+                result = (False, str(e))
+            if isinstance(result, AttachmentRequest):
+                self._pending.append((result, done, box))
+            else:
+                box.append(result)
+                done.set()
+        for item in list(self._pending):
+            request, done, box = item
+            result = request.poll(now)
+            if result is not None:
+                self._pending.remove(item)
+                box.append(result)
+                done.set()
+
+    def _ask_loop(self, fn) -> tuple[bool, str]:
+        """Run ``fn`` in the stepping loop; (success, message) when it is done."""
+        done, box = threading.Event(), []
+        self._requests.put((fn, done, box))
+        if not done.wait(SERVICE_WAIT):
+            return False, f"the simulation did not serve the request within {SERVICE_WAIT:g} s"
+        return box[0]
+
+    def _torque_cb(self, snake: str):
+        bus = self.buses[snake]
+
+        def set_torque(on: bool):
+            bus.servos.torque(on)
+            if not on:
+                bus.member = False
+            return True, f"{snake}: torque {'on, holding the present positions' if on else 'off'}"
+
+        def cb(req: SetBool.Request, res: SetBool.Response):
+            on = bool(req.data)
+            res.success, res.message = self._ask_loop(lambda: set_torque(on))
+            self.get_logger().info(res.message)
+            return res
+
+        return cb
+
+    def _attachment_cb(self, snake: str):
+        def cb(req: SetAttachment.Request, res: SetAttachment.Response):
+            engage = bool(req.engage)
+            res.success, res.message = self._ask_loop(lambda: AttachmentRequest(
+                self.client_id, self.world.bodies, snake, engage, self.world.sim_time,
+                self.attachment_timeout))
+            (self.get_logger().info if res.success else self.get_logger().warning)(
+                f"{snake} set_attachment engage={engage}: {res.message}")
+            return res
+
+        return cb
+
+    def _on_align(self, req, res):
+        res.success, res.message = self._ask_loop(lambda: (True, self.world.place_beside()))
+        (self.get_logger().info if res.success else self.get_logger().warning)(
+            f"/sim/align_snakes: {res.message}")
+        return res
+
+    # -- diagnostics --
+
+    def _publish_diagnostics(self, now: float, window: tuple[float, float]):
+        wall0, sim0 = window
+        sim = self.world.sim_time
+        rtf = (sim - sim0) / (now - wall0) if now > wall0 else 0.0
+        target = self.real_time_factor
+        slow = bool(target) and rtf < 0.8 * target
+        statuses = [DiagnosticStatus(
+            level=bytes([1 if slow else 0]), name="sim: world", hardware_id="sim",
+            message=(f"real-time factor {rtf:.2f} of {target:g}" if target else
+                     f"free-running at real-time factor {rtf:.2f}"),
+            values=[KeyValue(key=k, value=str(v)) for k, v in (
+                ("real_time_factor", f"{rtf:.4f}"), ("target_real_time_factor", target),
+                ("sim_time", f"{sim:.3f}"), ("lockstep", self.lockstep),
+                ("servo_rate", self.servo_rate), ("physics_rate", self.physics_rate))])]
+        for snake, bus in self.buses.items():
+            lat = np.array(bus.latencies) * 1e3 if bus.latencies else np.zeros(1)
+            behind = bus.ticks and (bus.late + bus.missed) > 0.01 * bus.ticks
+            level = 1 if (behind or bus.timeouts or bus.refused) else 0
+            statuses.append(DiagnosticStatus(
+                level=bytes([level]), name=f"sim: {snake} servos", hardware_id=snake,
+                message=("driver taking part" if bus.member else "no driver answering")
+                + (f"; {bus.timeouts} lockstep timeouts" if bus.timeouts else "")
+                + (f"; {bus.late + bus.missed} of {bus.ticks} ticks late or missed"
+                   if behind else ""),
+                values=[KeyValue(key=k, value=str(v)) for k, v in (
+                    ("member", bus.member), ("ticks", bus.ticks), ("answers", bus.answers),
+                    ("late", bus.late), ("missed", bus.missed), ("timeouts", bus.timeouts),
+                    ("refused", bus.refused),
+                    ("answer_p50_ms", f"{np.percentile(lat, 50):.3f}"),
+                    ("answer_p99_ms", f"{np.percentile(lat, 99):.3f}"),
+                    ("torque_on", bus.servos.torque_on))]))
+        msg = DiagnosticArray(status=statuses)
+        msg.header.stamp = time_msg(round(sim * 1e9))
+        self._diag_pub.publish(msg)
+        if slow:
+            self.get_logger().warn(
+                f"real-time factor {rtf:.2f} < {target:g}: the machine (or, in lockstep, a "
+                "driver) is too slow for this physics_rate", throttle_duration_sec=30.0)
+        return now, sim
+
     # -- lifecycle --
 
     def achieved_real_time_factor(self) -> float:
-        if self.world is None or self.wall_elapsed <= 0:
+        if self.wall_elapsed <= 0:
             return 0.0
-        return self.world.sim_time / self.wall_elapsed
+        return (self.world.sim_time - self._sim_start) / self.wall_elapsed
 
     def shutdown(self) -> None:
-        """Stop stepping and disconnect (releases the shared memory); idempotent."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=10.0)
-        if self.world is not None:
-            # after SIGINT the context is gone: log without the node's /rosout publisher
-            log = self.get_logger() if self.context.ok() else get_logger("sim.shutdown")
-            log.info(
-                f"stopped after {self.world.steps} steps ({self.world.sim_time:.2f} sim s), "
-                f"real-time factor {self.achieved_real_time_factor():.2f}")
+        """Stop the service thread, answer waiting callers, disconnect; idempotent."""
+        for _, done, box in self._pending:
+            box.append((False, "the simulation stopped"))
+            done.set()
+        self._pending = []
+        self._service_executor.shutdown(timeout_sec=2.0)
+        self._services_thread.join(timeout=5.0)  # before the node goes: it holds handles
+        self._waiter.destroy()
+        # after SIGINT the context is gone: log without the node's /rosout publisher
+        log = self.get_logger() if self.context.ok() else get_logger("sim.shutdown")
+        log.info(f"stopped after {self.world.steps} steps ({self.world.sim_time:.2f} sim s), "
+                 f"real-time factor {self.achieved_real_time_factor():.2f}")
+        try:
+            p.disconnect(physicsClientId=self.client_id)
+        except p.error:
+            pass
 
 
 def main(args=None) -> int:
+    sys.setswitchinterval(SWITCH_INTERVAL)
     rclpy.init(args=args)
     node = None
     rc = 0
     try:
         node = SimNode()
-        rclpy.spin(node)
+        node.run()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (RuntimeError, ValueError, ParameterException) as e:
         if rclpy.ok():
             get_logger("sim").fatal(str(e))
             rc = 1
-        # else: SIGINT/SIGTERM shut the context down while the node started or spun (rclpy
-        # then fails to create the executor's guard condition): a clean stop
+        # else: SIGINT/SIGTERM shut the context down while the node started or ran: a
+        # clean stop
     except Exception:
         if rclpy.ok():
             raise
-        # else: SIGINT/SIGTERM shut the context down in the middle of spinning
     finally:
         if node is not None:
             node.shutdown()
-            if node.error is not None:
-                rc = 1
             node.destroy_node()
         rclpy.try_shutdown()
     return rc

@@ -27,7 +27,7 @@ from requbis_ros.core import model as m
 from requbis_ros.core import urdf
 from requbis_sim import pybullet_backend as pbb
 from requbis_sim.pybullet_backend import PyBulletBackend, ShmLock, connect_shared_memory
-from requbis_sim.sim_node import World
+from requbis_sim.world import World
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKE = "snake_a"

@@ -17,7 +17,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E
 from std_msgs.msg import Bool  # noqa: E402
 
 from requbis_msgs.srv import SetAttachment  # noqa: E402
-from requbis_sim.sim_node import attached_spawns  # noqa: E402
+from requbis_sim.world import attached_spawns  # noqa: E402
 
 START = 60.0  # s for a process to come up on a loaded 2-core machine
 CALL = 30.0  # s for a service answer (the rack's motion included)

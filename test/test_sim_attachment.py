@@ -19,7 +19,7 @@ import pytest
 from requbis_ros.core import model as m
 from requbis_sim import attachment_sim as att
 from requbis_sim.pybullet_backend import PyBulletBackend
-from requbis_sim.sim_node import Spawn, World, attached_spawns
+from requbis_sim.world import Spawn, World, attached_spawns
 
 RATE = 240.0
 LO, HI = m.joint_limits()

@@ -11,7 +11,7 @@ import pytest
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
 from requbis_sim import keyframe_runner as kr
-from requbis_sim.sim_node import World
+from requbis_sim.world import World
 
 
 @pytest.fixture

@@ -1,7 +1,7 @@
-"""Servo backends of the driver node: the interface and the choice by name."""
+"""Servo backends of the driver node: the interface (:mod:`.base`); the backends by name
+are in :mod:`.factory`, the implementations in :mod:`.sim_bridge` and :mod:`.dynamixel`."""
 
 from .base import (
-    BACKENDS,
     DIAG_ERROR,
     DIAG_OK,
     DIAG_STALE,
@@ -10,8 +10,7 @@ from .base import (
     DiagStatus,
     JointReading,
     ServoBackend,
-    make_backend,
 )
 
-__all__ = ["BACKENDS", "DIAG_ERROR", "DIAG_OK", "DIAG_STALE", "DIAG_WARN", "BackendError",
-           "DiagStatus", "JointReading", "ServoBackend", "make_backend"]
+__all__ = ["DIAG_ERROR", "DIAG_OK", "DIAG_STALE", "DIAG_WARN", "BackendError", "DiagStatus",
+           "JointReading", "ServoBackend"]

@@ -1,10 +1,10 @@
 """The servo backend interface of the driver node (see docs/DESIGN.md).
 
-A backend talks to one snake's seven servos: the simulated ones in PyBullet
-(:mod:`requbis_sim.pybullet_backend`) or the Dynamixel Protocol 1.0 bus of the real robot
-(:mod:`requbis_ros.backends.dynamixel`).
-The driver node only uses this interface, and picks the implementation by name with
-:func:`make_backend` (its ``backend`` parameter).
+A backend talks to one snake's seven servos: the simulated ones of the sim node, over its
+topics (:mod:`requbis_ros.backends.sim_bridge`), or the Dynamixel Protocol 1.0 bus of the
+real robot (:mod:`requbis_ros.backends.dynamixel`). The driver node only uses this
+interface, and picks the implementation by name with
+:func:`requbis_ros.backends.factory.make_backend` (its ``backend`` parameter).
 
 Rules every backend follows:
 - Joint order is the order of ``joint_names`` given to the constructor.
@@ -21,9 +21,14 @@ positions, then :meth:`read` (what the driver holds); deactivate = ``torque(Fals
 cleanup = :meth:`close`; shutdown and every error exit = ``torque(False)`` (if
 :attr:`torque_off_at_exit`) then ``close``.
 
-Optional hooks with defaults (the pybullet backend keeps them): :meth:`diagnostics`,
-:meth:`take_resync`, :meth:`take_events`, :meth:`rearm`, :meth:`set_attachment`,
-:meth:`attached`.
+Pacing: a backend whose :attr:`~ServoBackend.paced` is true paces the control loop itself:
+its :meth:`read` waits for the next reading (the sim's next state), and the driver ticks
+once per reading, at the reading's ``clock_ns``, writing every tick; :meth:`wake` makes a
+waiting read return. Otherwise (the bus) the driver ticks at its own ``rate``.
+
+Optional hooks with defaults: :meth:`diagnostics`, :meth:`take_resync`,
+:meth:`take_events`, :meth:`rearm`, :meth:`set_attachment`, :meth:`attached`,
+:meth:`wake`.
 """
 
 from __future__ import annotations
@@ -44,8 +49,9 @@ class BackendError(RuntimeError):
 class JointReading:
     """One reading of all joints, in the backend's joint order (SI units).
 
-    ``stamp`` is the backend's own time of the reading, ``time.monotonic()`` seconds; the
-    driver stamps its messages with the node clock instead (sim time in simulation).
+    ``stamp`` is the backend's own time of the reading, ``time.monotonic()`` seconds;
+    ``clock_ns``, when the backend knows it, the reading's time on the node clock (the sim's
+    states: their sim time), at which the driver then ticks and stamps its messages.
     """
 
     positions: np.ndarray  # rad
@@ -55,6 +61,7 @@ class JointReading:
     #: Which joints were read in this reading (bool per joint); None = all of them. The
     #: values of the others are the last known ones and must not be published as new.
     fresh: np.ndarray | None = None
+    clock_ns: int | None = None
 
     def fresh_mask(self) -> np.ndarray:
         n = len(self.positions)
@@ -82,6 +89,9 @@ class ServoBackend(abc.ABC):
     #: Whether the driver turns the torque off before closing at exit (real servos: yes,
     #: best effort; simulated ones keep holding their last goals).
     torque_off_at_exit: bool = True
+    #: Whether :meth:`read` waits for the next reading and so paces the control loop (see
+    #: the module doc); False: the driver paces it at its ``rate``.
+    paced: bool = False
 
     def __init__(self, joint_names: Sequence[str], lower, upper):
         self.joint_names = list(joint_names)
@@ -148,6 +158,9 @@ class ServoBackend(abc.ABC):
         driver polls it (a few Hz, from its attachment thread) for ``attached``."""
         return None
 
+    def wake(self) -> None:
+        """Make a :meth:`read` that waits (a paced backend) return at once; default none."""
+
     # --- helpers for implementations --------------------------------------------------
 
     def check_goal(self, positions) -> np.ndarray:
@@ -174,40 +187,3 @@ class ServoBackend(abc.ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-# --- choosing a backend by name -------------------------------------------------------
-
-BACKENDS = ("pybullet", "dynamixel")
-
-
-def make_backend(name: str, joint_names: Sequence[str], lower, upper, **options) -> ServoBackend:
-    """The backend called ``name`` (the driver's ``backend`` parameter), not yet opened.
-
-    ``pybullet`` options: ``snake`` (the body's URDF robot name), ``shm_key`` and
-    ``connect_timeout`` (s): it connects to the sim's shared-memory server;
-    ``attachment_timeout`` (wall s for the rack's joint to form or go).
-    ``dynamixel`` options: see :func:`requbis_ros.backends.dynamixel.from_options`.
-    Unknown or unavailable names raise BackendError.
-    """
-    if name == "pybullet":
-        # Imported here: the real robot must not need pybullet installed.
-        try:
-            from requbis_sim.pybullet_backend import SharedMemoryPyBulletBackend
-        except ImportError as e:
-            raise BackendError(f"backend 'pybullet' is not available: {e}") from e
-
-        return SharedMemoryPyBulletBackend(
-            key=int(options.get("shm_key", 12347)),
-            body_name=str(options.get("snake", "")),
-            joint_names=joint_names,
-            lower=lower,
-            upper=upper,
-            timeout=float(options.get("connect_timeout", 10.0)),
-            attachment_timeout=float(options.get("attachment_timeout", 3.0)),
-        )
-    if name == "dynamixel":
-        from requbis_ros.backends.dynamixel import from_options
-
-        return from_options(joint_names, lower, upper, **options)
-    raise BackendError(f"unknown backend {name!r}; known backends: {', '.join(BACKENDS)}")

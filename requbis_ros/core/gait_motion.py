@@ -35,6 +35,8 @@ def modifier_derivative(phi):
     step with it; the modifier is smooth (|2/3 cos phi| <= 2/3), so the error is ~1e-10.
     """
     h = 1e-6
+    if np.ndim(phi) == 0:  # the gait node's case, at every trajectory point: no numpy
+        return (terminal_modifier(float(phi) + h) - terminal_modifier(float(phi) - h)) / (2 * h)
     tm = np.vectorize(terminal_modifier, otypes=[float])
     return (tm(np.asarray(phi, dtype=float) + h) - tm(np.asarray(phi, dtype=float) - h)) / (2 * h)
 
@@ -53,7 +55,7 @@ def gait_velocities(gait, tau: float) -> np.ndarray:
             x = gait.wy * tau + s * n * gait.dy + gait.phi
             dq[n] = gait.ay * gait.wy * math.cos(x)
             if gait.modifier and n in MODIFIED_JOINTS:
-                dq[n] *= float(modifier_derivative(gait.ay * math.sin(x)))
+                dq[n] *= modifier_derivative(gait.ay * math.sin(x))
     return dq
 
 

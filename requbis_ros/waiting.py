@@ -1,0 +1,125 @@
+"""Taking a control loop's messages itself, without an executor in between.
+
+rclpy's executors rebuild their wait set in Python on every wake-up (about half a
+millisecond here) and add a thread hand-off when the loop is not their thread. A control
+loop that waits for one or two topics every tick (the sim for its drivers' goals, a
+driver for the sim's states) instead waits on them itself: :class:`SubscriptionWaiter`
+holds an rcl wait set over those subscriptions and takes their messages in the caller's
+thread, as rclpy's own :func:`rclpy.wait_for_message` does. A ping-pong of JointState
+messages between two processes takes about 0.5 ms this way against about 1 ms through
+two SingleThreadedExecutors (measured on the 2-core machine, docs/DESIGN.md).
+
+The subscriptions are created on an ordinary node, in a :class:`ManualCallbackGroup`, so
+the node's executor (for its services, timers and other topics) never takes them.
+:class:`LatestMessage` is the same for a topic a node needs only now and then (the joint
+states a gait node blends from): it takes the newest message when asked, and no executor
+wakes up for the ones in between (each executor wake-up costs about 1.3 ms of CPU here).
+
+:data:`SWITCH_INTERVAL`: the nodes with a control loop beside their executor thread set
+Python's GIL switch interval to it (default 5 ms), so that a loop thread woken by its
+topic waits at most that long for an executor thread's Python to give up the GIL.
+"""
+
+from __future__ import annotations
+
+from rclpy.callback_groups import CallbackGroup
+from rclpy.guard_condition import GuardCondition
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.signals import SignalHandlerGuardCondition
+
+SWITCH_INTERVAL = 0.0005  # s, sys.setswitchinterval of the sim and the drivers
+
+
+class ManualCallbackGroup(CallbackGroup):
+    """A callback group no executor runs: its entities are taken by a waiter."""
+
+    def can_execute(self, entity) -> bool:
+        return False
+
+    def beginning_execution(self, entity) -> bool:
+        return False
+
+    def ending_execution(self, entity) -> None:
+        return None
+
+
+class SubscriptionWaiter:
+    """Waits on ``subscriptions`` (created with ``callback_group=group``) and runs their
+    callbacks in the calling thread. :meth:`wake` (any thread) ends a wait early."""
+
+    def __init__(self, context, subscriptions=()):
+        self.context = context
+        self.subscriptions = list(subscriptions)
+        self._wake = GuardCondition(None, None, context=context)
+        self._sigint = SignalHandlerGuardCondition(context=context)
+        self._wait_set = None
+
+    def add(self, subscription) -> None:
+        self.subscriptions.append(subscription)
+        self._wait_set = None
+
+    def wake(self) -> None:
+        try:
+            self._wake.trigger()
+        except Exception:  # noqa: BLE001 - destroyed at shutdown
+            pass
+
+    def spin_once(self, timeout: float) -> int:
+        """Wait up to ``timeout`` s (0: do not wait) for messages, run the callback of each
+        message taken; returns how many. Returns 0 at once when the context is shut down
+        or after :meth:`wake`."""
+        if not self.context.ok():
+            return 0
+        if self._wait_set is None:
+            self._wait_set = _rclpy.WaitSet(len(self.subscriptions), 2, 0, 0, 0, 0,
+                                            self.context.handle)
+        ws = self._wait_set
+        ws.clear_entities()
+        for sub in self.subscriptions:
+            ws.add_subscription(sub.handle)
+        ws.add_guard_condition(self._wake.handle)
+        ws.add_guard_condition(self._sigint.handle)
+        ws.wait(max(0, int(timeout * 1e9)))
+        ready = ws.get_ready_entities("subscription")
+        taken = 0
+        for sub in self.subscriptions:
+            if sub.handle.pointer in ready:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, sub.raw)
+                if got is not None:
+                    taken += 1
+                    sub.callback(got[0])
+        return taken
+
+    def destroy(self) -> None:
+        self._wait_set = None
+        for gc in (self._wake, self._sigint):
+            try:
+                gc.destroy()
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+
+
+class LatestMessage:
+    """The newest message of a topic, taken when asked for (:meth:`take`), not by an
+    executor: ``node.create_subscription(..., callback_group=ManualCallbackGroup())``
+    with depth 1, so that the middleware keeps only the newest."""
+
+    def __init__(self, subscription):
+        self.subscription = subscription
+        self.last = None  # the newest message taken so far
+
+    def take(self):
+        """The newest message (also one taken before), or None if none came yet."""
+        sub = self.subscription
+        while True:
+            try:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, sub.raw)
+            except Exception:  # noqa: BLE001 - destroyed at shutdown
+                return self.last
+            if got is None:
+                return self.last
+            self.last = got[0]
+            if sub.callback is not None:
+                sub.callback(self.last)
