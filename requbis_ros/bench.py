@@ -1,27 +1,42 @@
 """Benchmarks: ``make bench`` prints a table and writes ``build/bench/results.json``.
 
 Every figure is measured here, in one run, on this machine (a flat JSON object, name to
-number):
+number); ratios are taken between measurements of the same run, never against a number
+from elsewhere. Each stack is the whole suite started by ``bringup`` on a ROS domain of
+its own; ``bench.load_avg_1min`` records the machine's load at the end.
 
-- ``gait.<name>.body_lengths_per_cycle``: ground-truth displacement of the snake's centre
-  link on the ground plane over whole gait cycles, in body lengths (0.674 m) per cycle,
-  with the full stack (sim, driver, gait node), the sim paced at ``--gait-rtf`` (0.3:
-  on 2 cores the PyBullet shared-memory server's busy-waiting thread takes one core, and
-  at real time the drivers then miss control ticks; ``gait.real_time_factor`` records it).
-- ``gait.<name>.drift_deg_per_cycle``: change of heading of the centre link's long axis
-  per cycle (absolute value): how much the gait turns the snake.
-- ``sim.real_time_factor``: sim seconds per wall second with both snakes, both drivers and
-  the gait node up and both snakes crawling, the sim free-running (real_time_factor 0).
-- ``sim.raw_real_time_factor``: the same world stepped by PyBullet alone (DIRECT, the same
-  bodies, physics rate and motor commands every step), in the same run.
-- ``latency.trajectory_to_motor_p50_ms`` / ``_p99_ms``: wall time from publishing a
-  JointTrajectory to the simulated motor target having changed, seen from a separate
-  shared-memory client as the sign flip of the joint's applied motor torque (so the figure
-  includes ROS delivery, the driver's control tick and the physics step that applies it).
-
-- ``bus.hz``, ``bus.ratio_to_wire_limit``, ``bus.naive_hz``, ``bus.fixed_*``: the dynamixel
-  loop against the virtual bus with wire timing (requbis_ros.bench_bus documents the
-  figures and the limits); ``bus.fifo_*``: the same under SCHED_FIFO, when permitted.
+- ``rtf`` (``--seconds``): ``sim.raw_real_time_factor``: the world stepped by PyBullet
+  alone (DIRECT, the same bodies and physics rate, motor commands every step), measured
+  before, between and after the stacks and averaged; ``sim.real_time_factor``: the whole
+  stack free-running (real_time_factor 0) in lockstep, both snakes crawling (linear
+  progression); ``sim.rtf_ratio`` = their ratio (goal >= 0.25);
+  ``sim.real_time_factor_no_lockstep`` and ``sim.rtf_ratio_no_lockstep``: the same with
+  the sim on its own clock.
+- ``realtime`` (``--realtime-seconds``, ``--samples``): the stack at real time (the
+  default configuration: real_time_factor 1, lockstep), both snakes crawling:
+  ``sim.achieved_real_time_factor`` over the window (goal >= 0.98);
+  ``driver.<snake>.missed_tick_fraction``: of the control ticks in the window, those
+  whose goals reached the sim more than one control period (wall) after its states, or
+  never (the sim's counters on /diagnostics; goal <= 0.01); then, snake_a stopped and
+  snake_b crawling on, ``latency.trajectory_to_motor_p50_ms`` / ``_p99_ms``: from
+  publishing a one-point JointTrajectory (zero stamp: now) to the goal for that joint
+  arriving on ``/snake_a/sim/joint_command`` (taken there by this process without an
+  executor; the sim applies a goal as it arrives), ``latency.control_period_ms``.
+- ``gaits`` (``--cycles``, ``--gait-rtf``): per snake gait, ground truth of the snake's
+  centre link over whole cycles after one settling cycle, in body lengths (0.674 m) per
+  cycle (``gait.<name>.body_lengths_per_cycle``, at real time) and the heading change per
+  cycle (``gait.<name>.drift_deg_per_cycle``); the same at real_time_factor ``--gait-rtf``
+  (0.3) and at real time beside two busy processes (``python -c "while True: pass"``):
+  ``gait.<name>.rt_over_slow`` (goal within 0.9..1.1) and ``gait.<name>.loaded_over_idle``
+  (goal within 0.95..1.05). Lateral undulation with anisotropic friction [0.1, 1, 1].
+- ``busstream`` (``--bus-runs``, ``--bus-seconds``): ``bringup --real`` against two
+  virtual buses (the Protocol 1.0 emulator, 1 ms FTDI latency timer) with both snakes
+  streaming linear progression: joint states per wall second of each snake;
+  ``driver.bus_loop_min_hz_per_s`` (the least second of all runs; goal >= 95),
+  ``driver.bus_loop_runs_below_95hz`` and ``driver.bus_loop_median_hz``.
+- ``bus``: ``bus.hz``, ``bus.ratio_to_wire_limit``, ... the dynamixel loop alone against
+  the virtual bus (requbis_ros.bench_bus); ``bus.fifo_*`` the same under SCHED_FIFO.
+- ``legged``: the legged modes' figures in DIRECT worlds (requbis_ros.bench_legged).
 
 Run ``python -m requbis_ros.bench --help`` for options (``--only`` to run a subset).
 """
@@ -37,7 +52,9 @@ import random
 import signal
 import subprocess
 import sys
+import tempfile
 import time
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -46,23 +63,39 @@ from requbis_ros.core.urdf import SNAKES
 
 BODY_LENGTH = sum(m.link_lengths())
 RESULTS = pathlib.Path("build/bench/results.json")
+REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 # --- process handling ----------------------------------------------------------------
 
 
-class Stack:
-    """The suite started through bringup, on a fresh shared-memory key."""
+def _env(domain: int) -> dict:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + paths)
+    return env
 
-    def __init__(self, rtf: float, gait: bool = True, sim_params: dict | None = None):
-        self.shm_key = random.randint(20000, 60000)
-        cmd = [sys.executable, "-m", "requbis_ros.bringup", "--shm-key", str(self.shm_key),
-               "--real-time-factor", str(rtf)]
+
+class Stack:
+    """The suite started through bringup on a ROS domain of its own (210..230)."""
+
+    def __init__(self, rtf: float, gait: bool = True, lockstep: bool = True,
+                 sim_params: dict | None = None, args: tuple = ()):
+        self.domain = random.randint(210, 230)
+        self.env = _env(self.domain)
+        cmd = [sys.executable, "-m", "requbis_ros.bringup", *args]
+        if rtf is not None:
+            cmd += ["--real-time-factor", str(rtf)]
         if not gait:
             cmd.append("--no-gait")
+        if not lockstep:
+            cmd.append("--no-lockstep")
         for name, value in (sim_params or {}).items():
             cmd += ["--sim-param", f"{name}:={value}"]
-        self.proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL,
+                                     env=self.env)
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -71,7 +104,7 @@ class Stack:
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGINT)
             try:
-                self.proc.wait(timeout=20)
+                self.proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait()
@@ -83,54 +116,92 @@ class Stack:
         self.close()
 
 
-class Client:
-    """An rclpy node for the benchmarks, on sim time."""
+@contextmanager
+def busy_processes(n: int):
+    """``n`` processes that each keep a core busy, for as long as the block runs."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
 
-    def __init__(self, name: str):
+
+class Client:
+    """An rclpy context and node on a stack's domain; ground truth and /clock are taken
+    when asked for (requbis_ros.waiting.LatestMessage), so this process costs the stack
+    little CPU."""
+
+    def __init__(self, name: str, stack: Stack):
         import rclpy
         from geometry_msgs.msg import PoseStamped
-        from rclpy.parameter import Parameter
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
         from requbis_msgs.srv import SetGait
         from rosgraph_msgs.msg import Clock
 
-        self.rclpy = rclpy
-        self.node = rclpy.create_node(
-            name, parameter_overrides=[Parameter("use_sim_time", value=True)])
-        self.poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        self.clock = None
-        for s in SNAKES:
-            self.node.create_subscription(PoseStamped, f"/{s}/ground_truth", self._pose(s), 10)
-        self.node.create_subscription(Clock, "/clock", self._clock, 10)
+        from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
+
+        self.rclpy, self.stack = rclpy, stack
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=stack.domain)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+        manual = ManualCallbackGroup()
+        self._poses = {s: LatestMessage(self.node.create_subscription(
+            PoseStamped, f"/{s}/ground_truth", None, latest, callback_group=manual))
+            for s in SNAKES}
+        self._clock = LatestMessage(self.node.create_subscription(
+            Clock, "/clock", None, latest, callback_group=manual))
         self.set_gait = self.node.create_client(SetGait, "/set_gait")
         self.SetGait = SetGait
 
-    def _pose(self, snake):
-        def cb(msg):
-            p, q = msg.pose.position, msg.pose.orientation
-            self.poses[snake] = (np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
+    def pose(self, snake: str):
+        msg = self._poses[snake].take()
+        if msg is None:
+            return None
+        p, q = msg.pose.position, msg.pose.orientation
+        return np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
 
-        return cb
+    @property
+    def clock(self) -> float | None:
+        msg = self._clock.take()
+        return None if msg is None else msg.clock.sec + msg.clock.nanosec * 1e-9
 
-    def _clock(self, msg):
-        self.clock = msg.clock.sec + msg.clock.nanosec * 1e-9
-
-    def spin_until(self, cond, timeout: float, what: str, stack: Stack | None = None):
+    def spin_until(self, cond, timeout: float, what: str, period: float = 0.02):
         deadline = time.monotonic() + timeout
         while not cond():
-            if stack is not None and not stack.alive():
+            if not self.stack.alive():
                 raise RuntimeError(f"the stack died while waiting for {what}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"timed out waiting for {what}")
-            self.rclpy.spin_once(self.node, timeout_sec=0.02)
+            self.executor.spin_once(timeout_sec=period)
 
-    def gait(self, snake: str, gait: str) -> None:
-        fut = self.set_gait.call_async(self.SetGait.Request(snake=snake, gait=gait, speed=1.0))
-        self.spin_until(fut.done, 10.0, f"set_gait {snake} {gait}")
+    def wait_ready(self, timeout: float = 90.0) -> None:
+        self.spin_until(lambda: self.clock is not None and self.set_gait.service_is_ready()
+                        and all(self.pose(s) is not None for s in SNAKES), timeout,
+                        "the stack")
+
+    def gait(self, snake: str, gait: str, speed: float = 1.0) -> None:
+        fut = self.set_gait.call_async(self.SetGait.Request(snake=snake, gait=gait,
+                                                            speed=speed))
+        self.spin_until(fut.done, 30.0, f"set_gait {snake} {gait}")
         if not fut.result().success:
             raise RuntimeError(f"set_gait {snake} {gait}: {fut.result().message}")
 
+    def wait_sim(self, seconds: float, rtf: float) -> None:
+        """Until ``seconds`` of sim time have passed (wall deadline from the pacing)."""
+        t0 = self.clock
+        self.spin_until(lambda: self.clock >= t0 + seconds, 60 + 4 * seconds / max(rtf, 0.05),
+                        f"{seconds} s of sim time", period=0.05)
+
     def close(self):
+        self.executor.shutdown()
         self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
 
 
 def heading(quat: np.ndarray) -> float:
@@ -141,10 +212,187 @@ def heading(quat: np.ndarray) -> float:
     return math.atan2(ay, ax)
 
 
-# --- benchmarks ----------------------------------------------------------------------
+def load_avg() -> float:
+    return os.getloadavg()[0]
 
 
-def bench_gaits(cycles: float, rtf: float) -> dict:
+# --- rtf: the stack against PyBullet alone ------------------------------------------
+
+
+def raw_rtf(seconds: float) -> float:
+    from requbis_sim.world import World
+
+    return World.benchmark_raw(seconds=seconds)
+
+
+def stack_rtf(seconds: float, lockstep: bool) -> float:
+    """Sim seconds per wall second of the free-running stack, both snakes crawling."""
+    with Stack(rtf=0.0, lockstep=lockstep) as stack:
+        c = Client("bench_rtf", stack)
+        try:
+            c.wait_ready()
+            for s in SNAKES:
+                c.gait(s, "linear_progression")
+            c.wait_sim(1.0, 0.05)  # into the gait
+            sim0, wall0 = c.clock, time.monotonic()
+            c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 60, "rtf",
+                         period=0.1)
+            return (c.clock - sim0) / (time.monotonic() - wall0)
+        finally:
+            c.close()
+
+
+def bench_rtf(seconds: float) -> dict:
+    raws = [raw_rtf(seconds / 2)]
+    lockstep = stack_rtf(seconds, True)
+    raws.append(raw_rtf(seconds / 2))
+    free = stack_rtf(seconds, False)
+    raws.append(raw_rtf(seconds / 2))
+    raw_lock, raw_free = (raws[0] + raws[1]) / 2, (raws[1] + raws[2]) / 2
+    print(f"  raw {', '.join(f'{r:.2f}' for r in raws)}; stack lockstep {lockstep:.2f}, "
+          f"no lockstep {free:.2f}", flush=True)
+    return {"sim.raw_real_time_factor": float(np.mean(raws)),
+            "sim.real_time_factor": lockstep, "sim.rtf_ratio": lockstep / raw_lock,
+            "sim.real_time_factor_no_lockstep": free,
+            "sim.rtf_ratio_no_lockstep": free / raw_free}
+
+
+# --- realtime: rtf 1, missed ticks, latency -------------------------------------------
+
+
+class SimCounters:
+    """The sim's per-snake counters from /diagnostics ("sim: <snake> servos")."""
+
+    def __init__(self, client: Client):
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.values: dict[str, dict] = {}
+        client.node.create_subscription(DiagnosticArray, "/diagnostics", self._cb, 50)
+
+    def _cb(self, msg) -> None:
+        for st in msg.status:
+            if st.name.startswith("sim: ") and st.name.endswith(" servos"):
+                self.values[st.name[5:-7]] = {kv.key: kv.value for kv in st.values}
+
+    def ints(self, snake: str) -> dict:
+        v = self.values.get(snake, {})
+        return {k: int(v[k]) for k in ("ticks", "late", "missed", "timeouts") if k in v}
+
+
+def bench_realtime(seconds: float, samples: int) -> dict:
+    from builtin_interfaces.msg import Duration
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from requbis_ros.waiting import ManualCallbackGroup, SubscriptionWaiter
+
+    out = {}
+    with Stack(rtf=1.0) as stack:
+        c = Client("bench_realtime", stack)
+        try:
+            counters = SimCounters(c)
+            c.wait_ready()
+            for s in SNAKES:
+                c.gait(s, "linear_progression")
+            c.wait_sim(2.0, 1.0)
+            c.spin_until(lambda: all(counters.ints(s).get("ticks") for s in SNAKES), 10.0,
+                         "the sim's counters")
+            first = {s: counters.ints(s) for s in SNAKES}
+            sim0, wall0 = c.clock, time.monotonic()
+            c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 60,
+                         "the real-time window", period=0.1)
+            sim1, wall1 = c.clock, time.monotonic()
+            t_end = time.monotonic()
+            c.spin_until(lambda: time.monotonic() - t_end > 1.5, 5.0, "the last counters",
+                         period=0.1)  # the sim publishes them every second
+            out["sim.achieved_real_time_factor"] = (sim1 - sim0) / (wall1 - wall0)
+            for s in SNAKES:
+                a, b = first[s], counters.ints(s)
+                ticks = b["ticks"] - a["ticks"]
+                bad = (b["late"] - a["late"]) + (b["missed"] - a["missed"])
+                out[f"driver.{s}.missed_tick_fraction"] = bad / ticks if ticks else math.nan
+                out[f"driver.{s}.lockstep_timeouts"] = b["timeouts"] - a["timeouts"]
+            # latency on snake_a, stopped; snake_b crawls on
+            c.gait("snake_a", "stop")
+            c.wait_sim(1.0, 1.0)
+            joint = 3
+            name = m.joint_names("snake_a")[joint]
+            pub = c.node.create_publisher(JointTrajectory, "/snake_a/joint_trajectory", 10)
+            waiter = SubscriptionWaiter(c.context)
+            got: list = []
+            waiter.add(c.node.create_subscription(
+                JointState, "/snake_a/sim/joint_command", lambda msg: got.append(
+                    (time.perf_counter(), msg.position[joint])),
+                QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+                callback_group=ManualCallbackGroup()))
+            c.spin_until(lambda: pub.get_subscription_count() > 0, 30.0, "the driver")
+            c.spin_until(lambda: waiter.spin_once(0.05) or len(got) > 10, 30.0, "commands")
+            lat, target = [], 0.3
+            for k in range(samples + 5):
+                target = -target
+                msg = JointTrajectory(joint_names=[name])
+                msg.points = [JointTrajectoryPoint(positions=[target],
+                                                   time_from_start=Duration())]
+                got.clear()
+                t_pub = time.perf_counter()
+                pub.publish(msg)
+                deadline = t_pub + 2.0
+                while not any(abs(q - target) < 1e-9 for _, q in got):
+                    if time.perf_counter() > deadline:
+                        raise TimeoutError("no goal for the trajectory within 2 s")
+                    waiter.spin_once(0.05)
+                t_goal = next(t for t, q in got if abs(q - target) < 1e-9)
+                if k >= 5:  # the first few warm up discovery and caches
+                    lat.append((t_goal - t_pub) * 1e3)
+                t_wait = time.perf_counter() + 0.05  # the joint moves a little
+                while time.perf_counter() < t_wait:
+                    waiter.spin_once(0.01)
+            waiter.destroy()
+            out["latency.trajectory_to_motor_p50_ms"] = float(np.percentile(lat, 50))
+            out["latency.trajectory_to_motor_p99_ms"] = float(np.percentile(lat, 99))
+            out["latency.control_period_ms"] = 1e3 / 120.0
+        finally:
+            c.close()
+    return out
+
+
+# --- gaits: displacement per cycle at real time, slowed, and loaded ---------------------
+
+
+def gait_run(name: str, cycles: float, rtf: float, period: float, busy: int = 0
+             ) -> tuple[float, float]:
+    """(body lengths per cycle, |heading change| deg per cycle) of snake_a's gait."""
+    # lateral undulation needs anisotropic friction on flat ground (README, Simulation)
+    sim_params = {"anisotropic_friction": "[0.1,1.0,1.0]"} if name == "lateral_undulation" \
+        else {}
+    with busy_processes(busy), Stack(rtf=rtf, sim_params=sim_params) as stack:
+        c = Client("bench_gait", stack)
+        try:
+            c.wait_ready()
+            c.gait("snake_a", name)
+            c.wait_sim(period, rtf)  # one cycle to settle into the gait, then whole cycles
+            t0 = c.clock
+            p0, q0 = c.pose("snake_a")
+            h_prev, turned = heading(q0), 0.0
+
+            def done():
+                nonlocal h_prev, turned
+                h = heading(c.pose("snake_a")[1])
+                turned += math.remainder(h - h_prev, 2 * math.pi)
+                h_prev = h
+                return c.clock >= t0 + cycles * period
+
+            c.spin_until(done, 60 + 4 * cycles * period / rtf, f"{name} cycles", period=0.05)
+            p1, _ = c.pose("snake_a")
+            n = (c.clock - t0) / period
+            dist = float(np.hypot(*(p1 - p0)[:2]))
+            return dist / BODY_LENGTH / n, abs(math.degrees(turned)) / n
+        finally:
+            c.close()
+
+
+def bench_gaits(cycles: float, slow_rtf: float) -> dict:
     import yaml
 
     from requbis_ros.core.gaits import SNAKE_GAITS, load_gaits
@@ -152,130 +400,110 @@ def bench_gaits(cycles: float, rtf: float) -> dict:
 
     with open(default_params_file(), encoding="utf-8") as f:
         gaits = load_gaits(yaml.safe_load(f)["gait"]["ros__parameters"]["gaits"])
-    out = {"gait.real_time_factor": rtf}
+    out = {"gait.slow_real_time_factor": slow_rtf}
     for name in SNAKE_GAITS:
-        # lateral undulation needs anisotropic friction on flat ground (README, Simulation)
-        sim_params = {"anisotropic_friction": "[0.1,1.0,1.0]"} if name == "lateral_undulation" \
-            else {}
         period = gaits[name].period()
-        with Stack(rtf=rtf, sim_params=sim_params) as stack:
-            c = Client("bench_gait")
-            try:
-                c.spin_until(lambda: all(s in c.poses for s in SNAKES) and c.clock is not None
-                             and c.set_gait.service_is_ready(), 60, "the stack", stack)
-                c.gait("snake_a", name)
-                t_start = c.clock
-                # one cycle to settle into the gait, then measure whole cycles
-                c.spin_until(lambda: c.clock >= t_start + period, 60 + 2 * period / rtf, "settle",
-                             stack)
-                p0, q0 = c.poses["snake_a"]
-                t0 = c.clock
-                h0, h_prev, turned = heading(q0), heading(q0), 0.0
-
-                def done():
-                    nonlocal h_prev, turned
-                    h = heading(c.poses["snake_a"][1])
-                    turned += math.remainder(h - h_prev, 2 * math.pi)
-                    h_prev = h
-                    return c.clock >= t0 + cycles * period
-
-                c.spin_until(done, 60 + 3 * cycles * period / rtf, f"{name} cycles", stack)
-                p1, _ = c.poses["snake_a"]
-                n = (c.clock - t0) / period
-                dist = float(np.hypot(*(p1 - p0)[:2]))
-                out[f"gait.{name}.body_lengths_per_cycle"] = dist / BODY_LENGTH / n
-                out[f"gait.{name}.drift_deg_per_cycle"] = abs(math.degrees(turned)) / n
-                print(f"  {name}: {dist:.3f} m in {n:.2f} cycles, turned "
-                      f"{math.degrees(turned):+.1f} deg (h0 {math.degrees(h0):.0f} deg)",
-                      flush=True)
-            finally:
-                c.close()
+        rt, drift = gait_run(name, cycles, 1.0, period)
+        slow, _ = gait_run(name, cycles, slow_rtf, period)
+        loaded, _ = gait_run(name, cycles, 1.0, period, busy=2)
+        out[f"gait.{name}.body_lengths_per_cycle"] = rt
+        out[f"gait.{name}.drift_deg_per_cycle"] = drift
+        out[f"gait.{name}.body_lengths_per_cycle_slow"] = slow
+        out[f"gait.{name}.body_lengths_per_cycle_loaded"] = loaded
+        out[f"gait.{name}.rt_over_slow"] = rt / slow
+        out[f"gait.{name}.loaded_over_idle"] = loaded / rt
+        print(f"  {name}: {rt:.4f} BL/cycle at real time, {slow:.4f} at {slow_rtf:g}, "
+              f"{loaded:.4f} beside two busy processes; drift {drift:.2f} deg/cycle",
+              flush=True)
     return out
 
 
-def bench_rtf(seconds: float) -> dict:
-    from requbis_sim.world import World
-
-    # raw PyBullet stepping of the same world, same motor commands, no ROS
-    raw = World.benchmark_raw(seconds=seconds)
-    with Stack(rtf=0.0) as stack:
-        c = Client("bench_rtf")
-        try:
-            c.spin_until(lambda: c.clock is not None and c.set_gait.service_is_ready(), 60,
-                         "the stack", stack)
-            for s in SNAKES:
-                c.gait(s, "linear_progression")
-            sim0, wall0 = c.clock, time.monotonic()
-            c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 30, "rtf", stack)
-            rtf = (c.clock - sim0) / (time.monotonic() - wall0)
-        finally:
-            c.close()
-    return {"sim.real_time_factor": rtf, "sim.raw_real_time_factor": raw}
+# --- busstream: the dynamixel drivers streaming a gait against virtual buses -------------
 
 
-def bench_latency(samples: int) -> dict:
-    from builtin_interfaces.msg import Duration
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+def bus_stream_run(seconds: float, tmp: str) -> dict[str, list[int]]:
+    """Joint states of each snake per wall second while both stream linear progression."""
+    from sensor_msgs.msg import JointState
 
-    from requbis_sim.pybullet_backend import SharedMemoryClient
+    from requbis_ros.bench_bus import start_virtual_bus
+    from requbis_ros.bench_bus import stop as stop_bus
+    from requbis_ros.waiting import ManualCallbackGroup, SubscriptionWaiter
 
-    joint = 3
-    names = m.joint_names("snake_a")
-    lat = []
-    with Stack(rtf=1.0, gait=False) as stack:
-        c = Client("bench_latency")
-        try:
-            pub = c.node.create_publisher(JointTrajectory, "/snake_a/joint_trajectory", 10)
-            c.spin_until(lambda: c.clock is not None and pub.get_subscription_count() > 0, 60,
-                         "the driver", stack)
-            # the drivers share the sim's one client slot through its lock (pybullet_backend)
-            sim = SharedMemoryClient(stack.shm_key, timeout=30.0)
-            body = sim.find_body("snake_a")
-            target = 0.3
-            for k in range(samples + 5):
-                target = -target
-                msg = JointTrajectory(joint_names=[names[joint]])
-                msg.points = [JointTrajectoryPoint(positions=[target],
-                                                   time_from_start=Duration(sec=0, nanosec=0))]
-                t_pub = time.perf_counter()
-                pub.publish(msg)
-                deadline = t_pub + 2.0
-                while True:
-                    torque = sim.getJointState(body, joint)[3]
-                    if torque * target > 0 and abs(torque) > 0.05:
-                        break
-                    if time.perf_counter() > deadline:
-                        raise TimeoutError("the motor target did not change within 2 s")
-                    time.sleep(0.0002)  # poll gently: the drivers wait for the same lock
-                if k >= 5:  # the first few warm up discovery and caches
-                    lat.append((time.perf_counter() - t_pub) * 1000.0)
-                # let the joint start moving before the next flip
-                t_wait = time.perf_counter() + 0.05
-                while time.perf_counter() < t_wait:
-                    c.rclpy.spin_once(c.node, timeout_sec=0.01)
-            sim.close()
-        finally:
-            c.close()
-    return {"latency.trajectory_to_motor_p50_ms": float(np.percentile(lat, 50)),
-            "latency.trajectory_to_motor_p99_ms": float(np.percentile(lat, 99))}
+    buses, links = [], {}
+    try:
+        for s in SNAKES:
+            proc, links[s], _ = start_virtual_bus(tmp, s)
+            buses.append(proc)
+        args = ("--real", *[a for s in SNAKES for a in ("--port", f"{s}:={links[s]}")],
+                "--driver-param", "latency_timer:=1.0")
+        with Stack(rtf=None, args=args) as stack:
+            c = Client("bench_busstream", stack)
+            try:
+                c.spin_until(lambda: c.set_gait.service_is_ready(), 90.0, "the gait node")
+                counts = {s: [] for s in SNAKES}
+                waiter = SubscriptionWaiter(c.context)
+                for s in SNAKES:
+                    waiter.add(c.node.create_subscription(
+                        JointState, f"/{s}/joint_states",
+                        lambda msg, s=s: counts[s].append(time.monotonic()), 10,
+                        callback_group=ManualCallbackGroup()))
+                t_ready = time.monotonic()
+                while time.monotonic() - t_ready < 30 and not all(counts.values()):
+                    waiter.spin_once(0.1)
+                for s in SNAKES:
+                    c.gait(s, "linear_progression")
+                t0 = time.monotonic() + 1.0  # from a second after the start
+                for s in SNAKES:
+                    counts[s].clear()
+                while time.monotonic() < t0 + seconds:
+                    if not stack.alive():
+                        raise RuntimeError("the real-robot stack died")
+                    waiter.spin_once(0.1)
+                waiter.destroy()
+                per_s = {}
+                for s in SNAKES:
+                    t = np.array(counts[s])
+                    per_s[s] = [int(np.sum((t >= t0 + k) & (t < t0 + k + 1)))
+                                for k in range(int(seconds))]
+                return per_s
+            finally:
+                c.close()
+    finally:
+        for bus in buses:
+            stop_bus(bus)
+
+
+def bench_bus_stream(runs: int, seconds: float) -> dict:
+    lows, below, all_hz = [], 0, []
+    for run in range(runs):
+        with tempfile.TemporaryDirectory(prefix="requbis-busstream-") as tmp:
+            per_s = bus_stream_run(seconds, tmp)
+        low = min(min(v) for v in per_s.values())
+        lows.append(low)
+        below += low < 95
+        all_hz += [x for v in per_s.values() for x in v]
+        print(f"  run {run + 1}/{runs}: least second {low} Hz "
+              f"({', '.join(f'{s} {min(v)}..{max(v)}' for s, v in per_s.items())})",
+              flush=True)
+    return {"driver.bus_loop_min_hz_per_s": float(min(lows)),
+            "driver.bus_loop_runs_below_95hz": float(below),
+            "driver.bus_loop_median_hz": float(np.median(all_hz)),
+            "driver.bus_loop_runs": float(runs)}
+
+
+# --- the dynamixel loop alone, and the legged modes --------------------------------------
 
 
 def bench_bus_figures(seconds: float) -> dict:
     """bench_bus with normal scheduling, then (a process of its own, if the user may)
     the backend's loop and the emulator under SCHED_FIFO priority 10 (``bus.fifo_*``)."""
-    import json
-    import subprocess
-    import sys
-
-    from requbis_ros.bench_bus import REPO, bench_bus
+    from requbis_ros.bench_bus import bench_bus
 
     out = bench_bus(seconds)
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [
-        p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     run = subprocess.run([sys.executable, "-m", "requbis_ros.bench_bus", str(seconds),
                           "--fifo", "10", "--no-naive"], capture_output=True, text=True,
-                         env=env, timeout=60 + 4 * seconds)
+                         env=_env(int(os.environ.get("ROS_DOMAIN_ID", "0"))),
+                         timeout=60 + 4 * seconds)
     if run.returncode == 0:
         out.update(json.loads(run.stdout))
     else:
@@ -292,10 +520,11 @@ def bench_legged_figures(runs: int) -> dict:
 
 BENCHES = {
     "bus": lambda a: bench_bus_figures(a.seconds),
+    "busstream": lambda a: bench_bus_stream(a.bus_runs, a.bus_seconds),
     "legged": lambda a: bench_legged_figures(a.runs),
-    "gaits": lambda a: bench_gaits(a.cycles, a.gait_rtf),
     "rtf": lambda a: bench_rtf(a.seconds),
-    "latency": lambda a: bench_latency(a.samples),
+    "realtime": lambda a: bench_realtime(a.realtime_seconds, a.samples),
+    "gaits": lambda a: bench_gaits(a.cycles, a.gait_rtf),
 }
 
 
@@ -304,26 +533,25 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", nargs="+", choices=sorted(BENCHES), help="run only these")
     ap.add_argument("--cycles", type=float, default=4.0, help="gait cycles measured")
-    ap.add_argument("--gait-rtf", type=float, default=0.3, help="sim pacing for the gaits")
-    ap.add_argument("--seconds", type=float, default=10.0, help="wall seconds for RTF")
+    ap.add_argument("--gait-rtf", type=float, default=0.3, help="the slowed gait runs' pacing")
+    ap.add_argument("--seconds", type=float, default=10.0, help="wall s of each RTF window")
+    ap.add_argument("--realtime-seconds", type=float, default=60.0,
+                    help="wall s of the real-time window")
     ap.add_argument("--samples", type=int, default=200, help="latency samples")
     ap.add_argument("--runs", type=int, default=10, help="runs per transformation (legged)")
+    ap.add_argument("--bus-runs", type=int, default=10, help="runs of busstream")
+    ap.add_argument("--bus-seconds", type=float, default=60.0, help="wall s of each busstream run")
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args(argv)
 
-    import rclpy
-
-    rclpy.init()
     results: dict = {}
     path = pathlib.Path(args.out)
     if path.exists():  # other suites' figures stay; ours are replaced
         results.update(json.loads(path.read_text()))
-    try:
-        for name in args.only or BENCHES:
-            print(f"[bench] {name}", flush=True)
-            results.update(BENCHES[name](args))
-    finally:
-        rclpy.try_shutdown()
+    for name in args.only or BENCHES:
+        print(f"[bench] {name} (load {load_avg():.1f})", flush=True)
+        results.update(BENCHES[name](args))
+    results["bench.load_avg_1min"] = load_avg()
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
     width = max(len(k) for k in results)

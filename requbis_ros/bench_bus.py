@@ -133,27 +133,32 @@ def _emulator_priority() -> None:
         pass
 
 
-def start_virtual_bus(tmp: str) -> tuple[subprocess.Popen, str, str]:
-    link, sock = os.path.join(tmp, "tty"), os.path.join(tmp, "ctl.sock")
+def start_virtual_bus(tmp: str, snake: str = "snake_a") -> tuple[subprocess.Popen, str, str]:
+    """The emulator of ``snake``'s chain (wire timing, the FTDI timer model) in a process of
+    its own, output to ``<tmp>/<snake>.log``; (process, link, control socket)."""
+    link, sock = os.path.join(tmp, f"{snake}.tty"), os.path.join(tmp, f"{snake}.sock")
+    log_path = os.path.join(tmp, f"{snake}.log")
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [
         p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "requbis_sim.virtual_bus", "--snake", "snake_a", "--link", link,
-         "--control", sock, "--return-delay", "0", "--wire-timing", "--usb-latency-ms",
-         str(USB_LATENCY * 1e3), "--usb-latency-model", "timer", "--baudrate", str(BAUD)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-        start_new_session=True, preexec_fn=_emulator_priority)
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "requbis_sim.virtual_bus", "--snake", snake, "--link",
+             link, "--control", sock, "--return-delay", "0", "--wire-timing",
+             "--usb-latency-ms", str(USB_LATENCY * 1e3), "--usb-latency-model", "timer",
+             "--baudrate", str(BAUD)],
+            stdout=log, stderr=subprocess.STDOUT, text=True, env=env,
+            start_new_session=True, preexec_fn=_emulator_priority)
     deadline = time.monotonic() + 30.0
-    lines = []
     while True:
-        line = proc.stdout.readline()
-        lines.append(line)
-        if line.startswith("virtual_bus: control"):
+        with open(log_path) as f:
+            text = f.read()
+        if "virtual_bus: control" in text:
             return proc, link, sock
-        if not line or time.monotonic() > deadline:
+        if proc.poll() is not None or time.monotonic() > deadline:
             proc.kill()
-            raise RuntimeError(f"virtual_bus did not start: {''.join(lines)}")
+            raise RuntimeError(f"virtual_bus did not start: {text}")
+        time.sleep(0.05)
 
 
 def stop(proc: subprocess.Popen) -> None:

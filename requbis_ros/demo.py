@@ -28,7 +28,6 @@ import json
 import math
 import os
 import pathlib
-import random
 import shutil
 import signal
 import subprocess
@@ -41,7 +40,7 @@ import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_msgs.msg import ModeState, Stability
 from requbis_msgs.srv import SetGait, SetMode
 from sensor_msgs.msg import JointState
@@ -49,11 +48,13 @@ from std_srvs.srv import Trigger
 
 from requbis_ros.core import model
 from requbis_ros.core.urdf import SNAKES
+from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 STALL = 30.0  # wall s without sim time moving: the sim is gone
 WALL_PER_SIM = 20.0  # wall s per sim s a step may take at most (a real-time factor of 0.05)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
 @dataclass(frozen=True)
@@ -86,11 +87,13 @@ class MissionClient(Node):
         self.joints: dict[str, list] = {s: [] for s in SNAKES}  # (t, q)
         self.margins: dict[str, list] = {s: [] for s in (*SNAKES, "quadruped")}  # (t, m)
         self.mode: ModeState | None = None
-        for s in SNAKES:
-            self.create_subscription(PoseStamped, f"/{s}/ground_truth", self._pose_cb(s),
-                                     qos_profile_sensor_data)
-            self.create_subscription(JointState, f"/{s}/joint_states", self._joints_cb(s),
-                                     qos_profile_sensor_data)
+        # taken at each turn of spin_until (50 Hz), not at each message: an executor
+        # wake-up per joint state (240 a sim second) would cost this client a core
+        manual = ManualCallbackGroup()
+        self._latest = [LatestMessage(self.create_subscription(
+            t, f"/{s}/{topic}", cb(s), LATEST, callback_group=manual))
+            for s in SNAKES for t, topic, cb in ((PoseStamped, "ground_truth", self._pose_cb),
+                                                  (JointState, "joint_states", self._joints_cb))]
         for s in self.margins:
             self.create_subscription(Stability, f"/{s}/stability", self._margin_cb(s), 10)
         self.create_subscription(ModeState, "/mode_state", self._mode_cb, LATCHED)
@@ -112,8 +115,10 @@ class MissionClient(Node):
 
         def cb(msg: JointState):
             pos = dict(zip(msg.name, msg.position))
-            if all(n in pos for n in names):
-                self.joints[snake].append((self.now(), [pos[n] for n in names]))
+            t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            history = self.joints[snake]
+            if all(n in pos for n in names) and (not history or t > history[-1][0]):
+                history.append((t, [pos[n] for n in names]))
         return cb
 
     def _margin_cb(self, key):
@@ -125,6 +130,12 @@ class MissionClient(Node):
     def _mode_cb(self, msg: ModeState):
         self.mode = msg
 
+    def _take(self) -> bool:
+        """Take the newest ground truth and joint states (their callbacks record them)."""
+        for latest in self._latest:
+            latest.take()
+        return False
+
     def modes(self) -> dict:
         return dict(zip(self.mode.snakes, self.mode.modes)) if self.mode else {}
 
@@ -133,7 +144,7 @@ class MissionClient(Node):
         stands still for STALL s (a slow machine only makes it take longer)."""
         deadline = time.monotonic() + timeout
         last_sim, last_move = self.now(), time.monotonic()
-        while not cond():
+        while not self._take() and not cond():
             if proc is not None and proc.poll() is not None:
                 raise RuntimeError(f"bringup exited with code {proc.returncode}")
             now = time.monotonic()
@@ -151,10 +162,11 @@ class MissionClient(Node):
         return fut.result()
 
 
-def start_bringup(shm_key: int, rtf: float, frames: pathlib.Path, fps: float) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "requbis_ros.bringup", "--shm-key", str(shm_key),
-           "--real-time-factor", str(rtf), "--sim-param", f"record_dir:={frames}",
+def start_bringup(rtf: float | None, frames: pathlib.Path, fps: float) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "requbis_ros.bringup", "--sim-param", f"record_dir:={frames}",
            "--sim-param", f"record_fps:={fps}"]
+    if rtf is not None:
+        cmd += ["--real-time-factor", str(rtf)]
     return subprocess.Popen(cmd, start_new_session=True)
 
 
@@ -220,11 +232,11 @@ def run(out: pathlib.Path, fps: float, rtf: float, mission=MISSION) -> dict:
     frames = out / "frames"
     shutil.rmtree(frames, ignore_errors=True)
     frames.mkdir(parents=True)
-    shm_key = random.randint(20000, 60000)
-    proc = start_bringup(shm_key, rtf, frames.resolve(), fps)
+    wall0 = time.monotonic()
+    proc = start_bringup(rtf, frames.resolve(), fps)
     rclpy.init()
     node = MissionClient()
-    summary: dict = {"real_time_factor": rtf, "steps": [], "ok": False}
+    summary: dict = {"real_time_factor": 1.0 if rtf is None else rtf, "steps": [], "ok": False}
     try:
         node.spin_until(lambda: all(s in node.poses for s in SNAKES) and node.mode is not None
                         and node.set_gait.service_is_ready()
@@ -244,6 +256,10 @@ def run(out: pathlib.Path, fps: float, rtf: float, mission=MISSION) -> dict:
             print(f"[demo] step {i}/{len(mission)}: {step.name} done in {m['sim_s']:.1f} s "
                   f"sim ({moved})", flush=True)
         summary["ok"] = True
+        # the whole run: from starting bringup to the end of the mission, on both clocks
+        summary["wall_s"] = round(time.monotonic() - wall0, 1)
+        summary["sim_s"] = round(node.now(), 1)
+        summary["wall_per_sim"] = round(summary["wall_s"] / summary["sim_s"], 3)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -278,7 +294,10 @@ def markdown(summary: dict) -> str:
             "result"]
     lines = ["# ReQuBiS mission (simulation)", "",
              f"Real-time factor {summary['real_time_factor']}; "
-             f"{'completed' if summary['ok'] else 'FAILED: ' + summary.get('failure', '')}", "",
+             f"{'completed' if summary['ok'] else 'FAILED: ' + summary.get('failure', '')}"
+             + (f"; {summary['wall_s']} s wall for {summary['sim_s']} s sim "
+                f"({summary['wall_per_sim']} wall s per sim s)" if "wall_s" in summary
+                else ""), "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for s in summary["steps"]:
         row = [str(s.get(c, s.get("failed", "") if c == "result" else "")) for c in cols]
@@ -360,9 +379,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", default="output/demo", help="output folder (default output/demo)")
     ap.add_argument("--fps", type=float, default=4.0, help="GIF frames per sim second")
-    ap.add_argument("--real-time-factor", type=float, default=0.3,
-                    help="sim pacing (1 = real time, 0 = as fast as possible); default 0.3, "
-                         "at which a 2-core machine keeps every node's control rate")
+    ap.add_argument("--real-time-factor", type=float, default=None,
+                    help="sim pacing (1 = real time, 0 = as fast as possible); default: the "
+                         "sim's own (config/sim.yaml: 1)")
     args = ap.parse_args(argv)
     try:
         s = run(pathlib.Path(args.out), args.fps, args.real_time_factor)

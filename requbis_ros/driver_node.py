@@ -99,7 +99,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.logging import get_logger
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -121,7 +121,7 @@ from requbis_ros.backends.factory import make_backend
 from requbis_ros.core import model
 from requbis_ros.core.trajectory import TrajectoryError, TrajectoryFollower, parse_trajectory
 from requbis_ros.nodes import as_number
-from requbis_ros.waiting import SWITCH_INTERVAL
+from requbis_ros.waiting import SWITCH_INTERVAL, spin_in_thread
 
 THROTTLE_S = 2.0  # s between repeats of the same backend error in the log
 ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachment state
@@ -309,18 +309,8 @@ class DriverNode(LifecycleNode):
         self._attach_node.create_timer(ATTACHED_POLL_S, self._poll_attached, clock=steady)
         self._attach_executor = SingleThreadedExecutor(context=self.context)
         self._attach_executor.add_node(self._attach_node)
-        self._attach_thread = threading.Thread(target=self._spin_attachment,
-                                               name="driver-attachment", daemon=True)
-        self._attach_thread.start()
-
-    def _spin_attachment(self) -> None:
-        try:
-            self._attach_executor.spin()
-        except (ExternalShutdownException, ShutdownException):
-            pass
-        except Exception:  # noqa: BLE001 - the context shut down under the executor
-            if self.context.ok():
-                raise
+        self._attach_thread = spin_in_thread(self._attach_executor, self.context,
+                                             self.get_logger(), "driver-attachment")
 
     # -- lifecycle transitions --
 

@@ -22,7 +22,10 @@ topic waits at most that long for an executor thread's Python to give up the GIL
 
 from __future__ import annotations
 
+import threading
+
 from rclpy.callback_groups import CallbackGroup
+from rclpy.executors import ExternalShutdownException, ShutdownException
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition
@@ -123,3 +126,25 @@ class LatestMessage:
             self.last = got[0]
             if sub.callback is not None:
                 sub.callback(self.last)
+
+
+def spin_in_thread(executor, context, logger, name: str) -> threading.Thread:
+    """Spin ``executor`` in a daemon thread until it or ``context`` shuts down. A callback
+    that raises is logged and the executor spins on (rclpy's spin() ends at the first
+    exception, which would leave that executor's services unanswered for good)."""
+
+    def run() -> None:
+        while context.ok():
+            try:
+                executor.spin()
+                return
+            except (ExternalShutdownException, ShutdownException):
+                return
+            except Exception as e:  # noqa: BLE001
+                if not context.ok():
+                    return
+                logger.error(f"{name}: a callback failed: {e!r}")
+
+    thread = threading.Thread(target=run, name=name, daemon=True)
+    thread.start()
+    return thread

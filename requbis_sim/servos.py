@@ -207,7 +207,8 @@ class AttachmentRequest:
             self._move(False, lambda: att.joint_of(c, me) is None, f"released from {name}",
                        f"the joint with {name} is still there")
 
-    def _move(self, deploy: bool, done, success: str, failure: str, settled) -> None:
+    def _move(self, deploy: bool, done, success: str, failure: str,
+              settled=att.RackState.retracted) -> None:
         att.command_rack(self.client_id, self.body, deploy)
         self._done, self._success, self._failure, self._settled = done, success, failure, settled
 

@@ -49,7 +49,10 @@ whole number of steps), ``clock_rate`` (20 Hz), ``real_time_factor`` (1.0), ``lo
 (true), ``lockstep_timeout`` (1.0 s), ``attachment_timeout`` (3.0 sim s), ``snakes``,
 ``ground_truth_rate`` (50 Hz; 0 = off), ``lateral_friction``, ``anisotropic_friction``,
 ``self_collision``, ``<snake>.spawn`` (see :mod:`requbis_sim.world`), ``record_dir``,
-``record_fps`` (5), ``record_size`` ([360, 240]).
+``record_fps`` (5), ``record_size`` ([360, 240]), ``discovery_wait`` (1 s: at start the sim
+looks that long for an older sim on its ROS domain, by their start times on the latched
+``/sim/started`` (std_msgs/Float64, wall s), and refuses to run beside one, as a second
+suite there would mix both; it also stops when it discovers one later).
 
 Threads: the stepping loop (:meth:`SimNode.run`, the main thread) makes every PyBullet
 call and takes the drivers' commands itself (:class:`requbis_ros.waiting.SubscriptionWaiter`:
@@ -77,7 +80,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -85,12 +88,13 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_msgs.srv import SetAttachment
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool
+from std_msgs.msg import Bool, Float64
 from std_srvs.srv import SetBool, Trigger
 
 from requbis_ros.core import model
 from requbis_ros.nodes import as_number
-from requbis_ros.waiting import SWITCH_INTERVAL, ManualCallbackGroup, SubscriptionWaiter
+from requbis_ros.waiting import (SWITCH_INTERVAL, LatestMessage, ManualCallbackGroup,
+                                 SubscriptionWaiter, spin_in_thread)
 
 from . import attachment_sim
 from .servos import AttachmentRequest, SnakeServos
@@ -100,6 +104,8 @@ from .world import DEFAULT_LATERAL_FRICTION, DEFAULT_SNAKES, ISOTROPIC, Spawn, W
 RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED_ALL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)  # every sim's sample
 MAX_LAG = 0.1  # wall s behind the pacing schedule after which it stops catching up
 DIAG_PERIOD = 1.0  # wall s between /diagnostics messages
 ATTACHED_PERIOD = 0.1  # sim s between looks at the attachment joints
@@ -204,7 +210,6 @@ class SimNode(Node):
                             lateral_friction=friction, anisotropic_friction=aniso,
                             self_collision=self_collision)
         World(-1, **world_kwargs)  # validate the parameters before connecting
-        self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self.client_id = p.connect(p.GUI if self.gui else p.DIRECT)
         if self.client_id < 0:
@@ -230,6 +235,9 @@ class SimNode(Node):
             self.create_service(SetAttachment, f"/{s}/sim/set_attachment",
                                 self._attachment_cb(s))
         self.create_service(Trigger, "/sim/align_snakes", self._on_align)
+        self._watch_for_another_sim(declare("discovery_wait", 1.0, "s to look for another "
+                                            "sim on this ROS domain at start", True))
+        self.add_on_set_parameters_callback(self._on_set_parameters)  # all declared now
         self._clock_pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self._gt_pubs = {s: self.create_publisher(PoseStamped, f"/{s}/ground_truth", 10)
                          for s in self.snakes}
@@ -244,13 +252,42 @@ class SimNode(Node):
         self._sim_start = 0.0
         self._service_executor = SingleThreadedExecutor(context=self.context)
         self._service_executor.add_node(self)
-        self._services_thread = threading.Thread(target=self._spin_services,
-                                                 name="sim-services", daemon=True)
-        self._services_thread.start()
+        self._services_thread = spin_in_thread(self._service_executor, self.context,
+                                               self.get_logger(), "sim-services")
         self.get_logger().info(
             f"world up: {', '.join(self.snakes)}, {self.physics_rate:g} Hz physics, servos "
             f"at {self.servo_rate:g} Hz, real_time_factor {self.real_time_factor:g}, "
             f"lockstep {'on' if self.lockstep else 'off'}")
+
+    def _watch_for_another_sim(self, wait: float) -> None:
+        """Two sims on one domain make two clocks and two worlds answer the same drivers.
+        Each sim publishes its start time on ``/sim/started`` (latched); the younger one
+        refuses to run, at start (after up to ``wait`` s of discovery) or as soon as it
+        discovers the older one (:meth:`_check_for_an_older_sim`)."""
+        self._started = time.time()
+        self._older: float | None = None
+
+        def cb(msg: Float64) -> None:
+            if msg.data < self._started - 1e-6:
+                self._older = msg.data if self._older is None else min(self._older, msg.data)
+
+        self._started_in = LatestMessage(self.create_subscription(
+            Float64, "/sim/started", cb, LATCHED_ALL, callback_group=ManualCallbackGroup()))
+        self.create_publisher(Float64, "/sim/started", LATCHED_ALL).publish(
+            Float64(data=self._started))
+        deadline = time.monotonic() + max(0.0, wait)
+        while not self._check_for_an_older_sim() and time.monotonic() < deadline:
+            time.sleep(0.05)
+
+    def _check_for_an_older_sim(self) -> bool:
+        """False, or raises RuntimeError naming the domain when an older sim runs there."""
+        self._started_in.take()
+        if self._older is None:
+            return False
+        raise RuntimeError(
+            f"another sim (started {self._started - self._older:.1f} s before this one) is "
+            f"running on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')}: two there would "
+            "mix the clocks and the drivers of both; stop it or set another ROS_DOMAIN_ID")
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         names = [q.name for q in params if q.name != "use_sim_time" or q.value]
@@ -259,15 +296,6 @@ class SimNode(Node):
                 successful=False,
                 reason=f"{', '.join(names)}: read at start; restart the sim to change it")
         return SetParametersResult(successful=True)
-
-    def _spin_services(self) -> None:
-        try:
-            self._service_executor.spin()
-        except (ExternalShutdownException, ShutdownException):
-            pass
-        except Exception as e:  # noqa: BLE001 - reported, the loop stops on the context
-            if self.context.ok():
-                self.get_logger().fatal(f"service thread stopped: {e!r}")
 
     # -- the stepping loop (every PyBullet call is made here) --
 
@@ -311,6 +339,7 @@ class SimNode(Node):
             now = time.monotonic()
             self.wall_elapsed = now - wall0
             if now >= next_diag:
+                self._check_for_an_older_sim()
                 window = self._publish_diagnostics(now, window)
                 next_diag = now + DIAG_PERIOD
 
@@ -327,6 +356,7 @@ class SimNode(Node):
     def _wait_for_answers(self, stamp_ns: int) -> None:
         deadline = self._tick_wall + self.lockstep_timeout
         while self.context.ok():
+            self._serve_requests(self.world.sim_time)  # e.g. a driver turning its torque off
             waiting = [s for s, b in self.buses.items()
                        if b.member and b.answered_ns != stamp_ns]
             if not waiting:
@@ -377,6 +407,8 @@ class SimNode(Node):
                                         throttle_duration_sec=THROTTLE_S)
             if not bus.member and bus.servos.torque_on:
                 bus.member = True  # takes part in the lockstep from now on
+                if self.lockstep:
+                    self.get_logger().info(f"lockstep: {snake}'s driver takes part")
             bus.answered_ns = max(bus.answered_ns, stamp_ns)
             if stamp_ns == self._tick_ns:
                 bus.answers += 1
@@ -459,6 +491,7 @@ class SimNode(Node):
         """Run ``fn`` in the stepping loop; (success, message) when it is done."""
         done, box = threading.Event(), []
         self._requests.put((fn, done, box))
+        self._waiter.wake()  # the loop may be waiting for a driver's answer: serve it now
         if not done.wait(SERVICE_WAIT):
             return False, f"the simulation did not serve the request within {SERVICE_WAIT:g} s"
         return box[0]
@@ -486,17 +519,23 @@ class SimNode(Node):
             res.success, res.message = self._ask_loop(lambda: AttachmentRequest(
                 self.client_id, self.world.bodies, snake, engage, self.world.sim_time,
                 self.attachment_timeout))
-            (self.get_logger().info if res.success else self.get_logger().warning)(
-                f"{snake} set_attachment engage={engage}: {res.message}")
+            self._log_result(res.success, f"{snake} set_attachment engage={engage}: "
+                                          f"{res.message}")
             return res
 
         return cb
 
     def _on_align(self, req, res):
         res.success, res.message = self._ask_loop(lambda: (True, self.world.place_beside()))
-        (self.get_logger().info if res.success else self.get_logger().warning)(
-            f"/sim/align_snakes: {res.message}")
+        self._log_result(res.success, f"/sim/align_snakes: {res.message}")
         return res
+
+    def _log_result(self, ok: bool, text: str) -> None:
+        # two call sites: rclpy refuses one call site that changes its severity
+        if ok:
+            self.get_logger().info(text)
+        else:
+            self.get_logger().warning(text)
 
     # -- diagnostics --
 

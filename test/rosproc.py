@@ -19,8 +19,7 @@ sleep for a fixed time: on a loaded 2-core machine a process may need seconds to
 Example::
 
     env = rosproc.isolated_env()
-    key = rosproc.unique_shm_key()
-    sim = rosproc.start_node("sim", params={"shm_key": key}, log_dir=tmp)
+    sim = rosproc.start_node("sim", log_dir=tmp)
     sim.wait_for_log("world up", timeout=30)
     ros = rosproc.RosClient()
     states = ros.subscribe("/snake_a/joint_states", JointState)
@@ -74,6 +73,7 @@ def isolated_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
     os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="requbis-ros-log-"))
     env = dict(os.environ)
     env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONFAULTHANDLER"] = "1"  # a crash in a node prints its threads' stacks
     env["RCUTILS_LOGGING_BUFFERED_STREAM"] = "1"  # line-buffered log lines
     env["RCUTILS_COLORIZED_OUTPUT"] = "0"
     env.update(extra or {})
@@ -149,20 +149,13 @@ def ros_args(params: Mapping[str, Any] | None = None, remaps: Mapping[str, str] 
     return args if len(args) > 1 else []  # nothing to pass: no bare --ros-args
 
 
-def unique_shm_key(lo: int = 20000, hi: int = 60000) -> int:
-    """An even PyBullet shared-memory key whose segments (key and key + 1) are unused."""
-    rng = random.Random(os.getpid() ^ time.time_ns())
-    used = set()
-    try:
-        with open("/proc/sysvipc/shm") as f:
-            used = {int(line.split()[0]) for line in f.read().splitlines()[1:] if line.split()}
-    except OSError:
-        pass
-    for _ in range(1000):
-        key = rng.randrange(lo, hi, 2)
-        if key not in used and key + 1 not in used:
-            return key
-    raise RuntimeError("no free shared-memory key found")
+def other_domain_env(env: Mapping[str, str]) -> dict[str, str]:
+    """``env`` on another ROS domain (101..200, away from make test's 1..100): for a second
+    sim in a test, which on the same domain would be refused (or mix with the first)."""
+    out = dict(env)
+    base = int(env.get("ROS_DOMAIN_ID", "0"))
+    out["ROS_DOMAIN_ID"] = str(101 + (base + random.randint(1, 98)) % 100)
+    return out
 
 
 # --- polling --------------------------------------------------------------------------
@@ -373,13 +366,15 @@ class Inbox:
 class RosClient:
     """An rclpy context, node and executor of its own, for talking to node processes."""
 
-    def __init__(self, name: str = "test_client"):
+    def __init__(self, name: str = "test_client", env: Mapping[str, str] | None = None):
+        """``env``: the ROS domain of this environment (e.g. :func:`other_domain_env`)."""
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
 
         isolated_env()
         self.context = rclpy.Context()
-        rclpy.init(context=self.context)
+        domain = int((env or os.environ)["ROS_DOMAIN_ID"])
+        rclpy.init(context=self.context, domain_id=domain)
         self.node = rclpy.create_node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)

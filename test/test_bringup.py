@@ -63,14 +63,14 @@ EXPECTED = ["sim", "driver_snake_a", "driver_snake_b", "gait", "mode_manager"]
 # --- the node list ------------------------------------------------------------------------
 
 def test_node_specs():
-    specs = nodes.node_specs(shm_key=123, real_time_factor=0.0, gui=True)
+    specs = nodes.node_specs(lockstep=False, real_time_factor=0.0, gui=True)
     assert [s.label for s in specs] == EXPECTED
     by = {s.label: s for s in specs}
-    assert by["sim"].parameters == {"gui": True, "real_time_factor": 0.0, "shm_key": 123}
+    assert by["sim"].parameters == {"gui": True, "real_time_factor": 0.0, "lockstep": False}
     for snake in ("snake_a", "snake_b"):
         d = by[f"driver_{snake}"]
         assert d.namespace == snake and d.executable == "driver"
-        assert d.parameters == {"snake": snake, "use_sim_time": True, "shm_key": 123}
+        assert d.parameters == {"snake": snake, "use_sim_time": True}
     assert by["gait"].parameters == {"use_sim_time": True}
     assert by["gait"].namespace == ""
     assert by["mode_manager"].parameters == {"use_sim_time": True}
@@ -79,15 +79,15 @@ def test_node_specs():
 
 
 def test_dry_run_commands():
-    out = run_bringup("--dry-run", "--shm-key", "4242", "--real-time-factor", "2")
+    out = run_bringup("--dry-run", "--no-lockstep", "--real-time-factor", "2")
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert len(lines) == 5
     for line in lines:
         assert "--ros-args" in line
-    assert "-p shm_key:=4242" in lines[0] and "-p real_time_factor:=2.0" in lines[0]
+    assert "-p lockstep:=false" in lines[0] and "-p real_time_factor:=2.0" in lines[0]
     assert "-r __ns:=/snake_a" in lines[1] and "-p snake:=snake_a" in lines[1]
-    assert "-p use_sim_time:=true" in lines[1] and "-p shm_key:=4242" in lines[1]
+    assert "-p use_sim_time:=true" in lines[1] and "lockstep" not in lines[1]
     assert "-r __ns:=/snake_b" in lines[2]
     assert "gaits.yaml" in lines[3] and "-p use_sim_time:=true" in lines[3]
     assert "mode_manager.yaml" in lines[4] and "-p use_sim_time:=true" in lines[4]
@@ -123,7 +123,7 @@ def test_node_specs_real():
                             "port": "/dev/ttyUSB0", "attachment_port": "/dev/ttyACM0",
                             "latency_timer": 1.0}
     assert b.namespace == "snake_b" and b.parameters["port"] == "/dev/ttyUSB1"
-    assert "attachment_port" not in b.parameters and "shm_key" not in b.parameters
+    assert "attachment_port" not in b.parameters
     assert gait.parameters == {"use_sim_time": False, "snakes": ["snake_a", "snake_b"]}
     one = nodes.node_specs(real=True, ports={"snake_b": "/dev/ttyUSB0"}, gait=True)
     assert [s.label for s in one] == ["driver_snake_b", "gait"]
@@ -131,7 +131,7 @@ def test_node_specs_real():
     assert [s.label for s in nodes.node_specs(real=True, ports={"snake_a": "/x"},
                                               gait=False)] == ["driver_snake_a"]
     bad = [dict(), dict(ports={"snake_c": "/x"}), dict(ports={"snake_a": " "}),
-           dict(ports={"snake_a": "/x"}, gui=True), dict(ports={"snake_a": "/x"}, shm_key=1),
+           dict(ports={"snake_a": "/x"}, gui=True), dict(ports={"snake_a": "/x"}, lockstep=False),
            dict(ports={"snake_a": "/x"}, real_time_factor=0.5),
            dict(ports={"snake_a": "/x"}, sim_overrides={"gui": True}),
            dict(ports={"snake_a": "/x"}, attachment_ports={"snake_b": "/y"}),
@@ -166,7 +166,7 @@ def test_dry_run_real():
     for args in (["--real"], ["--real", "--gui", "--port", "snake_a:=/x"],
                  ["--port", "snake_a:=/x"], ["--real", "--port", "snake_c:=/x"],
                  ["--real", "--port", "snake_a"], ["--real", "--port", "snake_a:=/x",
-                                                   "--shm-key", "3"],
+                                                   "--no-lockstep"],
                  ["--real", "--port", "snake_a:=/x", "--driver-param", "port:=/y"]):
         out = run_bringup("--dry-run", *args)
         assert out.returncode == 2 and "error" in out.stderr, (args, out.stdout, out.stderr)
@@ -176,7 +176,7 @@ def test_launch_file_uses_the_shared_node_list():
     text = LAUNCH.read_text()
     compile(text, str(LAUNCH), "exec")  # syntax only: no `launch` package on PyPI
     assert "from requbis_ros.nodes import" in text and "node_specs(" in text
-    for arg in ("gui", "real_time_factor", "shm_key", "real", "latency_timer"):
+    for arg in ("gui", "real_time_factor", "lockstep", "real", "latency_timer"):
         assert f'DeclareLaunchArgument("{arg}"' in text
 
 
@@ -190,8 +190,7 @@ def suite(tmp_path_factory):
     from sensor_msgs.msg import JointState
 
     rosproc.test_env()
-    proc = start_bringup(tmp_path_factory.mktemp("bringup"),
-                         "--shm-key", str(rosproc.unique_shm_key()))
+    proc = start_bringup(tmp_path_factory.mktemp("bringup"))
     ros = rosproc.RosClient("test_bringup_observer")
     try:
         clock = ros.subscribe("/clock", Clock, qos_profile_sensor_data)
@@ -237,7 +236,7 @@ def test_sigint_stops_all_children(suite):
 
 
 def test_a_dying_child_stops_bringup(tmp_path):
-    proc = start_bringup(tmp_path, "--shm-key", str(rosproc.unique_shm_key()))
+    proc = start_bringup(tmp_path)
     try:
         rosproc.wait_until(lambda: set(children(proc)) == set(EXPECTED), 20.0,
                            message="a start line per node", procs=[proc])
@@ -295,17 +294,17 @@ def test_launch_file_builds_the_nodes_with_stub_launch(monkeypatch, tmp_path):
     entities = ns["generate_launch_description"]()
     declared = {e.args[0]: e.kwargs["default_value"] for e in entities
                 if isinstance(e, Recorder) and e.args}
-    assert declared == {"gui": "false", "real_time_factor": "", "shm_key": "", "gait": "true",
+    assert declared == {"gui": "false", "real_time_factor": "", "lockstep": "", "gait": "true",
                         "real": "false", "port_snake_a": "", "port_snake_b": "",
                         "attachment_port_snake_a": "", "attachment_port_snake_b": "",
                         "latency_timer": ""}
     opaque = [e for e in entities if "function" in e.kwargs][0]
-    context = {"gui": "true", "real_time_factor": "0.5", "shm_key": "777", "gait": "true",
+    context = {"gui": "true", "real_time_factor": "0.5", "lockstep": "false", "gait": "true",
                "real": "false", "port_snake_a": "", "port_snake_b": "",
                "attachment_port_snake_a": "", "attachment_port_snake_b": "",
                "latency_timer": ""}
     built = opaque.kwargs["function"](context)
-    specs = nodes.node_specs(gui=True, real_time_factor=0.5, shm_key=777)
+    specs = nodes.node_specs(gui=True, real_time_factor=0.5, lockstep=False)
     assert [n.kwargs["executable"] for n in built] == [s.executable for s in specs]
     assert [n.kwargs["namespace"] for n in built] == [s.namespace or None for s in specs]
     for n, s in zip(built, specs):
@@ -318,7 +317,7 @@ def test_launch_file_builds_the_nodes_with_stub_launch(monkeypatch, tmp_path):
     assert len(opaque.kwargs["function"](context)) == 4
     # the real robot: one driver per given port, no sim, the same list as bringup --real
     (share / "config" / "driver_dynamixel.yaml").write_text("{}\n")
-    context = dict(context, gui="false", real_time_factor="", shm_key="", gait="true",
+    context = dict(context, gui="false", real_time_factor="", lockstep="", gait="true",
                    real="true", port_snake_b="/dev/ttyUSB1", latency_timer="1.0")
     built = opaque.kwargs["function"](context)
     specs = nodes.node_specs(real=True, ports={"snake_b": "/dev/ttyUSB1"},

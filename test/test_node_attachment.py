@@ -2,7 +2,7 @@
 
 Two worlds: the default spawn (0.30 m apart: every engage is refused, nothing moves), and
 the two snakes spawned side by side in the attached pose (``snake_a.spawn`` /
-``snake_b.spawn`` from ``sim_node.attached_spawns``), where snake_a joins them and both
+``snake_b.spawn`` from ``world.attached_spawns``), where snake_a joins them and both
 drivers report it.
 """
 
@@ -48,13 +48,11 @@ class Attachment:
 
 
 def start_system(logs, env, snakes, sim_params=None):
-    key = rosproc.unique_shm_key()
     sim = rosproc.start_node("sim", log_dir=logs, env=env,
-                             params={"shm_key": key, "real_time_factor": 1.0,
-                                     **(sim_params or {})})
+                             params={"real_time_factor": 1.0, **(sim_params or {})})
     drivers = [rosproc.start_node(
         "driver", label=f"driver_{s}", namespace=f"/{s}", log_dir=logs, env=env,
-        params={"snake": s, "shm_key": key, "use_sim_time": True, "connect_timeout": START,
+        params={"snake": s, "use_sim_time": True, "connect_timeout": START,
                 "attachment_timeout": CALL / 2})
         for s in snakes]
     return [sim] + drivers

@@ -1,13 +1,16 @@
 """The driver node against the sim node, both as real processes (see rosproc).
 
-One sim (its own shared-memory key, real time) and the snake_a driver (root namespace,
-``-p snake:=snake_a``, ``use_sim_time``) serve the whole module; the tests talk to them
-over ROS only, from an rclpy context of their own in this process.
+One sim (real time, lockstep) and the snake_a driver (root namespace, ``-p
+snake:=snake_a``, ``use_sim_time``) serve the whole module; the tests talk to them over
+ROS only, from an rclpy context of their own in this process. The tests that kill, stop
+or restart a sim run their own on another ROS domain (a second sim on one domain is
+refused).
 """
 
 from __future__ import annotations
 
 import math
+import signal
 
 import numpy as np
 import pytest
@@ -23,7 +26,6 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
 from requbis_ros.core import model as m  # noqa: E402
-from requbis_sim import pybullet_backend as pbb  # noqa: E402
 
 SNAKE = "snake_a"
 NAMES = m.joint_names(SNAKE)
@@ -59,11 +61,13 @@ def stamp_s(stamp) -> float:
 
 
 class System:
-    def __init__(self, sim, driver, ros, key, logs, env):
-        self.sim, self.driver, self.ros, self.key = sim, driver, ros, key
+    def __init__(self, sim, driver, ros, logs, env):
+        self.sim, self.driver, self.ros = sim, driver, ros
         self.logs, self.env = logs, env
         self.procs = [sim, driver]
-        self.states = ros.subscribe(f"/{SNAKE}/joint_states", JointState)
+        # deep: a loaded test process must not lose samples (120 Hz) while it is slow
+        self.states = ros.subscribe(f"/{SNAKE}/joint_states", JointState, QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.RELIABLE))
         self.clock = ros.subscribe("/clock", Clock, QoSProfile(
             depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
         self.pub = ros.publisher(f"/{SNAKE}/joint_trajectory", JointTrajectory)
@@ -120,20 +124,24 @@ class System:
         self.wait_rest()
 
 
+def start_pair(logs, env, suffix: str, sim_params=None, driver_params=None):
+    sim = rosproc.start_node("sim", label=f"sim{suffix}", log_dir=logs, env=env,
+                             params={"real_time_factor": 1.0, **(sim_params or {})})
+    driver = rosproc.start_node(
+        "driver", label=f"driver_snake_a{suffix}", log_dir=logs, env=env,
+        params={"snake": SNAKE, "use_sim_time": True, "connect_timeout": START,
+                **(driver_params or {})})
+    return sim, driver
+
+
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
     env = rosproc.isolated_env()
     logs = tmp_path_factory.mktemp("node_driver")
-    key = rosproc.unique_shm_key()
-    sim = rosproc.start_node("sim", params={"shm_key": key, "real_time_factor": 1.0},
-                             log_dir=logs, env=env)
-    driver = rosproc.start_node(
-        "driver", label="driver_snake_a", log_dir=logs, env=env,
-        params={"snake": SNAKE, "shm_key": key, "use_sim_time": True,
-                "connect_timeout": START})
+    sim, driver = start_pair(logs, env, "")
     ros = rosproc.RosClient("test_node_driver")
     try:
-        s = System(sim, driver, ros, key, logs, env)
+        s = System(sim, driver, ros, logs, env)
         sim.wait_for_log("world up", START)
         driver.wait_for_log("holding", START)
         ros.wait_for_subscribers(s.pub, 1, START, s.procs)
@@ -297,21 +305,30 @@ def test_joint_states_are_stamped_with_sim_time(system):
     assert stamps[-1] < 1e6  # not the wall clock (1.7e9 s)
     # on the sim clock: within a few control ticks of the /clock messages seen meanwhile
     assert min(clock) - 0.5 <= stamps[0] and stamps[-1] <= max(clock) + 0.5
-    # control ticks 10 ms apart on the sim clock, which advances in 1/240 s steps (so
-    # mostly 8.3 or 12.5 ms); a driver starved of CPU skips ticks rather than bunching them
+    # one per state of the sim (servo_rate 120 Hz); in lockstep the driver answers every one
     ticks = np.diff(stamps)
-    assert np.min(ticks) >= 1 / 240.0 - 1e-6, np.min(ticks)
-    assert np.median(ticks) < 0.02
-    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
-    assert 30.0 < rate < 101.0, rate
+    assert np.all(np.abs(ticks - 1 / 120.0) < 1e-6), sorted(set(np.round(ticks, 5)))
 
 
-def test_clock_runs_at_the_physics_rate(system):
+def test_clock_at_its_rate(system):
     c0 = system.clock.count
-    system.spin_until(lambda: system.clock.count >= c0 + 30, MOVE, "30 /clock messages")
+    system.spin_until(lambda: system.clock.count >= c0 + 10, MOVE, "10 /clock messages")
     ticks = np.diff([stamp_s(c.clock) for c in system.clock.since(c0)])
     assert np.all(ticks > 0)
-    assert np.min(ticks) == pytest.approx(1 / 240.0, rel=1e-3)  # one step (some may be lost)
+    assert np.min(ticks) == pytest.approx(1 / 20.0, abs=1e-6)  # clock_rate 20 Hz
+
+
+def test_the_servos_speed_limit_holds_through_ros(system):
+    """A trajectory faster than the servo: the joint moves at its no-load speed."""
+    system.home()
+    s0 = system.states.count
+    system.send(trajectory(NAMES[2:3], [(0.05, [1.5])]))
+    system.wait_reached([1.5], joints=[2])
+    v = [abs(msg.velocity[2]) for msg in system.states.since(s0)]
+    vmax = m.velocity_limits()[2]
+    assert max(v) <= vmax * 1.03, max(v)
+    assert max(v) >= vmax * 0.8, max(v)  # it did run at the servo's speed
+    system.home()
 
 
 # --- (d) partial trajectories ---------------------------------------------------------
@@ -337,8 +354,8 @@ def test_second_driver_in_its_namespace(system):
     """snake_b by ``-r __ns:=/snake_b``: its own topics; both drivers share the sim."""
     driver_b = rosproc.start_node(
         "driver", label="driver_snake_b", namespace="/snake_b", log_dir=system.logs,
-        env=system.env, params={"snake": "snake_b", "shm_key": system.key,
-                                "use_sim_time": True, "connect_timeout": START})
+        env=system.env, params={"snake": "snake_b", "use_sim_time": True,
+                                "connect_timeout": START})
     try:
         procs = system.procs + [driver_b]
         driver_b.wait_for_log("holding", START)
@@ -375,49 +392,102 @@ def test_unknown_backend_exits_nonzero(system):
     assert "unknown backend 'ur5'" in proc.log_text()
 
 
-def test_second_sim_on_a_used_key_exits_nonzero(system):
-    proc = rosproc.start_node("sim", label="sim_same_key", log_dir=system.logs, env=system.env,
-                              params={"shm_key": system.key})
+def test_a_second_sim_on_the_domain_is_refused(system):
+    proc = rosproc.start_node("sim", label="sim_second", log_dir=system.logs, env=system.env)
     assert proc.wait_exit(START) != 0
-    assert "belongs to the running process" in proc.log_text()
-    system.wait_reached(system.q())  # the running sim and driver are unaffected
-    n = system.states.count
+    text = proc.log_text()
+    assert "another sim (started" in text and "is running on ROS domain" in text, text
+    n = system.states.count  # the running sim and driver are unaffected
     system.spin_until(lambda: system.states.count > n + 10, MOVE, "joint states")
 
 
 def test_driver_without_sim_exits_nonzero(system):
-    proc = rosproc.start_node(
-        "driver", label="driver_no_sim", log_dir=system.logs, env=system.env,
-        params={"shm_key": rosproc.unique_shm_key(), "connect_timeout": 0.5})
+    env = rosproc.other_domain_env(system.env)
+    proc = rosproc.start_node("driver", label="driver_no_sim", log_dir=system.logs, env=env,
+                              params={"connect_timeout": 0.5})
     rc = proc.wait_exit(START)
     assert rc != 0
-    assert "cannot connect to the simulation" in proc.log_text()
+    assert "no joint states on /snake_a/sim/joint_states within 0.5 s" in proc.log_text()
 
 
-def test_driver_survives_the_sim_going_away(system):
-    """Backend errors are logged (throttled) and the driver keeps running; SIGINT ends it."""
-    key = rosproc.unique_shm_key()
-    sim = rosproc.start_node("sim", label="sim_short", params={"shm_key": key},
-                             log_dir=system.logs, env=system.env)
-    # on the wall clock, so it keeps ticking (and reading) without /clock
-    driver = rosproc.start_node(
-        "driver", label="driver_wall_clock", namespace="/wall", log_dir=system.logs,
-        env=system.env, params={"snake": "snake_b", "shm_key": key, "connect_timeout": START})
+@pytest.fixture
+def own_pair(system, request):
+    """A sim and driver of their own, on another ROS domain, and a client there."""
+    env = rosproc.other_domain_env(system.env)
+    suffix = "_" + request.node.name[5:30]
+    sim, driver = start_pair(system.logs, env, suffix, driver_params={"state_timeout": 1.0})
+    ros = rosproc.RosClient("test_own_pair", env=env)
+    pair = System(sim, driver, ros, system.logs, env)
     try:
         driver.wait_for_log("holding", START)
-        assert sim.stop() == 0
-        since = driver.log_offset()
-        first = driver.wait_for_log("read failed", MOVE, since=since)
-        # the next one at least THROTTLE_S later: wait for it, then count
-        driver.wait_for_log("read failed", MOVE, since=first.end())
-        errors = driver.log_text()[since:].count("read failed")
-        assert driver.alive()
-        assert errors <= 4, f"{errors} read errors logged: not throttled"
-        assert driver.stop() == 0
-        assert "Traceback" not in driver.log_text()
+        ros.wait_for_subscribers(pair.pub, 1, START, pair.procs)
+        pair.spin_until(lambda: pair.states.count >= 5, START, "joint states")
+        yield pair
     finally:
-        driver.stop()
-        sim.stop()
+        ros.close()
+        for proc in (pair.driver, pair.sim, sim):  # pair.sim: a test may have restarted it
+            proc.stop()
+
+
+def test_lockstep_waits_for_the_driver_then_steps_on(own_pair):
+    """A driver that stops answering (SIGSTOP) stops sim time until lockstep_timeout (1 s
+    wall), which the sim reports; then it steps on; the driver takes part again."""
+    pair = own_pair
+    pair.spin_until(lambda: pair.clock.count > 3, MOVE, "/clock")
+    pair.driver.proc.send_signal(signal.SIGSTOP)
+    try:
+        t0 = pair.sim_now()
+        since = pair.sim.log_offset()
+        pair.sim.wait_for_log("lockstep: snake_a's driver did not answer", MOVE, since=since)
+        stalled = pair.sim_now()
+        assert stalled - t0 < 0.2, (t0, stalled)  # it waited: sim time barely moved
+        pair.spin_until(lambda: pair.sim_now() > stalled + 1.0, MOVE, "sim time to run on")
+    finally:
+        pair.driver.proc.send_signal(signal.SIGCONT)
+    pair.sim.wait_for_log("lockstep: snake_a's driver takes part", MOVE, since=since)
+    goal = [0.0, 0.0, 0.4, 0.0, 0.0, 0.0, 0.0]
+    pair.send(trajectory(NAMES, [(0.5, goal)]))
+    pair.wait_reached(goal)
+
+
+def test_stale_states_are_not_published_and_a_restarted_sim_is_survived(own_pair):
+    """The sim stopped (SIGSTOP): no joint states, never old ones again; the sim killed:
+    reported and survived; a new sim: the driver holds its present pose (the new world's),
+    not the old setpoint, and follows trajectories again."""
+    pair = own_pair
+    goal = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0]
+    pair.send(trajectory(NAMES, [(0.4, goal)]))
+    pair.wait_reached(goal)
+    pair.sim.proc.send_signal(signal.SIGSTOP)
+    try:
+        since = pair.driver.log_offset()
+        pair.driver.wait_for_log("no joint states from the sim for 1 s", MOVE, since=since)
+        pair.spin_until(lambda: True, 0.1, "")
+        n = pair.states.count
+        pair.driver.wait_for_log("read failed", MOVE, since=since)
+        assert pair.states.count == n  # nothing republished while the sim is silent
+    finally:
+        pair.sim.proc.send_signal(signal.SIGCONT)
+    pair.sim.proc.kill()
+    pair.sim.wait_exit(START)
+    first = pair.driver.wait_for_log("read failed", MOVE, since=pair.driver.log_offset())
+    pair.driver.wait_for_log("read failed", MOVE, since=first.end())
+    errors = pair.driver.log_text()[first.start():].count("read failed")
+    assert errors <= 3, f"{errors} read errors logged: not throttled"
+    assert pair.driver.alive()
+    since = pair.driver.log_offset()
+    pair.sim = rosproc.start_node("sim", label="sim_restarted", log_dir=pair.logs,
+                                  env=pair.env, params={"real_time_factor": 1.0})
+    pair.procs = [pair.sim, pair.driver]
+    pair.driver.wait_for_log("the sim restarted", START, since=since)
+    pair.driver.wait_for_log("trajectory cancelled, holding the present positions", MOVE,
+                             since=since)
+    # the new world's snake lies straight, and the driver holds that (not joint 2 at 0.5)
+    pair.wait_rest()
+    assert abs(pair.q()[2]) < STILL * 3, pair.q()
+    pair.send(trajectory(NAMES, [(0.4, goal)]))
+    pair.wait_reached(goal)
+    assert "Traceback" not in pair.driver.log_text()
 
 
 # --- shutdown (last: it ends the module's processes) --------------------------------------
@@ -429,5 +499,3 @@ def test_clean_shutdown_on_sigint(system):
     for proc in (system.driver, system.sim):
         assert "Traceback" not in proc.log_text(), proc.describe()
     assert "stopped after" in system.sim.log_text()
-    # the sim released its shared memory
-    assert pbb.shm_segment(system.key) is None and pbb.shm_segment(system.key + 1) is None

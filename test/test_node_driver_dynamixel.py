@@ -406,20 +406,19 @@ def test_sigint_turns_the_torque_off(system):
     assert s.registers(24, 1) == [0] * 7
 
 
-# --- the pybullet backend through the same lifecycle -----------------------------------
+# --- the sim backend through the same lifecycle -----------------------------------
 
 
-def test_pybullet_backend_lifecycle(tmp_path):
-    """configure = connect to the sim, activate = hold the present positions,
+def test_sim_backend_lifecycle(tmp_path):
+    """configure = wait for the sim's states, activate = hold the present positions,
     deactivate = limp, activate again, and autostart false waits unconfigured."""
     env = rosproc.isolated_env()
-    key = rosproc.unique_shm_key()
-    sim = rosproc.start_node("sim", params={"shm_key": key}, log_dir=tmp_path, env=env)
+    sim = rosproc.start_node("sim", log_dir=tmp_path, env=env)
     driver = rosproc.start_node(
-        "driver", label="driver_pybullet", namespace=NS, log_dir=tmp_path, env=env,
-        params={"snake": SNAKE, "shm_key": key, "use_sim_time": True, "autostart": False,
+        "driver", label="driver_sim", namespace=NS, log_dir=tmp_path, env=env,
+        params={"snake": SNAKE, "use_sim_time": True, "autostart": False,
                 "connect_timeout": START})
-    ros = rosproc.RosClient("test_pybullet_lifecycle")
+    ros = rosproc.RosClient("test_sim_lifecycle")
     try:
         s = System(sim, driver, ros, None, tmp_path, env, "")
         assert s.state() == State.PRIMARY_STATE_UNCONFIGURED

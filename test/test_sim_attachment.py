@@ -2,15 +2,13 @@
 
 World on DIRECT clients: the rack's timing, the magnets' range, the fixed joint made only
 when a deployed rack meets an aligned module, and removed when it retracts; then the
-PyBullet backend's set_attachment, one test per answer, with the world stepped in a thread
-as the sim node steps it.
+sim's set_attachment request (requbis_sim.servos.AttachmentRequest), one test per answer,
+with the world stepped as the sim node steps it.
 """
 
 from __future__ import annotations
 
 import math
-import threading
-import time
 
 import numpy as np
 import pybullet as p
@@ -18,7 +16,7 @@ import pytest
 
 from requbis_ros.core import model as m
 from requbis_sim import attachment_sim as att
-from requbis_sim.pybullet_backend import PyBulletBackend
+from requbis_sim.servos import AttachmentRequest
 from requbis_sim.world import Spawn, World, attached_spawns
 
 RATE = 240.0
@@ -209,37 +207,22 @@ def test_either_rack_holds_the_same_joint(make_world):
     assert step_until(world, lambda: joint(world) is None, 0.5) is not None
 
 
-# --- the backend's set_attachment -----------------------------------------------------------
+# --- set_attachment: one request, answered when the world has done it --------------------
 
 
-class Stepper:
-    """Steps the world in a thread, each step holding ``lock``, as the sim node does."""
-
-    def __init__(self, world: World, lock):
-        self.world, self.lock = world, lock
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            with self.lock:
-                self.world.step()
-            time.sleep(0.0005)
-
-    def __enter__(self) -> "Stepper":
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join()
+def attach(world: World, engage: bool, snake: str = "snake_a",
+           timeout: float = 3.0) -> tuple[bool, str]:
+    """What ``/<snake>/sim/set_attachment`` answers: the request, the world stepped as the
+    sim node steps it (a look after each tick of 2 steps) until it is over."""
+    request = AttachmentRequest(world.client_id, world.bodies, snake, engage, world.sim_time,
+                                timeout)
+    while (result := request.poll(world.sim_time)) is None:
+        world.step(2)
+    return result
 
 
-def backend(world: World, snake: str = "snake_a", lock=None, **kwargs) -> PyBulletBackend:
-    b = PyBulletBackend(world.client_id, snake, m.joint_names(snake), LO, HI, lock=lock,
-                        **kwargs)
-    b.open()
-    return b
+def attached(world: World, snake: str) -> bool:
+    return att.joint_of(world.client_id, world.bodies[snake]) is not None
 
 
 def rack(world: World, snake: str = "snake_a") -> att.RackState:
@@ -258,112 +241,101 @@ def roll(world: World, snake: str, angle: float) -> None:
                                       physicsClientId=c)
 
 
-def test_backend_engage_and_release(make_world):
+def test_engage_and_release(make_world):
     world = make_world(spawn=attached_spawns(gap=0.0005))
-    lock = threading.RLock()
-    a, b = backend(world, lock=lock), backend(world, "snake_b", lock=lock)
-    assert a.attached() is False and b.attached() is False
-    with Stepper(world, lock):
-        ok, text = a.set_attachment(True)
-        assert ok, text
-        assert text.startswith("attached to snake_b"), text
-        assert a.attached() is True and b.attached() is True  # both see the one joint
-        ok, text = b.set_attachment(True)
-        assert not ok and text == "already attached to snake_a"
-        ok, text = a.set_attachment(True)
-        assert not ok and text == "already attached to snake_b"
-        ok, text = a.set_attachment(False)
-        assert ok and text.startswith("released from snake_b"), text
-        assert a.attached() is False and b.attached() is False
-        ok, text = a.set_attachment(False)
-        assert not ok and text == "already released"
+    assert not attached(world, "snake_a") and not attached(world, "snake_b")
+    t0 = world.sim_time
+    ok, text = attach(world, True)
+    assert ok, text
+    assert text.startswith("attached to snake_b"), text
+    # the rack's travel, 0.30 s of sim time, and the joint's settling
+    assert 0.25 <= world.sim_time - t0 <= 0.6, world.sim_time - t0
+    assert attached(world, "snake_a") and attached(world, "snake_b")  # the one joint
+    assert attach(world, True, "snake_b") == (False, "already attached to snake_a")
+    assert attach(world, True) == (False, "already attached to snake_b")
+    ok, text = attach(world, False)
+    assert ok and text.startswith("released from snake_b"), text
+    assert not attached(world, "snake_a") and not attached(world, "snake_b")
+    assert attach(world, False) == (False, "already released")
 
 
-def test_backend_follows_the_joint_it_found_on_the_server(make_world):
-    """Once found by its tag, the joint is followed by its id (getConstraintState): the
-    tag alone gone does not read as released, the constraint gone does."""
-    world = make_world(spawn=attached_spawns(gap=0.0005))
-    lock = threading.RLock()
-    a = backend(world, lock=lock)
-    with Stepper(world, lock):
-        assert a.set_attachment(True)[0]
-    c, uid = world.client_id, joint(world)
-    for body in world.bodies.values():  # the tags gone, the joint still there
-        p.removeUserData(p.getUserDataId(body, att.TAG, physicsClientId=c), physicsClientId=c)
-    assert a.attached() is True
-    p.removeConstraint(uid, physicsClientId=c)
-    assert a.attached() is False
-
-
-def test_backend_refuses_when_not_aligned_without_moving_the_rack(make_world):
+def test_refused_when_not_aligned_without_moving_the_rack(make_world):
     world = make_world()  # the default spawn: 0.30 m apart, racks facing away
-    a = backend(world)
-    ok, text = a.set_attachment(True)
+    ok, text = attach(world, True)
     assert not ok
     assert text.startswith("not aligned with snake_b (position error ")
     assert text.endswith("need < 5 mm, < 3 deg)")
     world.step(120)
     assert rack(world).retracted and not rack(world).moving
-    assert a.attached() is False
+    assert not attached(world, "snake_a")
 
 
 @pytest.mark.parametrize("offset, turn, reason", [
     ((0.010, 0.0, 0.0), 0.0, "position error 10.0 mm"),
     ((0.0, 0.0, 0.0), math.radians(5.0), "angle error 5.0 deg"),
 ])
-def test_backend_refusal_names_the_error(make_world, offset, turn, reason):
+def test_refusal_names_the_error(make_world, offset, turn, reason):
     world = make_world(spawn=attached_spawns(gap=0.0025 if turn else 0.0005, offset=offset))
     if turn:
         roll(world, "snake_b", turn)
-    ok, text = backend(world).set_attachment(True)
+    ok, text = attach(world, True)
     assert not ok and reason in text, text
     world.step(24)
     assert rack(world).retracted
 
 
-def test_backend_refuses_while_the_rack_moves(make_world):
+def test_refused_while_the_rack_moves(make_world):
     world = make_world(spawn=attached_spawns(gap=0.0005))
     world.set_rack("snake_a", True)
     world.step(24)  # 0.1 s of the 0.3 s travel
-    ok, text = backend(world).set_attachment(True)
+    ok, text = attach(world, True)
     assert not ok and text.startswith("the rack is moving"), text
-    ok, text = backend(world).set_attachment(False)
+    ok, text = attach(world, False)
     assert not ok and text.startswith("the rack is moving"), text
 
 
-def test_backend_without_another_snake(make_world):
+def test_without_another_snake(make_world):
     world = make_world(snakes=["snake_a"])
-    ok, text = backend(world).set_attachment(True)
-    assert (ok, text) == (False, "no other snake in the world")
+    assert attach(world, True) == (False, "no other snake in the world")
 
 
-def test_backend_times_out_and_retracts_when_the_world_stands_still(make_world):
+def test_times_out_and_retracts(make_world):
     world = make_world(spawn=attached_spawns(gap=0.0005))
-    a = backend(world, attachment_timeout=0.2)
-    t0 = time.monotonic()
-    ok, text = a.set_attachment(True)  # nobody steps the world: no joint can form
-    assert not ok and "no joint with snake_b within 0.2 s" in text and "retracting" in text
-    assert time.monotonic() - t0 < 1.0
+    ok, text = attach(world, True, timeout=0.05)  # shorter than the rack's 0.3 s travel
+    assert not ok and "no joint with snake_b within 0.05 s" in text and "retracting" in text
     world.step(240)
     assert rack(world).retracted and joint(world) is None
 
 
-def test_backend_release_of_a_joint_the_other_rack_holds(make_world):
+def test_release_of_a_joint_the_other_rack_holds(make_world):
     world = make_world(spawn=attached_spawns(gap=0.0005))
     world.set_rack("snake_b", True)
     assert step_until(world, lambda: joint(world) is not None, 1.0) is not None
-    ok, text = backend(world).set_attachment(False)
+    ok, text = attach(world, False)
     assert not ok
     assert text == "the joint with snake_b is held by snake_b's rack; release it from snake_b"
     assert joint(world) is not None
 
 
-def test_backend_without_a_rack_joint(make_world):
+def test_release_when_both_racks_hold_the_joint(make_world):
+    world = make_world(spawn=attached_spawns(gap=0.0005))
+    assert attach(world, True, "snake_b")[0]
+    world.set_rack("snake_a", True)
+    world.step(120)
+    ok, text = attach(world, False)
+    assert not ok and text.startswith("rack retracted"), text
+    assert text.endswith("but snake_b's rack still holds the joint; release it from snake_b "
+                         "too"), text
+    assert rack(world).retracted and joint(world) is not None
+
+
+def test_without_a_rack_joint(make_world, monkeypatch):
     world = make_world(spawn={"snake_a": Spawn(0, 0, 0.02), "snake_b": Spawn(0, 0.3, 0.02)})
-    a = backend(world)
-    a.has_rack = False  # as for a body loaded from a URDF without the mechanism
-    assert a.set_attachment(True) == (False, "snake_a has no attachment rack (joint snake_a_rack)")
-    assert a.attached() is None
+    body = world.bodies["snake_a"]
+    real = att.has_rack
+    # as for a body loaded from a URDF without the mechanism
+    monkeypatch.setattr(att, "has_rack", lambda c, b: False if b == body else real(c, b))
+    assert attach(world, True) == (False, "snake_a has no attachment rack (joint snake_a_rack)")
 
 
 def test_place_beside_aligns_two_lying_snakes_and_refuses_otherwise(make_world):

@@ -34,14 +34,14 @@ from typing import Sequence
 
 import numpy as np
 import rclpy
-from rclpy.executors import ExternalShutdownException, ShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_msgs.srv import SetAttachment
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
-from ..waiting import ManualCallbackGroup, SubscriptionWaiter
+from ..waiting import ManualCallbackGroup, SubscriptionWaiter, spin_in_thread
 from .base import DIAG_ERROR, DIAG_OK, DIAG_WARN, BackendError, DiagStatus, JointReading, \
     ServoBackend
 
@@ -116,9 +116,8 @@ class SimBridgeBackend(ServoBackend):
                                                        f"{self.topic}/set_attachment")
         self._executor = SingleThreadedExecutor(context=context)
         self._executor.add_node(self._node)
-        self._thread = threading.Thread(target=self._spin, name=f"{self.snake}-sim-bridge",
-                                        daemon=True)
-        self._thread.start()
+        self._thread = spin_in_thread(self._executor, context, self._node.get_logger(),
+                                      f"{self.snake}-sim-bridge")
         deadline = time.monotonic() + self.connect_timeout
         while not (self._seq or self._bad_names) and time.monotonic() < deadline:
             self._waiter.spin_once(deadline - time.monotonic())
@@ -133,15 +132,6 @@ class SimBridgeBackend(ServoBackend):
             return
         self.close()
         raise BackendError(reason)
-
-    def _spin(self) -> None:
-        try:
-            self._executor.spin()
-        except (ExternalShutdownException, ShutdownException):
-            pass
-        except Exception:  # noqa: BLE001 - the context went away under the executor
-            if self.context is not None and self.context.ok():
-                raise
 
     def close(self) -> None:
         node, self._node = self._node, None
