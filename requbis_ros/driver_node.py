@@ -67,8 +67,11 @@ differ), ``ping_retries`` (3), ``read_retries`` (1), ``drop_after`` (3 cycles),
 ``reprobe_period`` (1 s), ``reconnect_max_backoff`` (2 s), ``busy_wait`` (0 = wait in
 select only; N = poll the port from N us before a reply is due: a few % more loop rate on
 a machine with a spare core, less on a loaded one), ``attachment_port`` ("" = no board),
-``attachment_timeout`` (10 s; also the sim's: wall s to wait for its answer); and the
-standard ``use_sim_time``.
+``attachment_timeout`` (10 s; also the sim's: wall s to wait for its answer);
+``watchdog_timeout`` (0.2 s: a gap between two ticks this long on the driver's clock and
+the wall clock both drops the running trajectory and holds the measured pose, logged); and
+the standard ``use_sim_time``. Every parameter is read at start and refused at runtime with
+the reason, but ``watchdog_timeout``.
 
 Threads: the control loop runs in a thread of its own, paced by the backend (the sim's
 states) or by ``rate`` (steady clock); the node's executor (single-threaded: trajectories,
@@ -96,7 +99,7 @@ import time
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -254,12 +257,17 @@ class DriverNode(LifecycleNode):
                                      "sim: s without a state from the sim that is an error",
                                      True),
         }
+        self.watchdog_timeout = declare(
+            "watchdog_timeout", 0.2, "s between two ticks, on the driver's clock and the wall "
+            "clock both, after which the running trajectory is dropped (changeable)", True)
         for name, (default, text, number) in DYNAMIXEL_PARAMETERS.items():
             self._options[name] = declare(name, default, text, number)
         if not (self.rate > 0 and math.isfinite(self.rate)):
             raise ValueError(f"rate must be > 0, got {self.rate}")
         if not (diag_rate > 0 and math.isfinite(diag_rate)):
             raise ValueError(f"diagnostics_rate must be > 0, got {diag_rate}")
+        if not (self.watchdog_timeout > 0 and math.isfinite(self.watchdog_timeout)):
+            raise ValueError(f"watchdog_timeout must be > 0, got {self.watchdog_timeout}")
 
         self.joint_names = model.joint_names(self.snake)
         self.lower, self.upper = model.joint_limits()
@@ -275,6 +283,7 @@ class DriverNode(LifecycleNode):
         self._loop_thread: threading.Thread | None = None
         self._running = False
         self._tick_ns: int | None = None  # the backend's time of the last tick (paced)
+        self._last_tick: tuple[int, float] | None = None  # (clock ns, wall s) of the last tick
         self._stop = threading.Event()
         self.stats = LoopStats()
         self._diag_lock = threading.Lock()
@@ -311,6 +320,27 @@ class DriverNode(LifecycleNode):
         self._attach_executor.add_node(self._attach_node)
         self._attach_thread = spin_in_thread(self._attach_executor, self.context,
                                              self.get_logger(), "driver-attachment")
+        self.add_on_set_parameters_callback(self._on_set_parameters)  # all declared now
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """Parameters are read at start (the backend, its port, the rates, the clock); only
+        ``watchdog_timeout`` changes at runtime."""
+        fixed = [p.name for p in params if p.name != "watchdog_timeout"]
+        if fixed:
+            return SetParametersResult(
+                successful=False, reason=f"{', '.join(fixed)[:200]}: read at start; restart "
+                                         "the driver to change it (only watchdog_timeout "
+                                         "changes at runtime)")
+        for p in params:
+            try:
+                value = as_number(p.name, p.value)
+            except ValueError as e:
+                return SetParametersResult(successful=False, reason=str(e))
+            if not (value > 0 and math.isfinite(value)):
+                return SetParametersResult(successful=False,
+                                           reason=f"watchdog_timeout must be > 0, got {value}")
+            self.watchdog_timeout = value
+        return SetParametersResult(successful=True)
 
     # -- lifecycle transitions --
 
@@ -392,6 +422,7 @@ class DriverNode(LifecycleNode):
         self._loop_thread.start()
 
     def _stop_loop(self) -> None:
+        self._last_tick = None  # a deactivation is no stall
         self.active = False
         self._running = False
         self._stop.set()
@@ -517,6 +548,7 @@ class DriverNode(LifecycleNode):
                 self.get_logger().error(f"read failed: {e}", throttle_duration_sec=THROTTLE_S)
         if reading is not None and reading.clock_ns is not None:
             now_ns = self._tick_ns = reading.clock_ns
+        self._watchdog(now_ns, reading)
         resync = backend.take_resync() if reading is not None else None
         if resync is not None and np.any(resync):
             held = self._setpoint.copy()
@@ -533,6 +565,31 @@ class DriverNode(LifecycleNode):
         if reading is not None:
             self._publish_joint_states(reading, now_ns)
             self._log_events()
+
+    def _watchdog(self, now_ns: int, reading) -> None:
+        """A gap since the last tick of more than ``watchdog_timeout`` on the driver's clock
+        and on the wall clock (the driver was stopped, or starved): the running trajectory
+        is dropped and the measured pose held. Resuming it would send the servos at full
+        speed to where the trajectory has got to meanwhile (a keyframe the mode manager
+        cancelled while this driver was stopped, say)."""
+        wall = time.monotonic()
+        last, self._last_tick = self._last_tick, (now_ns, wall)
+        if last is None:
+            return
+        gap_clock, gap_wall = (now_ns - last[0]) * 1e-9, wall - last[1]
+        if min(gap_clock, gap_wall) <= self.watchdog_timeout:
+            return
+        held = self._setpoint.copy()
+        if reading is not None:
+            fresh = reading.fresh_mask()
+            held[fresh] = np.clip(reading.positions[fresh], self.lower[fresh], self.upper[fresh])
+        with self._follower_lock:
+            running = not self.follower.done(now_ns * 1e-9)
+            self.follower.hold(held)
+        self._setpoint = held
+        self.get_logger().warn(
+            f"control loop stalled {gap_wall:.2f} s (wall), {gap_clock:.2f} s (driver's clock): "
+            + ("trajectory dropped, " if running else "") + "holding the measured pose")
 
     def _write_setpoint(self, backend: ServoBackend, now_ns: int) -> None:
         with self._follower_lock:

@@ -450,6 +450,57 @@ def test_lockstep_waits_for_the_driver_then_steps_on(own_pair):
     pair.wait_reached(goal)
 
 
+def test_a_stopped_driver_drops_its_trajectory_instead_of_catching_up(own_pair):
+    """The watchdog (issue 10, case 3): a driver stopped in the middle of a slow motion,
+    while the sim ran on without it, does not resume the trajectory where it has got to
+    (which would send the joint there at full speed): it holds the measured pose."""
+    pair = own_pair
+    pair.home()
+    pair.send(trajectory(NAMES[2:3], [(4.0, [1.5])]))
+    pair.spin_until(lambda: pair.q()[2] > 0.3, MOVE, "the slow motion under way")
+    pair.driver.proc.send_signal(signal.SIGSTOP)
+    try:
+        since = pair.sim.log_offset()
+        pair.sim.wait_for_log("lockstep: snake_a's driver did not answer", MOVE, since=since)
+        stopped_at = pair.sim_now()
+        pair.spin_until(lambda: pair.sim_now() > stopped_at + 1.5, MOVE, "the sim to run on")
+    finally:
+        pair.driver.proc.send_signal(signal.SIGCONT)
+    since = pair.driver.log_offset()
+    pair.driver.wait_for_log(r"control loop stalled .* trajectory dropped, holding the "
+                             r"measured pose", MOVE, since=since)
+    n = pair.states.count
+    pair.spin_until(lambda: pair.states.count > n + 60, MOVE, "joint states after")
+    after = [msg.position[2] for msg in pair.states.since(n)]
+    # where it was when the driver stopped (the servo held that goal), not on to 1.5
+    assert max(after) - min(after) < 0.05 and max(after) < 0.9, (min(after), max(after))
+
+
+def test_parameters_read_at_start_are_refused_at_runtime(system):
+    from rcl_interfaces.msg import Parameter as ParameterMsg
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    client = system.ros.node.create_client(SetParameters, "/driver/set_parameters")
+    system.spin_until(client.service_is_ready, START, "/driver/set_parameters")
+
+    def set_param(name, value):
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+        fut = client.call_async(SetParameters.Request(
+            parameters=[ParameterMsg(name=name, value=v)]))
+        system.spin_until(fut.done, MOVE, f"set {name}")
+        return fut.result().results[0]
+
+    r = set_param("rate", 50.0)
+    assert not r.successful and "read at start" in r.reason, r.reason
+    r = set_param("watchdog_timeout", 0.5)
+    assert r.successful, r.reason
+    r = set_param("watchdog_timeout", -1.0)
+    assert not r.successful and "must be > 0" in r.reason, r.reason
+    n = system.states.count  # and the driver runs on
+    system.spin_until(lambda: system.states.count > n + 10, MOVE, "joint states")
+
+
 def test_stale_states_are_not_published_and_a_restarted_sim_is_survived(own_pair):
     """The sim stopped (SIGSTOP): no joint states, never old ones again; the sim killed:
     reported and survived; a new sim: the driver holds its present pose (the new world's),
