@@ -618,6 +618,9 @@ class DriverNode(LifecycleNode):
     def _publish_joint_states(self, reading, now_ns: int) -> None:
         """The joints read in this tick, stamped with the reading's time on the node clock
         (the sim's states: their sim time; the bus: now less the reading's age)."""
+        if reading.raw is not None and reading.fresh is None:
+            self._publish(self._state_pub, reading.raw)  # the sim's state, as it came
+            return
         if reading.clock_ns is not None or self._use_sim_time:
             stamp_ns = now_ns
         else:

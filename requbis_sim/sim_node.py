@@ -92,6 +92,7 @@ from std_msgs.msg import Bool, Float64
 from std_srvs.srv import SetBool, Trigger
 
 from requbis_ros.core import model
+from requbis_ros.joint_state_cdr import CdrError, JointStateCodec
 from requbis_ros.nodes import as_number
 from requbis_ros.waiting import (SWITCH_INTERVAL, LatestMessage, ManualCallbackGroup,
                                  SubscriptionWaiter, spin_in_thread)
@@ -122,7 +123,7 @@ class _Bus:
     """One snake's servo bus: its servos, topics, and how its driver answers."""
 
     servos: SnakeServos
-    names: list[str]
+    codec: JointStateCodec  # the states and goals go serialized (joint_state_cdr)
     state_pub: object
     attached_pub: object
     member: bool = False  # in lockstep: the sim waits for this driver's answer
@@ -225,12 +226,13 @@ class SimNode(Node):
         for s in self.snakes:
             names = model.joint_names(s)
             self.buses[s] = _Bus(
-                SnakeServos(self.client_id, self.world.bodies[s], names, lo, hi), names,
+                SnakeServos(self.client_id, self.world.bodies[s], names, lo, hi),
+                JointStateCodec(names),
                 self.create_publisher(JointState, f"/{s}/sim/joint_states", RELIABLE),
                 self.create_publisher(Bool, f"/{s}/sim/attached", LATCHED))
             self._waiter.add(self.create_subscription(
                 JointState, f"/{s}/sim/joint_command", self._command_cb(s), RELIABLE,
-                callback_group=manual))
+                callback_group=manual, raw=True))
             self.create_service(SetBool, f"/{s}/sim/set_torque", self._torque_cb(s))
             self.create_service(SetAttachment, f"/{s}/sim/set_attachment",
                                 self._attachment_cb(s))
@@ -376,31 +378,33 @@ class SimNode(Node):
 
     def _command_cb(self, snake: str):
         bus = self.buses[snake]
-        index = {n: i for i, n in enumerate(bus.names)}
-        n = len(bus.names)
+        names = bus.codec.names
+        index = {n: i for i, n in enumerate(names)}
+        n = len(names)
 
-        def cb(msg: JointState) -> None:
-            stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        def cb(data: bytes) -> None:
             now = time.monotonic()
+            try:
+                stamp_ns, got, q, v, _ = JointStateCodec.decode(data)
+            except CdrError as e:
+                bus.refused += 1
+                self.get_logger().error(f"{snake}: command refused: {e}",
+                                        throttle_duration_sec=THROTTLE_S)
+                return
             if stamp_ns == self._tick_ns:
                 bus.latencies.append(now - self._tick_wall)
                 if self._wall_period and now - self._tick_wall > self._wall_period:
                     bus.late += 1
             try:
-                names = list(msg.name)
-                if len(names) != n or len(msg.position) != n or (
-                        names != bus.names and set(names) != set(index)):
-                    raise ValueError(f"need positions for exactly the joints {bus.names}, got "
-                                     f"{len(msg.position)} for {names[:n + 1]}")
-                q = np.asarray(msg.position, dtype=float)
-                v = np.asarray(msg.velocity, dtype=float) if len(msg.velocity) else None
-                if v is not None and len(v) != n:
+                if len(got) != n or len(q) != n or (got != names and set(got) != set(index)):
+                    raise ValueError(f"need positions for exactly the joints {names}, got "
+                                     f"{len(q)} for {got[:n + 1]}")
+                if len(v) and len(v) != n:
                     raise ValueError(f"need {n} moving speeds, got {len(v)}")
-                if names != bus.names:  # another order: by name
-                    order = [index[name] for name in names]
-                    q = q[np.argsort(order)]
-                    v = None if v is None else v[np.argsort(order)]
-                bus.servos.command(q, v)
+                if got != names:  # another order: by name
+                    order = np.argsort([index[name] for name in got])
+                    q, v = q[order], v[order] if len(v) else v
+                bus.servos.command(q, v if len(v) else None)
             except ValueError as e:
                 bus.refused += 1
                 self.get_logger().error(f"{snake}: command refused: {e}",
@@ -423,12 +427,7 @@ class SimNode(Node):
                     bus.missed += 1
         self._tick_ns, self._tick_wall = stamp_ns, time.monotonic()
         for bus in self.buses.values():
-            q, v, e = bus.servos.state()
-            msg = JointState()
-            msg.header.stamp = stamp
-            msg.name = bus.names
-            msg.position, msg.velocity, msg.effort = q.tolist(), v.tolist(), e.tolist()
-            bus.state_pub.publish(msg)
+            bus.state_pub.publish(bus.codec.encode(stamp_ns, *bus.servos.state()))
         if self.world.sim_time >= self._next_clock:  # after: the drivers' states go first
             self._clock_pub.publish(Clock(clock=stamp))
             self._next_clock = max(self._next_clock + self._clock_period, self.world.sim_time)

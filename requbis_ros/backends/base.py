@@ -62,6 +62,9 @@ class JointReading:
     #: values of the others are the last known ones and must not be published as new.
     fresh: np.ndarray | None = None
     clock_ns: int | None = None
+    #: The reading as a serialized sensor_msgs/JointState (the node's joint names, in order,
+    #: stamped with ``clock_ns``), when the backend has it: the driver publishes it as is.
+    raw: bytes | None = None
 
     def fresh_mask(self) -> np.ndarray:
         n = len(self.positions)

@@ -14,6 +14,9 @@ held until the next one), switches the torque with ``/<snake>/sim/set_torque``
   reading carries the state's sim time (``clock_ns``): the driver ticks at that time.
 - :meth:`write` publishes the goals stamped with the state they answer, which is what the
   sim's lockstep waits for; a goal outside the limits is refused (BackendError), as always.
+- Both go serialized (:mod:`requbis_ros.joint_state_cdr`): no rclpy message objects in the
+  loop; the reading carries the state's bytes, which the driver republishes as its joint
+  states.
 - A sim that restarts (its clock goes back) is reported and :meth:`take_resync` makes the
   driver hold the present positions, as after a servo that came back; a sim that stops is
   reported by :meth:`read` and on ``/diagnostics`` and survived.
@@ -41,6 +44,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
+from ..joint_state_cdr import CdrError, JointStateCodec
 from ..waiting import ManualCallbackGroup, SubscriptionWaiter, spin_in_thread
 from .base import DIAG_ERROR, DIAG_OK, DIAG_WARN, BackendError, DiagStatus, JointReading, \
     ServoBackend
@@ -74,6 +78,7 @@ class SimBridgeBackend(ServoBackend):
         self.attachment_timeout = float(attachment_timeout)
         self.topic = f"/{snake}/sim"
         self._index = {n: i for i, n in enumerate(self.joint_names)}
+        self._codec = JointStateCodec(self.joint_names)
         self._lock = threading.Lock()  # events and resync: set by read(), taken by others
         self._state: tuple | None = None  # (stamp ns, q, v, e, monotonic receipt)
         self._seq = 0  # states received
@@ -108,7 +113,7 @@ class SimBridgeBackend(ServoBackend):
                                                 RELIABLE)
         self._waiter = SubscriptionWaiter(context, [self._node.create_subscription(
             JointState, f"{self.topic}/joint_states", self._on_state, RELIABLE,
-            callback_group=ManualCallbackGroup())])
+            callback_group=ManualCallbackGroup(), raw=True)])
         self._node.create_subscription(Bool, f"{self.topic}/attached", self._on_attached,
                                        LATCHED)
         self._torque_client = self._node.create_client(SetBool, f"{self.topic}/set_torque")
@@ -148,20 +153,30 @@ class SimBridgeBackend(ServoBackend):
 
     # -- the sim's topics (states: taken by read(); attached: the bridge's executor) --
 
-    def _on_state(self, msg: JointState) -> None:
+    def _on_state(self, data: bytes) -> None:
         n = len(self.joint_names)
         try:
-            order = [self._index[name] for name in msg.name]
-        except KeyError:
-            order = []
-        if len(order) != n or len(msg.position) != n or len(msg.velocity) != n \
-                or len(msg.effort) != n:
-            self._bad_names = (f"the sim's states on {self.topic}/joint_states are for "
-                               f"{list(msg.name)[:8]}, not {self.joint_names}")
+            stamp_ns, names, q, v, e = JointStateCodec.decode(data)
+        except CdrError as err:
+            self._bad_names = f"the sim's states on {self.topic}/joint_states: {err}"
             return
-        q, v, e = np.empty(n), np.empty(n), np.empty(n)
-        q[order], v[order], e[order] = msg.position, msg.velocity, msg.effort
-        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if names != self.joint_names:
+            try:
+                order = np.argsort([self._index[name] for name in names])
+            except KeyError:
+                order = []
+            if len(order) != n:
+                self._bad_names = (f"the sim's states on {self.topic}/joint_states are for "
+                                   f"{names[:8]}, not {self.joint_names}")
+                return
+            data = None  # not in the driver's order: it builds its own joint states
+        else:
+            order = slice(None)
+        if not (len(q) == len(v) == len(e) == n):
+            self._bad_names = (f"the sim's states on {self.topic}/joint_states have "
+                               f"{len(q)}/{len(v)}/{len(e)} values for {n} joints")
+            return
+        q, v, e = q[order].copy(), v[order].copy(), e[order].copy()
         with self._lock:
             if self._state is not None and stamp_ns < self._state[0]:
                 self._restarts += 1
@@ -174,7 +189,7 @@ class SimBridgeBackend(ServoBackend):
             if self._lost:
                 self._lost = False
                 self._events.append((DIAG_OK, f"{self.snake}: joint states from the sim again"))
-            self._state = (stamp_ns, q, v, e, time.monotonic())
+            self._state = (stamp_ns, q, v, e, time.monotonic(), data)
             self._seq += 1
 
     def _on_attached(self, msg: Bool) -> None:
@@ -200,11 +215,11 @@ class SimBridgeBackend(ServoBackend):
                     "interrupted" if self._woken else
                     f"no joint states on {self.topic}/joint_states for {self.state_timeout:g} s")
             self._waiter.spin_once(remaining)
-        stamp_ns, q, v, e, received = self._state
+        stamp_ns, q, v, e, received, raw = self._state
         self._taken = self._seq
         self._answer_ns = stamp_ns
         return JointReading(positions=q, velocities=v, efforts=e, stamp=received,
-                            clock_ns=stamp_ns)
+                            clock_ns=stamp_ns, raw=raw)
 
     def wake(self) -> None:
         """Make a read() that is waiting return (BackendError 'interrupted')."""
@@ -217,12 +232,8 @@ class SimBridgeBackend(ServoBackend):
         q = self.check_goal(positions)
         if not self._torque_on:
             raise BackendError("torque is off; enable it before writing goals")
-        msg = JointState()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(self._answer_ns, 1_000_000_000)
-        msg.name = self.joint_names
-        msg.position = q.tolist()
         try:
-            self._pub.publish(msg)
+            self._pub.publish(self._codec.encode(self._answer_ns, q))
         except Exception as e:  # noqa: BLE001 - the context is shutting down
             raise BackendError(f"publishing the goals failed: {e}") from e
 
