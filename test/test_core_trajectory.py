@@ -12,6 +12,7 @@ from requbis_ros.core.trajectory import (
     Trajectory,
     TrajectoryError,
     TrajectoryFollower,
+    message_arrays,
     parse_trajectory,
 )
 
@@ -20,8 +21,8 @@ LO, HI = m.joint_limits()
 N = m.N_JOINTS
 
 
-def parse(names, times, positions, velocities=None, start=0.0) -> Trajectory:
-    return parse_trajectory(JOINTS, LO, HI, names, times, positions, velocities, start)
+def parse(names, times, positions, velocities=None, start=0.0, **kw) -> Trajectory:
+    return parse_trajectory(JOINTS, LO, HI, names, times, positions, velocities, start, **kw)
 
 
 def j(*indices) -> list[str]:
@@ -256,3 +257,127 @@ def test_a_new_trajectory_drops_queued_ones_that_start_later():
     f.set(parse(j(0), [1.0], [[-1.0]], start=1.0))  # replaces the one queued for t = 2
     assert f.sample(1.5)[0] == pytest.approx(-0.5)
     assert f.sample(3.0)[0] == pytest.approx(-1.0)
+
+
+# --- stamps judged against the driver's clock (issue 10, cases 1 and 9) ---------------
+
+VMAX = m.velocity_limits()
+
+
+def follower(q0=None) -> TrajectoryFollower:
+    return TrajectoryFollower(np.zeros(N) if q0 is None else q0, VMAX, JOINTS)
+
+
+def test_a_trajectory_that_ends_in_the_past_is_refused():
+    """Case 1: a 4 s trajectory stamped 30 s ago (a standing biped fell from it)."""
+    with pytest.raises(TrajectoryError, match=r"ends in the past: stamp 70\.000 s \+ 4\.000 s "
+                                              r"ends 26\.000 s before the driver's clock"):
+        parse(JOINTS, [4.0], [[0.0] * N], start=70.0, now=100.0)
+    # JTC's rule: ending exactly now is not in the past
+    tr = parse(JOINTS, [4.0], [[0.0] * N], start=96.0, now=100.0)
+    assert tr.start == 100.0 and tr.times.tolist() == [0.0] and tr.late == 4.0
+
+
+def test_far_future_and_wall_clock_stamps_are_refused():
+    with pytest.raises(TrajectoryError, match=r"lies 20\.000 s ahead .* more than the 10 s"):
+        parse(j(0), [1.0], [[0.1]], start=120.0, now=100.0)
+    wall = 1.76e9  # a client without use_sim_time stamps with the wall clock
+    with pytest.raises(TrajectoryError, match="wall-clock stamp sent to a driver on sim time"):
+        parse(j(0), [1.0], [[0.1]], start=wall, now=100.0)
+    with pytest.raises(TrajectoryError, match="sim-time stamp sent to a driver on the wall"):
+        parse(j(0), [1.0], [[0.1]], start=100.0, now=wall)
+    assert parse(j(0), [1.0], [[0.1]], start=109.0, now=100.0).start == 109.0
+    assert parse(j(0), [1.0], [[0.1]], start=130.0, now=100.0, max_ahead=60.0).start == 130.0
+    assert parse(j(0), [1.0], [[0.1]], start=1e12).start == 1e12  # no clock: not judged
+
+
+def test_a_late_trajectory_skips_its_past_and_moves_from_the_present_setpoint():
+    """Case 1: stamped 1.02 s ago, a ramp: the past points are dropped, the rest is played
+    on its own times from the setpoint held now, with no step faster than the ramp's own
+    (JTC would jump to where the ramp is at now)."""
+    times = np.arange(1, 81) * 0.05  # 4 s, a point every 50 ms
+    ramp = [[0.4 * t] for t in times]  # joint 1 at 0.4 rad/s
+    f = follower()
+    f.set(parse(j(1), [1.0], [[0.0]], start=0.0, now=0.0))  # holds 0 on joint 1
+    f.sample(10.0)
+    tr = parse(j(1), times.tolist(), ramp, start=8.98, now=10.0)
+    assert tr.skipped == 20 and tr.late == pytest.approx(1.02)
+    assert tr.start == 10.0 and tr.times[0] == pytest.approx(0.03)
+    with pytest.raises(TrajectoryError, match=r"needs 14 rad/s on snake_a_joint_1, more than "
+                                              r"its limit 6\.18"):
+        f.set(tr)  # from 0 to 0.42 rad in 30 ms: refused, nothing changed
+    assert f.active.end == 1.0 and f.sample(10.01)[1] == 0.0
+    # the same ramp, the setpoint where its own curve is now (a stream from the same sender)
+    f.hold(np.array([0, 0.408, 0, 0, 0, 0, 0.0]))
+    f.set(tr)
+    prev, t = f.sample(10.0)[1], 10.0
+    assert prev == pytest.approx(0.408)  # takes over from the present setpoint
+    while t < 13.0:
+        t += 0.01
+        cur = f.sample(t)[1]
+        assert abs(cur - prev) <= 0.4 * 0.01 + 1e-9  # never faster than the ramp
+        prev = cur
+    assert f.sample(14.0)[1] == pytest.approx(1.6)  # and ends where it ends
+
+
+def test_a_late_hermite_trajectory_is_judged_on_its_peak_speed():
+    f = follower()
+    tr = parse(j(2), [0.5, 1.0], [[0.0], [0.2]], [[0.0], [6.0]], start=9.4, now=10.0)
+    assert tr.skipped == 1 and tr.times[0] == pytest.approx(0.4)
+    f.set(tr)  # 0 -> 0.2 rad in 0.4 s, arriving at 6 rad/s: under joint 2's 6.18
+    tr = parse(j(2), [0.5, 1.0], [[0.0], [0.2]], [[0.0], [6.5]], start=9.4, now=10.0)
+    with pytest.raises(TrajectoryError, match="on snake_a_joint_2"):
+        f.set(tr)
+
+
+def test_the_catch_up_is_judged_from_the_setpoint_a_queued_trajectory_leaves():
+    f = follower()
+    f.set(parse(j(0), [0.1], [[1.0]], start=5.0, now=4.0))  # queued: joint 0 at 1 by 5.1
+    late = parse(j(0), [0.1, 2.0], [[0.0], [1.0]], start=4.5, now=6.0)
+    f.set(late)  # from 1.0 (the queued one's end) into 1.0: nothing to catch up
+    assert f.sample(6.0)[0] == pytest.approx(1.0)
+    f2 = follower()
+    f2.set(parse(j(0), [0.1], [[1.0]], start=5.0, now=4.0))
+    with pytest.raises(TrajectoryError, match="snake_a_joint_0"):
+        f2.set(parse(j(0), [0.1, 1.52], [[0.0], [0.0]], start=4.5, now=6.0))
+
+
+def test_sizes_are_refused_first_and_echoed_bounded():
+    """Cases 2 and 9: 30 000 repeated names and 10^6 points are refused by their count,
+    before any per-item work; a 1 MB name is named in a few dozen characters."""
+    with pytest.raises(TrajectoryError, match="30000 joint names, more than this driver's 7"):
+        parse([JOINTS[0]] * 30_000, [1.0], [[0.0] * 30_000])
+    with pytest.raises(TrajectoryError, match="1000000 points, more than the 10000"):
+        parse(j(0), [0.0] * 1_000_000, [[0.0]] * 1_000_000)
+    huge = "x" * 1_000_000
+    with pytest.raises(TrajectoryError) as e:
+        parse([huge], [1.0], [[0.0]])
+    assert "(1000000 characters)" in str(e.value) and len(str(e.value)) < 400
+    many = [f"bogus_{i}" for i in range(7)]
+    with pytest.raises(TrajectoryError) as e:
+        parse(many, [1.0], [[0.0] * 7])
+    assert "3 more" in str(e.value)
+    with pytest.raises(TrajectoryError, match=r"point 0: 1000000 positions for 1 joints"):
+        parse(j(0), [1.0], [[0.0] * 1_000_000])
+
+
+def test_message_arrays_refuses_too_many_points_before_reading_them():
+    class Points:
+        def __len__(self):
+            return 10_001
+
+        def __iter__(self):
+            raise AssertionError("converted before the size check")
+
+    with pytest.raises(TrajectoryError, match="10001 points"):
+        message_arrays(JOINTS, Points())
+
+    class D:
+        sec, nanosec = 1, 500_000_000
+
+    class P:
+        time_from_start, positions, velocities = D(), [0.1] * N, []
+
+    names, times, pos, vel = message_arrays(JOINTS, [P()])
+    tr = parse(names, times, pos, vel, start=0.0)
+    assert tr.times.tolist() == [1.5] and tr.velocities is None

@@ -1,8 +1,9 @@
 """Joint trajectories: validation and execution, as ros2_control's joint_trajectory_controller.
 
 No ROS here: the driver node converts trajectory_msgs/JointTrajectory into plain arrays
-and calls :func:`parse_trajectory`, then samples a :class:`TrajectoryFollower` every
-control tick.
+(:func:`message_arrays` does it from the message's fields, sizes first) and calls
+:func:`parse_trajectory` with its clock's ``now``, then :meth:`TrajectoryFollower.set`, and
+samples the :class:`TrajectoryFollower` every control tick.
 
 Semantics:
 - ``start`` is the absolute start time (s); the driver maps a zero header stamp to now.
@@ -16,6 +17,26 @@ Semantics:
   one that would start at or after it); joints it does not name keep the setpoint they
   had when it took over. Several trajectories may arrive between two samples: each
   takes over at its own start time, in order.
+
+Stamps, judged against the driver's clock ``now`` when the trajectory arrives (as
+joint_trajectory_controller does, with two differences named below):
+- it ends (stamp + last time_from_start) before now: refused (JTC: "ends in the past");
+- it starts more than ``max_ahead`` (default :data:`MAX_AHEAD`, 10 s) after now: refused
+  (JTC queues it, in silence). A wall-clock stamp sent to a driver on sim time lies about
+  1.7e9 s ahead; the reason says so;
+- it started before now and ends after: the part before now is skipped. The trajectory
+  takes over at ``now`` from the setpoint held then, moves from it into the first point
+  whose time is not yet past, at that point's own time, and goes on from there (JTC does
+  the same when now lies before its first point; when now lies later, JTC samples the
+  trajectory at now, i.e. jumps to where the trajectory would be: here that jump is
+  never made). The move from the held setpoint into that point is the one segment whose
+  start the sender did not give: :meth:`TrajectoryFollower.set` refuses the trajectory
+  when it would need more than the joints' velocity limits (a stamp seconds old on a
+  trajectory of many points would otherwise jump at the servos' full speed).
+
+Sizes are checked first and in linear time (more joint names than the driver has, more
+than ``max_points`` points, rows of the wrong length), and a refusal never echoes
+unbounded input (:mod:`requbis_ros.core.echo`).
 """
 
 from __future__ import annotations
@@ -25,6 +46,13 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+
+from .echo import show_list
+from .gait_motion import hermite_peak_velocity
+
+MAX_AHEAD = 10.0  # s a stamp may lie ahead of the driver's clock
+MAX_POINTS = 10_000  # points in one trajectory (100 s at 100 Hz)
+CLOCKS_APART = 1.0e6  # s: a stamp this far from the clock is of another clock (sim vs wall)
 
 
 class TrajectoryError(ValueError):
@@ -37,11 +65,26 @@ class Trajectory:
     times: np.ndarray  # (n_points,) time_from_start, s
     positions: np.ndarray  # (n_points, n_joints_named)
     velocities: np.ndarray | None  # same shape, or None
-    start: float  # absolute start time, s
+    start: float  # absolute start time, s (``now`` for one that started before it)
+    late: float = 0.0  # s its stamp lay before the clock when it arrived (its part skipped)
+    skipped: int = 0  # points of the message before now, dropped
 
     @property
     def end(self) -> float:
         return self.start + float(self.times[-1])
+
+
+def message_arrays(joint_names: Sequence[str], points, max_points: int = MAX_POINTS):
+    """(joint_names, times, positions, velocities) as plain lists from a JointTrajectory's
+    ``joint_names`` and ``points`` (each with ``time_from_start.sec / .nanosec``,
+    ``positions``, ``velocities``; duck-typed, no ROS import), refusing a message of more
+    than ``max_points`` points before converting any (TrajectoryError)."""
+    if len(points) > max_points:
+        raise TrajectoryError(f"{len(points)} points, more than the {max_points} a trajectory "
+                              f"may have")
+    times = [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in points]
+    return (list(joint_names), times, [p.positions for p in points],
+            [p.velocities for p in points])
 
 
 def parse_trajectory(
@@ -53,21 +96,41 @@ def parse_trajectory(
     positions: Sequence[Sequence[float]],
     velocities: Sequence[Sequence[float]] | None,
     start: float,
+    *,
+    now: float | None = None,
+    max_ahead: float = MAX_AHEAD,
+    max_points: int = MAX_POINTS,
 ) -> Trajectory:
-    """Check a trajectory completely and return it, or raise TrajectoryError."""
+    """Check a trajectory completely and return it, or raise TrajectoryError.
+
+    ``start``: its absolute start (the driver maps a zero stamp to ``now``). ``now``: the
+    driver's clock when it arrived; with it the stamp is judged (module doc), without it
+    (None) it is not. Sizes first, each check linear in the message's size."""
+    n_known = len(known_joints)
     if len(joint_names) == 0:
         raise TrajectoryError("no joint names")
+    if len(joint_names) > n_known:
+        raise TrajectoryError(f"{len(joint_names)} joint names, more than this driver's "
+                              f"{n_known} joints")
     if len(times) == 0:
         raise TrajectoryError("no points")
+    if len(times) > max_points:
+        raise TrajectoryError(f"{len(times)} points, more than the {max_points} a trajectory "
+                              f"may have")
     index = {n: i for i, n in enumerate(known_joints)}
-    unknown = [n for n in joint_names if n not in index]
+    unknown = [n for n in joint_names if not isinstance(n, str) or n not in index]
     if unknown:
         raise TrajectoryError(
-            f"unknown joint names {unknown}; this driver has {list(known_joints)}"
+            f"unknown joint names {show_list(unknown)}; this driver has {list(known_joints)}"
         )
-    dup = sorted({n for n in joint_names if list(joint_names).count(n) > 1})
+    seen: set[str] = set()
+    dup: list[str] = []
+    for n in joint_names:
+        if n in seen and n not in dup:
+            dup.append(n)
+        seen.add(n)
     if dup:
-        raise TrajectoryError(f"duplicate joint names {dup}")
+        raise TrajectoryError(f"duplicate joint names {sorted(dup)}")
     k = len(joint_names)
     t = np.asarray(times, dtype=float)
     if not np.all(np.isfinite(t)):
@@ -96,20 +159,52 @@ def parse_trajectory(
         )
     if not math.isfinite(start):
         raise TrajectoryError("non-finite start time")
-    return Trajectory(joints, t, pos, vel, float(start))
+    if now is None or start >= now:
+        if now is not None and start - now > max_ahead:
+            raise TrajectoryError(
+                f"its stamp {start:.3f} s lies {start - now:.3f} s ahead of the driver's clock "
+                f"({now:.3f} s), more than the {max_ahead:g} s allowed"
+                + (_clocks_hint(start, now) or "; stamp it nearer (or 0: start at once)"))
+        return Trajectory(joints, t, pos, vel, float(start))
+    end = start + float(t[-1])
+    if end < now:
+        raise TrajectoryError(
+            f"it ends in the past: stamp {start:.3f} s + {t[-1]:.3f} s ends {now - end:.3f} s "
+            f"before the driver's clock ({now:.3f} s)"
+            + (_clocks_hint(start, now) or "; stamp it now (or 0: start at once)"))
+    # started before now: the points before now are skipped, times re-based on now
+    first = int(np.searchsorted(start + t, now, side="left"))  # first point at or after now
+    rest = slice(first, None)
+    return Trajectory(joints, (start + t[rest]) - now, pos[rest],
+                      None if vel is None else vel[rest], float(now),
+                      late=float(now - start), skipped=first)
+
+
+def _clocks_hint(stamp: float, now: float) -> str:
+    if abs(stamp - now) < CLOCKS_APART:
+        return ""
+    if stamp > now:
+        return ("; a wall-clock stamp sent to a driver on sim time? (stamp 0 starts at once, "
+                "or stamp with the sim's /clock)")
+    return ("; a sim-time stamp sent to a driver on the wall clock? (stamp 0 starts at once, "
+            "or stamp with the driver's clock)")
 
 
 def _matrix(what: str, rows, n_points: int, k: int) -> np.ndarray | None:
-    """Rows of per-point values; None when every row is empty (field not used)."""
-    rows = [list(r) for r in rows]
+    """Rows of per-point values; None when every row is empty (field not used). Lengths
+    first (no copy of a row that is too long)."""
     if len(rows) != n_points:
         raise TrajectoryError(f"{what}: {len(rows)} rows for {n_points} points")
-    if all(len(r) == 0 for r in rows):
+    lengths = [len(r) for r in rows]
+    if not any(lengths):
         return None
-    for i, r in enumerate(rows):
-        if len(r) != k:
-            raise TrajectoryError(f"point {i}: {len(r)} {what} for {k} joints")
-    a = np.asarray(rows, dtype=float)
+    for i, n in enumerate(lengths):
+        if n != k:
+            raise TrajectoryError(f"point {i}: {n} {what} for {k} joints")
+    try:
+        a = np.asarray([list(r) for r in rows], dtype=float)
+    except (TypeError, ValueError):
+        raise TrajectoryError(f"{what}: values that are not numbers") from None
     if not np.all(np.isfinite(a)):
         p, j = (int(x) for x in np.argwhere(~np.isfinite(a))[0])
         one = {"positions": "position", "velocities": "velocity"}[what]
@@ -118,13 +213,21 @@ def _matrix(what: str, rows, n_points: int, k: int) -> np.ndarray | None:
 
 
 class TrajectoryFollower:
-    """Setpoints for every joint from the running trajectory (see module doc)."""
+    """Setpoints for every joint from the running trajectory (see module doc).
 
-    def __init__(self, initial: Sequence[float]):
+    ``velocity_limits`` (rad/s per joint, optional): a trajectory that started before the
+    driver's clock is refused by :meth:`set` when the move from the held setpoint into
+    its first point still to come would need more; ``joint_names`` name the joints in
+    that refusal."""
+
+    def __init__(self, initial: Sequence[float], velocity_limits: Sequence[float] | None = None,
+                 joint_names: Sequence[str] | None = None):
         self._hold = np.asarray(initial, dtype=float).copy()
         self._active: Trajectory | None = None
         self._seed: np.ndarray | None = None  # setpoints of the named joints at its start
         self._queue: list[Trajectory] = []  # not started yet, by start time
+        self._vmax = None if velocity_limits is None else np.asarray(velocity_limits, float)
+        self._names = list(joint_names) if joint_names is not None else None
 
     @property
     def active(self) -> Trajectory | None:
@@ -137,8 +240,39 @@ class TrajectoryFollower:
         self._queue = []
 
     def set(self, traj: Trajectory) -> None:
-        """Queue ``traj``; it takes over at its start time (see :meth:`sample`)."""
+        """Queue ``traj``; it takes over at its start time (see :meth:`sample`). Raises
+        TrajectoryError, changing nothing, for a trajectory that started before the clock
+        (``traj.late``) whose move from the setpoint held at its start into its first
+        point would exceed the velocity limits."""
+        if traj.late > 0.0 and self._vmax is not None:
+            self._check_catch_up(traj)
         self._queue = [t for t in self._queue if t.start < traj.start] + [traj]
+
+    def _check_catch_up(self, traj: Trajectory) -> None:
+        hold, active, seed = self._hold, self._active, self._seed
+        for q in self._queue:  # the setpoint at traj.start, as sample() will take it over
+            if q.start >= traj.start:  # set() drops these
+                break
+            hold = _evaluate(hold, active, seed, q.start)
+            active, seed = q, hold[list(q.joints)].copy()
+        p0 = _evaluate(hold, active, seed, traj.start)[list(traj.joints)]
+        p1, t1 = traj.positions[0], float(traj.times[0])
+        if traj.velocities is None:
+            need = np.abs(p1 - p0) / t1 if t1 > 0 else np.where(p1 == p0, 0.0, math.inf)
+        else:
+            need = hermite_peak_velocity(p0, np.zeros_like(p0), p1, traj.velocities[0], t1) \
+                if t1 > 0 else np.where(p1 == p0, 0.0, math.inf)
+        vmax = self._vmax[list(traj.joints)]
+        over = np.nonzero(need > vmax)[0]
+        if over.size:
+            j = int(over[np.argmax(need[over] / vmax[over])])
+            joint = traj.joints[j]
+            name = self._names[joint] if self._names else f"joint {joint}"
+            raise TrajectoryError(
+                f"it started {traj.late:.3f} s before the driver's clock: its first "
+                f"{traj.skipped} point(s) are past, and reaching the next one in "
+                f"{t1:.3f} s from the present setpoint needs {need[j]:.3g} rad/s on {name}, "
+                f"more than its limit {vmax[j]:.3g} rad/s; stamp it now (or 0: start at once)")
 
     def sample(self, now: float) -> np.ndarray:
         while self._queue and now >= self._queue[0].start:
@@ -153,12 +287,15 @@ class TrajectoryFollower:
         return not self._queue and (self._active is None or now >= self._active.end)
 
     def _evaluate(self, now: float) -> np.ndarray:
-        out = self._hold.copy()
-        tr = self._active
-        if tr is None:
-            return out
-        out[list(tr.joints)] = _interpolate(tr, self._seed, now - tr.start)
+        return _evaluate(self._hold, self._active, self._seed, now)
+
+
+def _evaluate(hold: np.ndarray, tr: Trajectory | None, seed, now: float) -> np.ndarray:
+    out = hold.copy()
+    if tr is None:
         return out
+    out[list(tr.joints)] = _interpolate(tr, seed, now - tr.start)
+    return out
 
 
 def _interpolate(tr: Trajectory, seed: np.ndarray, t: float) -> np.ndarray:
