@@ -37,6 +37,7 @@ import rclpy
 import yaml
 from builtin_interfaces.msg import Duration
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -53,12 +54,15 @@ from requbis_ros.core import keyframes as kf
 from requbis_ros.core import quadruped as qd
 from requbis_ros.core.gait_motion import (LeggedGait, LeggedMotion, SnakeMotion,
                                           check_within_limits, max_speed)
+from requbis_ros.core.echo import show
 from requbis_ros.core.gaits import GaitError, SinusoidGait, load_gaits
+from requbis_ros.core.peers import HEARTBEAT
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 NODE_NAME = "gait"
 LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)  # keep the newest only
 STOP_WORDS = ("", "stop")
+MAX_CYCLE_TIME = 3600.0  # s: a speed at which one cycle takes longer is refused
 # legged gaits: the mode their snakes must be in (when a mode manager publishes /mode_state)
 LEGGED = {"biped_walk": "biped", "quadruped_creep": "quadruped"}
 DEFAULTS = {
@@ -185,6 +189,9 @@ class GaitNode(Node):
         threading.Thread(target=self._plan_legged, name="plan_legged", daemon=True).start()
         self.create_service(SetGait, "/set_gait", self._on_set_gait)
         self.create_timer(self._publish_period, self._on_timer)
+        # the heartbeat the mode manager watches (requbis_ros.core.peers), on the steady
+        # clock: it goes on when the sim's clock stops, and stops only with this node
+        self.create_timer(HEARTBEAT, self._heartbeat, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         limits = ", ".join(f"{g} {v:.2f}" for g, v in self._max_speed.items())
         self.get_logger().info(
@@ -269,12 +276,16 @@ class GaitNode(Node):
                 raise ConfigError(f"gait {name}: {e}") from e
 
     def _on_set_parameters(self, params) -> SetParametersResult:
-        fixed = set(DEFAULTS)
+        fixed = set(DEFAULTS) | {"use_sim_time"}  # (the gaits' times run on the start's clock)
         for p in params:
             if p.name in fixed or p.name.startswith("gaits."):
                 return SetParametersResult(
                     successful=False, reason=f"{p.name} is read at start; restart the node")
         return SetParametersResult(successful=True)
+
+    def _heartbeat(self) -> None:
+        for s in self._snakes.values():
+            s.gait_pub.publish(String(data=s.gait))
 
     # --- time ----------------------------------------------------------------------------
 
@@ -355,7 +366,7 @@ class GaitNode(Node):
 
     def _on_set_gait(self, req: SetGait.Request, res: SetGait.Response) -> SetGait.Response:
         res.success, res.message = self._set_gait(req.snake, req.gait, req.speed)
-        text = f"/set_gait {req.snake!r} {req.gait!r} {req.speed:g}: {res.message}"
+        text = f"/set_gait {show(req.snake)} {show(req.gait)} {req.speed:g}: {res.message}"
         # (rclpy refuses one call site logging at two severities)
         if res.success:
             self.get_logger().info(text)
@@ -366,18 +377,23 @@ class GaitNode(Node):
     def _set_gait(self, snake_name: str, gait: str, speed: float) -> tuple[bool, str]:
         snake = self._snakes.get(snake_name)
         if snake is None:
-            return False, f"unknown snake {snake_name!r}; known: {', '.join(self._snakes)}"
+            return False, f"unknown snake {show(snake_name)}; known: {', '.join(self._snakes)}"
         if gait in STOP_WORDS:
             return True, self._stop(snake)
         if gait not in self._gaits and gait not in LEGGED:
             known = list(self._gaits) + list(LEGGED)
-            return False, (f"unknown gait {gait!r}; known: {', '.join(known)} "
+            return False, (f"unknown gait {show(gait)}; known: {', '.join(known)} "
                            f"(or '' / 'stop' to stop)")
         speed = float(speed)
         if not math.isfinite(speed):
             return False, f"speed {speed} is not finite"
         if speed <= 0.0:
             return False, f"speed must be > 0, got {speed:g} (use gait 'stop' to stop)"
+        period = self._period(gait)
+        if math.isfinite(period) and period / speed > MAX_CYCLE_TIME:
+            return False, (f"speed {speed:g} is too slow: one cycle of {gait} would take "
+                           f"{period / speed:.3g} s, more than {MAX_CYCLE_TIME:.0f} s (at least "
+                           f"{period / MAX_CYCLE_TIME:.3g})")
         why = self._mode_refusal(snake.name, gait)
         if why:
             return False, why
@@ -412,6 +428,17 @@ class GaitNode(Node):
             return True, f"{snake.name}: starting {gait} at speed {speed:g}"
         wait = "/clock" if now is None else f"/{snake.name}/joint_states (start pose)"
         return True, f"{snake.name}: {gait} at speed {speed:g} accepted; starts on {wait}"
+
+    def _period(self, gait: str) -> float:
+        """One cycle of ``gait`` at speed 1 (s); inf when it is unknown yet (a legged gait
+        still being planned) or the gait does not repeat."""
+        if gait in self._gaits:
+            return float(self._gaits[gait].period())
+        plan = self._legged.get(gait)
+        if plan is None or isinstance(plan, Exception):
+            return math.inf
+        cycle = plan[1] if gait == "biped_walk" else plan
+        return float(cycle.duration)
 
     def _start_legged(self, snake: _Snake, gait: str, speed: float) -> tuple[bool, str]:
         now = self._now()

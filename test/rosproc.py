@@ -415,3 +415,23 @@ class RosClient:
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+
+
+def set_parameters(client: RosClient, node: str, values: Mapping[str, Any],
+                   timeout: float = 10.0) -> list:
+    """Set parameters of a running node through its ``<node>/set_parameters`` service, one
+    request; returns the rcl_interfaces SetParametersResult of each (in order)."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    name = node if node.startswith("/") else "/" + node
+    cli = client.node.create_client(SetParameters, f"{name}/set_parameters")
+    try:
+        client.spin_until(cli.service_is_ready, timeout, f"{name}/set_parameters")
+        req = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg()
+                                                for k, v in values.items()])
+        fut = cli.call_async(req)
+        client.spin_until(fut.done, timeout, f"{name}/set_parameters answered")
+        return list(fut.result().results)
+    finally:
+        client.node.destroy_client(cli)

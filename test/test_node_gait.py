@@ -173,6 +173,9 @@ def test_nothing_published_before_a_gait_is_asked_for(node):
     ("snake_a", "rolling", math.nan, ["not finite"]),
     ("snake_a", "rolling", math.inf, ["not finite"]),
     ("snake_a", "rolling", 1e6, ["too fast", "at most"]),
+    # issue 10, case 9: a gait that would not move within an hour
+    ("snake_a", "rolling", 1e-300, ["too slow", "more than 3600 s", "at least 0.00"]),
+    ("snake_a", "linear_progression", 1e-4, ["too slow", "2.4e+04 s"]),
 ])
 def test_refusals_before_start(node, snake, gait, speed, words):
     client, _ = node
@@ -333,3 +336,36 @@ def test_bad_config_exits_non_zero(tmp_path, args, words):
     assert code == 2, text
     for w in words:
         assert w in text, text
+
+
+def test_hostile_names_come_back_bounded(node):
+    """Issue 10, case 9: a 1 MB name is refused and named in a few dozen characters."""
+    client, proc = node
+    huge = "x" * 1_000_000
+    for snake, gait, what in ((huge, "rolling", "unknown snake"),
+                              ("snake_a", huge, "unknown gait")):
+        res = client.call(snake, gait, 1.0)
+        assert not res.success and what in res.message
+        assert "(1000000 characters)" in res.message and len(res.message) < 400
+    line = proc.wait_for_log(r"/set_gait .*unknown gait.*", 10.0)
+    assert len(line.group(0)) < 1000  # the log line is bounded too
+
+
+def test_heartbeat_and_parameters_read_at_start(node):
+    """The latched /<snake>/gait is republished every half second of the steady clock (the
+    mode manager watches it: a dead gait node is noticed); parameters read at start,
+    use_sim_time among them, are refused at runtime with the reason (case 6)."""
+    client, _ = node
+    beats = []
+    sub = client.node.create_subscription(String, "/snake_c/gait", beats.append, 10)
+    try:
+        t0 = time.monotonic()
+        client.spin_until(lambda: len(beats) >= 4, 10.0, "4 heartbeats")
+        assert time.monotonic() - t0 > 1.0  # at 2 Hz, not a burst
+        assert all(b.data == "stop" for b in beats)
+    finally:
+        client.node.destroy_subscription(sub)
+    for name, value in (("use_sim_time", True), ("publish_period", 0.2),
+                        ("snakes", ["snake_a"])):
+        (r,) = rosproc.set_parameters(client.ros, "gait", {name: value})
+        assert not r.successful and f"{name} is read at start" in r.reason, r.reason
