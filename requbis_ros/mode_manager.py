@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -50,10 +51,12 @@ import rclpy
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point32, PoseStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration as RosDuration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_services_default
 from requbis_msgs.msg import ModeState, Stability
 from requbis_msgs.srv import SetAttachment, SetGait, SetMode
 from sensor_msgs.msg import JointState
@@ -64,7 +67,10 @@ from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model
 from requbis_ros.core import modes as mg
 from requbis_ros.core import quadruped as qd
+from requbis_ros.core import recovery
 from requbis_ros.core import stability as stab
+from requbis_ros.core.echo import clip, show, show_list
+from requbis_ros.core.peers import PeerWatch
 from requbis_ros.nodes import as_number
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
@@ -87,13 +93,31 @@ PARAMS = {  # name: (default, number?)
     "settle_time": (0.5, True),
     "tracking_tolerance_deg": (10.0, True),
     "fall_tilt_deg": (45.0, True),
+    "upright_tilt_deg": (30.0, True),
     "joint_state_timeout": (1.0, True),
+    "peer_timeout": (1.5, True),
     "service_timeout": (10.0, True),
     "point_period": (0.05, True),
     "lead_time": (0.1, True),
     "stability_rate": (2.0, True),
     "keyframe_dir": ("", False),
 }
+# what a number parameter must be: (lowest, lowest allowed?, highest)
+RANGES = {"settle_time": (0.0, True, 60.0), "tracking_tolerance_deg": (0.0, False, 180.0),
+          "fall_tilt_deg": (0.0, False, 180.0), "upright_tilt_deg": (0.0, False, 180.0),
+          "joint_state_timeout": (0.0, False, 60.0), "peer_timeout": (0.0, False, 60.0),
+          "service_timeout": (0.0, False, 600.0), "point_period": (0.0, False, 1.0),
+          "lead_time": (0.0, True, 10.0), "stability_rate": (0.0, True, 50.0)}
+# read once at start: a change at runtime is refused with this reason
+AT_START = {"snakes": "the snakes and their topics are made at start",
+            "initial_mode": "it is the mode at start",
+            "keyframe_dir": "the keyframes are loaded from it at start",
+            "use_sim_time": "the transitions' times are on the clock chosen at start"}
+WATCHDOG_PERIOD = 0.25  # s (steady) between two looks at the peers
+RISE = ("snake_to_biped", "snakes_to_quadruped")  # sequences that rise from the floor
+WAYS_DOWN = ("biped_to_snake", "quadruped_to_snakes")  # planned anew when refused
+RECOVER = "recover"  # lie down straight from a fault (planned when standing)
+SERVICE_DEPTH = 100  # /set_mode requests waiting at once; more are dropped by the middleware
 
 
 def default_keyframe_dir() -> Path:
@@ -115,6 +139,18 @@ class ConfigError(Exception):
 
 class StepFailed(Exception):
     """A transition step failed; the message says why."""
+
+
+def _number(name: str, value) -> float:
+    """A number parameter's value, checked against its range (ValueError with the reason)."""
+    v = as_number(name, value)
+    if isinstance(v, list) or not math.isfinite(v):
+        raise ValueError(f"parameter {name} must be a finite number, got {show(value)}")
+    lo, lo_ok, hi = RANGES.get(name, (-math.inf, True, math.inf))
+    if v < lo or (v == lo and not lo_ok) or v > hi:
+        low = f">= {lo:g}" if lo_ok else f"> {lo:g}"
+        raise ValueError(f"parameter {name} must be {low} and <= {hi:g}, got {v:g}")
+    return v
 
 
 def _duration(seconds: float) -> Duration:
@@ -140,12 +176,16 @@ class _Snake:
     q: np.ndarray | None = None  # last joint_states, joint order
     q_time: float | None = None  # node clock (sim time in simulation) when it arrived
     q_wall: float | None = None  # and time.monotonic()
+    q_count: int = 0  # joint states taken so far
     truth: np.ndarray | None = None  # centre link's world rotation (sim ground truth)
     truth_pos: np.ndarray | None = None  # and its position
     truth_time: float | None = None  # node clock
     driver_error: str = ""  # the driver's latest ERROR on /diagnostics, '' when none
     fall_checked: float = 0.0  # time.monotonic() of the last fall check (5 Hz at most)
     gait: str | None = None  # /<snake>/gait from the gait node (None: never heard)
+    gait_count: int = 0  # /<snake>/gait messages (the gait node's heartbeat) taken so far
+    gait_gone: bool = False  # the gait node's heartbeat stopped (a stop is then moot)
+    seen: dict = field(default_factory=dict)  # peer -> count at the watchdog's last look
     inputs: list = field(default_factory=list)  # LatestMessage of joint states, ground truth
 
     def take_inputs(self) -> None:
@@ -182,14 +222,14 @@ class ModeManager(Node):
         p = {}
         for name, (default, number) in PARAMS.items():
             v = self.declare_parameter(name, default).value
-            p[name] = as_number(name, v) if number else v
+            try:
+                p[name] = _number(name, v) if number else v
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
         try:
             self.state = mg.RobotState.initial(tuple(p["snakes"]), str(p["initial_mode"]))
         except ValueError as e:
             raise ConfigError(str(e)) from None
-        for name in ("service_timeout", "point_period", "joint_state_timeout"):
-            if not p[name] > 0:
-                raise ConfigError(f"parameter {name} must be > 0, got {p[name]}")
         self.p = p
         self._keyframe_dir = Path(p["keyframe_dir"]) if p["keyframe_dir"] else \
             default_keyframe_dir()
@@ -198,6 +238,10 @@ class ModeManager(Node):
         self._runs: list[_Run] = []
         self._checker = ThreadPoolExecutor(max_workers=2, thread_name_prefix="check")
         self._sequences: dict[str, kf.KeyframeSequence] = {}
+        self._planners: dict[bool, recovery.WayDown] = {}  # joined? -> the way-down planner
+        self._planner_lock = threading.Lock()  # the two check threads build them once
+        self._peers = PeerWatch(timeout=p["peer_timeout"])
+        self._warned: set[str] = set()  # peers gone that faulted nobody, warned once
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._state_pub = self.create_publisher(ModeState, "/mode_state", latched)
@@ -211,21 +255,29 @@ class ModeManager(Node):
             # taken at each tick (20 Hz), not at each of the driver's (120 Hz) or the
             # sim's (50 Hz): an executor wake-up per message would cost this node a core
             manual = ManualCallbackGroup()
+            # the gait node's heartbeat (2 Hz) too: the newest is enough
             s.inputs = [LatestMessage(self.create_subscription(
                 JointState, f"/{name}/joint_states", self._on_joint_states(s), LATEST,
                 callback_group=manual)), LatestMessage(self.create_subscription(
                     PoseStamped, f"/{name}/ground_truth", self._on_truth(s), LATEST,
-                    callback_group=manual))]
-            self.create_subscription(String, f"/{name}/gait", self._on_gait(s), latched)
+                    callback_group=manual)), LatestMessage(self.create_subscription(
+                        String, f"/{name}/gait", self._on_gait(s), latched,
+                        callback_group=manual))]
             self.snakes[name] = s
         self.roles = dict(zip(self.state.snakes, qd.SNAKES))  # who plays snake_a / snake_b
         self._quad_pub = self.create_publisher(Stability, "/quadruped/stability", 10)
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
-        self.create_service(SetMode, "/set_mode", self._on_set_mode)
-        self.create_timer(0.05, self._tick)
-        self.create_timer(1.0, self._publish_state)
-        if p["stability_rate"] > 0:
-            self.create_timer(1.0 / p["stability_rate"], self._publish_stability)
+        d = qos_profile_services_default  # with room for many callers at once
+        service_qos = QoSProfile(history=d.history, depth=SERVICE_DEPTH,
+                                 reliability=d.reliability, durability=d.durability)
+        self.create_service(SetMode, "/set_mode", self._on_set_mode, qos_profile=service_qos)
+        self.create_timer(0.05, self._tick)  # the transitions, on the node (sim) clock
+        steady = Clock(clock_type=ClockType.STEADY_TIME)  # runs when the sim does not
+        self.create_timer(1.0, self._publish_state, clock=steady)
+        self.create_timer(WATCHDOG_PERIOD, self._watchdog, clock=steady)
+        self._stability_timer = None
+        self._set_stability_rate(p["stability_rate"])
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._publish_state()
         self.get_logger().info(f"ready: {self._modes_text()}; /set_mode to switch")
 
@@ -243,6 +295,7 @@ class ModeManager(Node):
                     q[index[n]] = v
             if np.isfinite(q).all():
                 s.q, s.q_time, s.q_wall = q, self._now(), time.monotonic()
+                s.q_count += 1
         return cb
 
     def _on_truth(self, s: _Snake):
@@ -256,6 +309,7 @@ class ModeManager(Node):
     def _on_gait(self, s: _Snake):
         def cb(msg: String):
             s.gait = msg.data
+            s.gait_count += 1
         return cb
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
@@ -263,20 +317,94 @@ class ModeManager(Node):
             mine = [d for d in msg.status if d.name.startswith(f"/{s.name}/")]
             if not mine:
                 continue
-            errors = [f"{d.name.split(': ', 1)[-1]}: {d.message}" for d in mine
+            errors = [clip(f"{d.name.split(': ', 1)[-1]}: {d.message}") for d in mine
                       if d.level[0] >= DIAG_ERROR]
             s.driver_error = errors[0] if errors else ""
+
+    # -- parameters at runtime --
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """Parameters read at start are refused with the reason; the others are checked
+        (all of them before any is applied) and applied at once."""
+        new = {}
+        for prm in params:
+            if prm.name in AT_START:
+                return SetParametersResult(
+                    successful=False, reason=f"{prm.name} is read at start ({AT_START[prm.name]});"
+                                             f" restart the node to change it")
+            if prm.name in PARAMS and PARAMS[prm.name][1]:
+                try:
+                    new[prm.name] = _number(prm.name, prm.value)
+                except ValueError as e:
+                    return SetParametersResult(successful=False, reason=str(e))
+        for name, v in new.items():
+            self.p[name] = v
+            if name == "stability_rate":
+                self._set_stability_rate(v)
+        self._tol = math.radians(self.p["tracking_tolerance_deg"])
+        self._fall = math.radians(self.p["fall_tilt_deg"])
+        self._peers.timeout = self.p["peer_timeout"]
+        if new:
+            self.get_logger().info("parameters set: " + ", ".join(
+                f"{k} {v:g}" for k, v in new.items()))
+        return SetParametersResult(successful=True)
+
+    def _set_stability_rate(self, rate: float) -> None:
+        if self._stability_timer is not None:
+            self.destroy_timer(self._stability_timer)
+            self._stability_timer = None
+        if rate > 0:
+            self._stability_timer = self.create_timer(1.0 / rate, self._publish_stability)
+
+    # -- the peers, on the steady clock --
+
+    def _watchdog(self) -> None:
+        """The sim, the drivers and the gait node judged on the steady clock
+        (requbis_ros.core.peers): this timer runs when the sim's clock has stopped."""
+        self._peers.tick(time.monotonic())
+        if self._sim_time():
+            self._peers.clock(self._now())
+        now = self._now()
+        for name, s in self.snakes.items():
+            s.take_inputs()
+            for peer, count in ((f"driver:{name}", s.q_count), (f"gait:{name}", s.gait_count)):
+                if s.seen.get(peer, 0) != count:
+                    s.seen[peer] = count
+                    self._peers.heard(peer)
+                    self._warned.discard(peer)
+            if s.gait_count and self._peers.silence(f"gait:{name}") is not None:
+                s.gait_gone = self._peers.silence(f"gait:{name}") > self._peers.timeout
+        verdicts = self._peers.judge(
+            self.state.snakes, sim_time=self._sim_time(),
+            gaits={n: s.gait for n, s in self.snakes.items()},
+            drivers_silent={n: (now - s.q_time if s.q_time is not None and self._sim_time()
+                                else None) for n, s in self.snakes.items()},
+            joint_state_timeout=self.p["joint_state_timeout"])
+        for v in verdicts:
+            hit = [n for n in v.snakes if self.state.mode(n) != mg.FAULT]
+            if hit:
+                run = next((r for r in self._runs if set(r.t.snakes) & set(hit)), None)
+                self._fault(run, hit, v.reason)
+            elif not v.snakes and v.peer not in self._warned:
+                self._warned.add(v.peer)
+                self.get_logger().warning(f"{v.reason}; gaits cannot be started or stopped")
+            if v.peer.startswith("gait:"):  # what it last said plays no more
+                self.snakes[v.peer.split(":", 1)[1]].gait = None
+
+    def _sim_time(self) -> bool:
+        return bool(self.get_parameter("use_sim_time").value)
 
     # -- the service --
 
     def _on_set_mode(self, req: SetMode.Request, res: SetMode.Response) -> SetMode.Response:
         for s in self.snakes.values():
             s.take_inputs()
+        asked = f"set_mode {show(req.mode)} {show_list(req.snakes)}"
         try:
             transitions = mg.plan(self.state, req.mode, list(req.snakes))
         except mg.ModeRefused as e:
             res.accepted, res.message = False, f"refused: {e}"
-            self.get_logger().warning(f"set_mode {req.mode} {list(req.snakes)}: {res.message}")
+            self.get_logger().warning(f"{asked}: {res.message}")
             return res
         if not transitions:
             res.accepted, res.message = True, f"already {req.mode}"
@@ -285,14 +413,14 @@ class ModeManager(Node):
             why = self._misaligned()
             if why:
                 res.accepted, res.message = False, f"refused: {why}"
-                self.get_logger().warning(f"set_mode {req.mode}: {res.message}")
+                self.get_logger().warning(f"{asked}: {res.message}")
                 return res
         for t in transitions:
             self._runs.append(_Run(t, {s: self.state.mode(s) for s in t.snakes}))
         mg.begin(self.state, transitions)
         names = "; ".join(f"{t.name} [{', '.join(t.snakes)}]" for t in transitions)
         res.accepted, res.message = True, f"accepted: {names}"
-        self.get_logger().info(f"set_mode {req.mode} {list(req.snakes)}: {res.message}")
+        self.get_logger().info(f"{asked}: {res.message}")
         self._publish_state()
         return res
 
@@ -350,9 +478,12 @@ class ModeManager(Node):
         run.futures, run.deadline = [], time.monotonic() + self.p["service_timeout"]
         run.stop_by = None
         if step.kind == "stop_gait":
+            # a gait node whose heartbeat stopped plays nothing: nothing to stop (its
+            # service may still look ready for the middleware's lease, and never answer)
+            live = [s for s in step.snakes if not self.snakes[s].gait_gone]
             if self._gait_client.service_is_ready():
                 run.futures = [self._gait_client.call_async(SetGait.Request(
-                    snake=s, gait="stop", speed=1.0)) for s in step.snakes]
+                    snake=s, gait="stop", speed=1.0)) for s in live]
         elif step.kind in ("attach", "detach"):
             client = self.snakes[step.snakes[0]].attach_client
             if not client.service_is_ready():
@@ -381,20 +512,97 @@ class ModeManager(Node):
 
     def _start_keyframes(self, run: _Run, step: mg.Step) -> None:
         """Check the sequence from the present poses on the model, in a worker thread (it
-        takes a second or two: the node keeps serving meanwhile); :meth:`_play` sends it."""
+        takes a second or two: the node keeps serving meanwhile); :meth:`_play` sends it.
+        A snake asked to rise from the floor must lie upright (sim ground truth); a way
+        down that the model refuses from the present pose (or a recovery of a snake that
+        stands) is planned (requbis_ros.core.recovery) and checked instead."""
         seq = self._sequence(step.sequence)
         starts = {name: self._fresh_q(self.snakes[name]) for name in step.snakes}
         joined = set(seq.snakes) == set(qd.SNAKES)
         stances = {name: (JOINED_START_STANCE if joined else START_STANCE).get(
             run.from_modes.get(name, "")) for name in starts}
+        if step.sequence in RISE:
+            for name in step.snakes:
+                self._check_upright(self.snakes[name])
+        way = None
+        if step.sequence in WAYS_DOWN:
+            way = "fallback"
+        elif step.sequence == RECOVER and self._stands(step.snakes, joined=len(starts) == 2):
+            way = "plan"
         run.seq, run.seq_start, run.targets = seq, None, {}
-        run.check = self._checker.submit(self._check_sequence, seq, starts, stances)
+        run.check = self._checker.submit(self._check_sequence, seq, starts, stances, way)
+
+    def _check_upright(self, s: _Snake) -> None:
+        """A snake that lies rolled onto its side (still rolling, or left so) cannot rise:
+        refused before anything moves. Sim only (ground truth); the real robot cannot tell."""
+        if s.truth is None or self._now() - s.truth_time > 1.0:
+            return
+        roll = recovery.roll_from_upright(s.truth)
+        limit = math.radians(self.p["upright_tilt_deg"])
+        if roll > limit:
+            raise StepFailed(
+                f"{s.name} is not lying upright: its centre link is rolled "
+                f"{math.degrees(roll):.0f} deg off its belly (at most "
+                f"{self.p['upright_tilt_deg']:g}); stop its gait where it lies upright, or "
+                f"roll it back (e.g. a short rolling gait)")
+
+    def _stands(self, snakes, joined: bool) -> bool:
+        """Whether the snakes rest standing by the model (joint angles) and, where ground
+        truth tells, have not fallen (their body within fall_tilt_deg of that stance)."""
+        qs = [self.snakes[n].q for n in snakes]
+        if any(q is None for q in qs):
+            return False
+        if joined:
+            pose = qd.resolve_stance(*qs)
+            if pose is None:
+                return False
+            s = self.snakes[snakes[0]]
+            if s.truth is None or self._now() - s.truth_time > 1.0:
+                return True
+            tilt = math.acos(min(1.0, max(-1.0, float(pose.body[2, :3] @ s.truth[2, :3]))))
+            return tilt <= self._fall
+        for n, q in zip(snakes, qs):
+            s = self.snakes[n]
+            if kf.resolve_stance(q, kf.STANDING)[0] is None:
+                return False
+            if s.truth is not None and self._now() - s.truth_time <= 1.0:
+                tilt = kf.stance_tilt(q, kf.STANDING, model.CENTRE_LINK, s.truth)
+                if tilt is None or tilt > self._fall:
+                    return False
+        return True
 
     def _key(self, seq: kf.KeyframeSequence, snake: str) -> str:
         """The key of ``snake``'s angles in ``seq`` (its role in a two-snake sequence)."""
         return self.roles[snake] if self.roles[snake] in seq.snakes else kf.DEFAULT_SNAKE
 
-    def _check_sequence(self, seq: kf.KeyframeSequence, starts: dict, stances: dict) -> dict:
+    def _check_sequence(self, seq: kf.KeyframeSequence, starts: dict, stances: dict,
+                        way: str | None = None) -> tuple:
+        """(starts, the sequence to play, a note): ``seq`` checked from ``starts``; with
+        ``way`` "fallback" a way down planned when ``seq`` fails, with "plan" one planned
+        at once (a recovery while standing)."""
+        failed = None
+        if way != "plan":
+            try:
+                self._check(seq, starts, stances)
+                return starts, seq, ""
+            except StepFailed as e:
+                if way is None:
+                    raise
+                failed = str(e)
+        joined = len(starts) == 2
+        names = list(starts)
+        poses = ({self.roles[n]: q for n, q in starts.items()} if joined
+                 else {kf.DEFAULT_SNAKE: starts[names[0]]})
+        try:
+            plan = self._planner(joined).plan(poses)
+        except recovery.NoWayDown as e:
+            why = f"{failed}; and no way down was found: {e}" if failed else \
+                f"no way down from the present pose of {', '.join(names)}: {e}"
+            raise StepFailed(why) from None
+        note = (f"{failed}; " if failed else "") + f"way down: {plan.description}"
+        return starts, plan.sequence, note
+
+    def _check(self, seq: kf.KeyframeSequence, starts: dict, stances: dict) -> None:
         try:
             if set(seq.snakes) == set(qd.SNAKES):  # the two snakes joined
                 stance = next(iter(stances.values()))
@@ -407,11 +615,22 @@ class ModeManager(Node):
         except (kf.KeyframeCheckError, qd.QuadrupedError, KeyError, ValueError) as e:
             raise StepFailed(f"keyframes {seq.name} from the present pose of "
                              f"{', '.join(starts)}: {e}") from None
-        return starts
 
-    def _play(self, run: _Run, starts: dict) -> None:
+    def _planner(self, joined: bool) -> recovery.WayDown:
+        """The way-down planner (built once, in a check thread: the walk's IK takes a
+        second or two)."""
+        with self._planner_lock:
+            if joined not in self._planners:
+                build = recovery.quadruped_way_down if joined else recovery.biped_way_down
+                self._planners[joined] = build(self._sequence)
+            return self._planners[joined]
+
+    def _play(self, run: _Run, starts: dict, seq: kf.KeyframeSequence, note: str) -> None:
         """Publish the checked sequence, one trajectory per snake, from the checked poses."""
-        seq, lead = run.seq, self.p["lead_time"]
+        if note:
+            self.get_logger().warning(f"{run.describe()}: {note}")
+        run.seq = seq
+        lead = self.p["lead_time"]
         now = self.get_clock().now()
         stamp = (now + RosDuration(seconds=lead)).to_msg()
         for name, q0 in starts.items():
@@ -434,7 +653,7 @@ class ModeManager(Node):
             if run.seq_start is None:  # the model check is running
                 if not run.check.done():
                     return False
-                self._play(run, run.check.result())  # raises the check's StepFailed
+                self._play(run, *run.check.result())  # raises the check's StepFailed
                 return False
             elapsed = self._now() - run.seq_start
             for name in step.snakes:
@@ -451,11 +670,14 @@ class ModeManager(Node):
                         f"{math.degrees(err[j]):.0f} deg off (blocked, or a servo at its "
                         f"torque limit)")
             return True
+        if step.kind == "stop_gait" and all(self.snakes[n].gait_gone for n in step.snakes):
+            return True  # the gait node went away: it plays nothing, no answer will come
         if not all(f.done() for f in run.futures):
             if time.monotonic() > run.deadline:
                 raise StepFailed(f"{step}: no answer within {self.p['service_timeout']:.0f} s")
             return False
         if step.kind == "stop_gait" and any(self.snakes[n].gait not in (None, "stop")
+                                            and not self.snakes[n].gait_gone
                                             for n in step.snakes):
             # a legged gait stops at its next double support: seconds of the node clock
             if run.stop_by is None:
@@ -467,7 +689,7 @@ class ModeManager(Node):
         for f in run.futures:
             r = f.result()
             if r is not None and not r.success:
-                raise StepFailed(f"{step} refused: {r.message}")
+                raise StepFailed(f"{step} refused: {clip(r.message)}")
         if step.kind == "attach":
             run.moved = True
             self.state.attached = True
@@ -543,7 +765,7 @@ class ModeManager(Node):
             self._runs.remove(other)  # a joined partner's transition stops too
         for name in faulted:
             self._hold(self.snakes[name])
-            if self._gait_client.service_is_ready():
+            if self._gait_client.service_is_ready() and not self.snakes[name].gait_gone:
                 self._gait_client.call_async(SetGait.Request(snake=name, gait="stop", speed=1.0))
         self.get_logger().error(self.state.last_result)
         self._publish_state()

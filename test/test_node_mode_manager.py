@@ -22,6 +22,7 @@ from requbis_msgs.msg import ModeState, Stability  # noqa: E402
 from requbis_msgs.srv import SetAttachment, SetGait, SetMode  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from requbis_ros.core import keyframes as kf  # noqa: E402
@@ -66,6 +67,9 @@ class FakeRobot:
         self.attach_answer = (True, "attached")
         self.truth: dict = {}  # snake -> quaternion to publish as ground truth
         self.truth_pos: dict = {}  # snake -> its position (default 0)
+        self.dead = False  # the sim died: no /clock, no joint states, no ground truth
+        self.gait_beat: dict = {}  # snake -> the gait node's heartbeat on /<snake>/gait
+        self._beat_at = 0.0
         self.clock = n.create_publisher(Clock, "/clock", 10)
         self.diag = n.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.js = {s: n.create_publisher(JointState, f"/{s}/joint_states", 10) for s in SNAKES}
@@ -74,6 +78,7 @@ class FakeRobot:
         self.stab = {s: ros.subscribe(f"/{s}/stability", Stability) for s in SNAKES}
         self.seen = {s: 0 for s in SNAKES}
         self.state = ros.subscribe("/mode_state", ModeState, LATCHED)
+        self.gait_pub = {s: n.create_publisher(String, f"/{s}/gait", LATCHED) for s in SNAKES}
         n.create_service(SetGait, "/set_gait", self._on_gait)
         for s in SNAKES:
             n.create_service(SetAttachment, f"/{s}/set_attachment", self._on_attach(s))
@@ -115,6 +120,13 @@ class FakeRobot:
         self.q[s] = p0 + (dt - t0) / (times[i] - t0) * (pos[i] - p0)
 
     def step(self) -> None:
+        if time.monotonic() - self._beat_at >= 0.5:  # the gait node's heartbeat (steady)
+            self._beat_at = time.monotonic()
+            for s, gait in self.gait_beat.items():
+                self.gait_pub[s].publish(String(data=gait))
+        if self.dead:
+            self.ros.spin_once(0.01)
+            return
         self.t += DT
         sec = int(self.t)
         stamp = rclpy.time.Time(seconds=sec, nanoseconds=int((self.t - sec) * 1e9)).to_msg()
@@ -143,10 +155,24 @@ class FakeRobot:
         m = self.state.last
         return dict(zip(m.snakes, m.modes)) if m else {}
 
+    def tick_clock(self) -> None:
+        """A millisecond of /clock and nothing else: the sim is alive (the node watches its
+        clock on the steady clock), the world stands still."""
+        self.t += 0.001
+        sec = int(self.t)
+        self.clock.publish(Clock(clock=rclpy.time.Time(
+            seconds=sec, nanoseconds=int((self.t - sec) * 1e9)).to_msg()))
+
     def request(self, mode: str, snakes=()) -> SetMode.Response:
         fut = self.set_mode.call_async(SetMode.Request(mode=mode, snakes=list(snakes)))
-        rosproc.wait_until(fut.done, 10, message=f"/set_mode {mode} answered",
-                           pause=lambda: self.ros.spin_once(0.01))  # the clock stands still
+        last = [time.monotonic()]
+
+        def pause():
+            self.ros.spin_once(0.01)  # the world stands still
+            if time.monotonic() - last[0] > 0.2:
+                last[0] = time.monotonic()
+                self.tick_clock()
+        rosproc.wait_until(fut.done, 10, message=f"/set_mode {mode} answered", pause=pause)
         return fut.result()
 
     def wait_modes(self, want: dict, timeout: float = 60.0) -> ModeState:
@@ -332,3 +358,119 @@ def test_a_driver_gone_is_a_fault(robot):
     assert robot.t - t0 >= 1.0 and time.monotonic() - wall >= 1.0
     assert "no joint states from snake_b" in m.last_result
     assert robot.modes()["snake_a"] == "snake"
+
+
+# --- issue 10: hostile input and dying peers ------------------------------------------
+
+
+def test_a_dead_sim_is_a_fault_within_two_seconds(robot):
+    """Case 5: the sim dies (no /clock, no joint states): the node's timers on sim time
+    stop, its watchdog on the steady clock does not: a fault with the reason, and
+    /mode_state goes on."""
+    assert robot.request("biped", ["snake_a"]).accepted
+    robot.wait_modes({"snake_a": "biped"})
+    robot.dead = True
+    t0 = time.monotonic()
+    n = robot.state.count
+    m = robot.wait_modes({"snake_a": "fault", "snake_b": "fault"}, 20)
+    took = time.monotonic() - t0
+    assert "no /clock for" in m.last_result and "the sim is gone" in m.last_result
+    assert took < 5.0, took  # 1.5 s of silence + a 0.25 s tick, plus this machine's load
+    robot.run_until(lambda: robot.state.count > n + 2, 10, "/mode_state while the sim is dead")
+
+
+def test_the_gait_node_killed_mid_step_is_noticed_and_the_biped_comes_down(robot):
+    """Case 4: snake_a walks (biped_walk, the gait node's heartbeat on /snake_a/gait) and
+    is left with a foot in the air when the gait node dies: a fault within about 2 s, a
+    hold; then set_mode snake brings it down with a planned way down (biped_to_snake from
+    that pose fails the model's check), without waiting for the dead gait node."""
+    from requbis_ros.core import biped
+
+    # (planned before the fake world runs: it stands still while this test computes)
+    c0, cycle, _ = biped.walk_cycle(biped.WalkParams(steps=1))
+    mid_step = cycle.sample(2.0, c0)  # foot A lifted, foot B stands
+    assert robot.request("biped", ["snake_a"]).accepted
+    robot.wait_modes({"snake_a": "biped"})
+    robot.play.pop("snake_a")
+    robot.q["snake_a"] = mid_step
+    robot.gait_beat["snake_a"] = "biped_walk"
+    wall = time.monotonic()
+    robot.run_until(lambda: time.monotonic() - wall > 1.2, 10)  # heartbeats: it is there
+    robot.gait_beat.clear()  # killed
+    wall, calls = time.monotonic(), len(robot.gait_calls)
+    m = robot.wait_modes({"snake_a": "fault"}, 20)
+    assert time.monotonic() - wall < 5.0
+    assert "the gait node is gone: no /snake_a/gait for" in m.last_result
+    assert "while it played biped_walk" in m.last_result
+    assert robot.modes()["snake_b"] == "snake"
+    robot.run_until(lambda: len(robot.traj["snake_a"].last.points) == 1, 10, "the hold")
+    r = robot.request("snake", ["snake_a"])
+    assert r.accepted and "recover" in r.message
+    m = robot.wait_modes({"snake_a": "snake"}, 180)
+    assert "recover done" in m.last_result
+    assert np.abs(robot.q["snake_a"]).max() < 1e-6  # lying straight
+    assert ("snake_a", "stop") not in robot.gait_calls[calls:]  # nobody to stop
+    assert robot.proc.find_log(r"way down: biped_walk .* then biped_to_snake")
+
+
+def test_fifty_callers_at_once_all_get_an_answer(robot):
+    """Case 8: 50 clients call /set_mode at once: the service takes them all (its queue
+    was 10 deep: 40 were never answered). Every reply reaches every caller's reader (the
+    middleware does not filter replies), so each caller needs a queue as deep as the
+    calls in flight (here 64; README: the limit). Case 9: a hostile mode name comes
+    back bounded."""
+    qos = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE)
+    clients = [robot.ros.node.create_client(SetMode, "/set_mode", qos_profile=qos)
+               for _ in range(50)]
+    robot.run_until(lambda: all(c.service_is_ready() for c in clients), 30, "clients")
+    huge = "m" * 1_000_000
+    futs = [c.call_async(SetMode.Request(mode=huge if i == 0 else ("crab" if i % 2 else "snake")))
+            for i, c in enumerate(clients)]
+
+    def pause():
+        for _ in range(25):  # one reply taken per executor turn: many turns per step
+            robot.ros.spin_once(0.0)
+        robot.tick_clock()
+    rosproc.wait_until(lambda: all(f.done() for f in futs), 60, message="50 answers",
+                       pause=pause)
+    answers = [f.result() for f in futs]
+    assert "(1000000 characters)" in answers[0].message and len(answers[0].message) < 400
+    assert all(not a.accepted and "unknown mode 'crab'" in a.message for a in answers[1::2])
+    assert all(a.accepted and "already snake" in a.message for a in answers[2::2])
+    assert robot.modes() == {"snake_a": "snake", "snake_b": "snake"}
+
+
+def test_a_snake_on_its_side_is_refused_before_it_moves_and_parameters_at_runtime(robot):
+    """Case 10: snake_b lies rolled 80 deg onto its side (a rolling gait stopped there):
+    asked to stand, it is refused before anything moves while snake_a stands up. Case 6:
+    parameters read at start are refused at runtime with the reason, bad values too; the
+    others are applied (upright_tilt_deg 85: then snake_b may rise)."""
+    c, s_ = math.cos(math.radians(80)), math.sin(math.radians(80))
+    robot.truth["snake_b"] = _quat(np.array([[1, 0, 0], [0, c, -s_], [0, s_, c]]))
+    t0 = robot.t
+    robot.run_until(lambda: robot.t - t0 > 0.5, 10)  # ground truth flows
+    r = robot.request("biped")
+    assert r.accepted
+    robot.run_until(lambda: "not lying upright" in robot.mode_state().last_result, 60)
+    m = robot.mode_state()
+    assert "snake->biped refused: snake_b is not lying upright: its centre link is rolled " \
+           "80 deg" in m.last_result
+    assert robot.modes()["snake_b"] == "snake" and robot.traj["snake_b"].count == 0
+    robot.wait_modes({"snake_a": "biped"}, 120)
+    for name, value, why in (
+            ("use_sim_time", False, "use_sim_time is read at start"),
+            ("snakes", ["snake_a", "snake_c"], "snakes is read at start"),
+            ("keyframe_dir", "/tmp", "keyframe_dir is read at start"),
+            ("joint_state_timeout", -1.0, "must be > 0"),
+            ("fall_tilt_deg", math.inf, "must be a finite number"),
+            ("settle_time", "long", "")):  # a string for a double: rclpy refuses the type
+        (res,) = rosproc.set_parameters(robot.ros, "mode_manager", {name: value})
+        assert not res.successful and why in res.reason, (name, res.reason)
+    (res,) = rosproc.set_parameters(robot.ros, "mode_manager", {"upright_tilt_deg": 85.0})
+    assert res.successful, res.reason
+    r = robot.request("biped", ["snake_b"])
+    assert r.accepted
+    robot.run_until(lambda: robot.traj["snake_b"].count > 0, 60, "snake_b rises")
+    robot.truth.pop("snake_b")  # (the fake's ground truth does not rise with it)
+    robot.wait_modes({"snake_b": "biped"}, 120)
+    assert robot.proc.find_log(r"parameters set: upright_tilt_deg 85")

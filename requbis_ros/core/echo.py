@@ -3,7 +3,8 @@
 A refusal names what it refused, but input comes from anybody on the network: a 1 MB
 joint name, or a list of 30 000 of them, must not come back whole in an answer or a log
 line. :func:`show` is ``repr`` cut to ``limit`` characters with the length said;
-:func:`show_list` the first few items of a sequence and how many there were.
+:func:`show_list` the first few items of a sequence and how many there were;
+:func:`clip` a text (a peer's message) cut the same way, without quotes.
 """
 
 from __future__ import annotations
@@ -25,6 +26,12 @@ def show(value, limit: int = LIMIT) -> str:
     if len(text) > limit:
         return f"{text[:limit]}... ({len(text)} characters)"
     return text
+
+
+def clip(text: str, limit: int = 4 * LIMIT) -> str:
+    """``text`` itself (no quotes), cut to ``limit`` characters with the length said."""
+    text = str(text)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 def show_list(items: Sequence, n: int = ITEMS, limit: int = LIMIT) -> str:

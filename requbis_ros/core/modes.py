@@ -35,6 +35,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Sequence
 
+from .echo import show, show_list
+
 MODES = ("snake", "biped", "quadruped")
 TRANSITION = "transition"
 FAULT = "fault"
@@ -104,12 +106,12 @@ def _stop(snakes) -> Step:
 
 def _refuse_unknown(state: RobotState, mode: str, snakes: Sequence[str]) -> tuple[str, ...]:
     if mode not in MODES:
-        raise ModeRefused(f"unknown mode {mode!r}; modes: {', '.join(MODES)}")
+        raise ModeRefused(f"unknown mode {show(mode)}; modes: {', '.join(MODES)}")
     unknown = [s for s in snakes if s not in state.snakes]
     if unknown:
-        raise ModeRefused(f"unknown snake {unknown[0]!r}; snakes: {', '.join(state.snakes)}")
+        raise ModeRefused(f"unknown snake {show(unknown[0])}; snakes: {', '.join(state.snakes)}")
     if len(set(snakes)) != len(snakes):
-        raise ModeRefused(f"a snake is named twice: {list(snakes)}")
+        raise ModeRefused(f"a snake is named twice: {show_list(snakes)}")
     return tuple(snakes) if snakes else state.snakes
 
 

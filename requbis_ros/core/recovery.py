@@ -315,6 +315,14 @@ class WayDown:
         raise NoWayDown("no checked way down: " + "; ".join(why[:3]))
 
 
+def roll_from_upright(rotation) -> float:
+    """How far (rad, 0..pi) a link with this world rotation (3x3) is rolled about its own
+    x axis (the chain) from lying upright: its z axis up, as the model lies (the yaw
+    joints' axes vertical). Pitch along the chain does not count."""
+    r = np.asarray(rotation, dtype=float)
+    return abs(math.atan2(float(r[2, 1]), float(r[2, 2])))
+
+
 # --- the libraries of the robot's motions ---------------------------------------------
 
 
