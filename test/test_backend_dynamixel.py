@@ -432,9 +432,18 @@ def test_status_return_level_one(bus):
         be.close()
 
 
-def test_busy_wait_polling(bus):
+def test_busy_wait_polling():
     """busy_wait > 0: the port is polled before a reply is due; same results, timeouts
-    still end (the poll gives way to select), an unplugged port is still seen."""
+    still end (the poll gives way to select), an unplugged port is still seen.
+
+    The bus models wire timing (a reply no earlier than its bytes' time on the wire, as on
+    a real bus). Without it the emulator, a thread of this process, answers at once: a
+    reply could be complete before the backend's thread, back from its write (which gives
+    up the GIL), read the clock for the wire's start, and such a sample is negative and
+    dropped by design (dxl_bus). On a loaded machine most of the ~150 transactions went
+    that way (7 samples learned in one run: issue 10, case 11); with wire timing nearly
+    all of them give one."""
+    bus = make_bus(wire_timing=True)
     be = make_backend(bus, busy_wait=500.0)
     be.open()
     try:
@@ -451,6 +460,7 @@ def test_busy_wait_polling(bus):
             be.read()
     finally:
         be.close()
+        bus.stop()
 
 
 # --- the attachment board ---------------------------------------------------------------

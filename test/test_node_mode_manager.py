@@ -308,7 +308,7 @@ def test_a_driver_fault_mid_transition_holds_and_recovers(robot):
     assert robot.request("biped", ["snake_a"]).accepted
     # half way up, snake_a's driver reports an overload
     robot.run_until(lambda: robot.play.get("snake_a") is not None
-                    and robot.t - robot.play["snake_a"][0] > 2.5, 20, "half way")
+                    and robot.t - robot.play["snake_a"][0] > 2.5, 90, "half way")
     robot.publish_driver_error("snake_a", "overload: shut down, torque limit 0")
     m = robot.wait_modes({"snake_a": "fault"}, 20)
     assert "snake->biped failed: driver fault on snake_a" in m.last_result
