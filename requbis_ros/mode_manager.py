@@ -15,11 +15,22 @@ stance: past ``fall_tilt_deg``), a driver fault (an ERROR on ``/diagnostics`` fr
 snake's driver) and a driver gone (no ``/<snake>/joint_states`` for
 ``joint_state_timeout`` s, of the node clock and of the wall clock both: a slow simulation
 is not a fault); at its end it checks that the joints reached the last keyframe.
-A failure before anything moved (a refused attachment, a sequence that fails its check)
+A failure before anything moved (a refused attachment, a sequence that fails its check, a
+snake asked to rise that lies rolled onto its side: ``upright_tilt_deg``, sim ground truth)
 leaves the snakes in their mode, with the reason in ``last_result``; a failure after it
 stops the snakes' gaits, holds their present pose and reports ``fault`` with the reason,
 until a request for ``snake`` lays them down (the ``recover`` transition). Falls and driver
-faults are also watched outside transitions (falls while standing).
+faults are also watched outside transitions (falls while standing). A way down that the
+model refuses from the present pose (``biped_to_snake``, ``quadruped_to_snakes``), and the
+recovery of snakes that stand, are planned by requbis_ros.core.recovery and checked the
+same way.
+
+A watchdog on the steady clock (requbis_ros.core.peers, 4 Hz) faults the snakes when a
+peer is gone, in any deployment: the sim (``/clock`` still for ``peer_timeout``), a driver
+(no joint states, both clocks) or the gait node (no heartbeat on ``/<snake>/gait`` for
+``peer_timeout``, while that snake's gait plays). The transitions' timer runs on the node
+clock and stops with the sim; the watchdog and ``/mode_state``'s 1 s timer do not.
+``/set_mode`` keeps up to SERVICE_DEPTH (100) requests waiting.
 
 ``/mode_state`` (requbis_msgs/msg/ModeState, transient local: a late ``ros2 topic echo``
 gets the present state) on every change and every second. ``/<snake>/stability``
@@ -28,12 +39,15 @@ margin for the stance the joint angles rest in.
 
 Parameters: ``snakes`` ([snake_a, snake_b]), ``initial_mode`` (snake), ``settle_time``
 (0.5 s after a keyframe sequence), ``tracking_tolerance_deg`` (10), ``fall_tilt_deg`` (45),
-``joint_state_timeout`` (1.0 s, node and wall clock), ``service_timeout`` (10 s, wall),
+``upright_tilt_deg`` (30), ``joint_state_timeout`` (1.0 s, node and wall clock),
+``peer_timeout`` (1.5 s, steady clock), ``service_timeout`` (10 s, wall),
 ``point_period`` (0.05 s between trajectory points), ``lead_time`` (0.1 s from the
 publication to the trajectory's start), ``stability_rate`` (2 Hz, 0 = off; the model
 costs up to 50 ms a snake),
 ``keyframe_dir`` ('' = the installed share/requbis_ros/config/keyframes, else the
-repository's), and the standard ``use_sim_time``.
+repository's), and the standard ``use_sim_time``. ``snakes``, ``initial_mode``,
+``keyframe_dir`` and ``use_sim_time`` are read at start (refused at runtime with the
+reason); the others are checked and applied at once.
 """
 
 from __future__ import annotations
