@@ -379,30 +379,39 @@ def test_a_dead_sim_is_a_fault_within_two_seconds(robot):
     robot.run_until(lambda: robot.state.count > n + 2, 10, "/mode_state while the sim is dead")
 
 
-def test_the_gait_node_killed_mid_step_is_noticed_and_the_biped_comes_down(robot):
+@pytest.fixture(scope="module")
+def walk_poses():
+    """Two mid-step poses of the biped walk (planned before the fake world runs: it
+    stands still while this test computes, and the node would take that for a dead sim)."""
+    from requbis_ros.core import biped
+
+    c0, cycle, _ = biped.walk_cycle(biped.WalkParams(steps=1))
+    # foot A lifted, foot B stands; foot B swings, foot A stands
+    return cycle.sample(2.0, c0), cycle.sample(6.9, c0)
+
+
+def test_the_gait_node_killed_mid_step_is_noticed_and_the_biped_comes_down(walk_poses, robot):
     """Case 4: snake_a walks (biped_walk, the gait node's heartbeat on /snake_a/gait) and
     is left with a foot in the air when the gait node dies: a fault within about 2 s, a
     hold; then set_mode snake brings it down with a planned way down (biped_to_snake from
-    that pose fails the model's check), without waiting for the dead gait node."""
-    from requbis_ros.core import biped
-
-    # (planned before the fake world runs: it stands still while this test computes)
-    c0, cycle, _ = biped.walk_cycle(biped.WalkParams(steps=1))
-    mid_step = cycle.sample(2.0, c0)  # foot A lifted, foot B stands
-    assert robot.request("biped", ["snake_a"]).accepted
-    robot.wait_modes({"snake_a": "biped"})
-    robot.play.pop("snake_a")
-    robot.q["snake_a"] = mid_step
-    robot.gait_beat["snake_a"] = "biped_walk"
+    that pose fails the model's check), without waiting for the dead gait node. snake_b,
+    left mid-step by its (live, stopped) gait, lies down through biped->snake the same way."""
+    mid_step, other_step = walk_poses
+    assert robot.request("biped").accepted
+    robot.wait_modes({"snake_a": "biped", "snake_b": "biped"}, 120)
+    for s, q in (("snake_a", mid_step), ("snake_b", other_step)):
+        robot.play.pop(s)
+        robot.q[s] = q
+    robot.gait_beat.update({"snake_a": "biped_walk", "snake_b": "stop"})
     wall = time.monotonic()
     robot.run_until(lambda: time.monotonic() - wall > 1.2, 10)  # heartbeats: it is there
-    robot.gait_beat.clear()  # killed
+    robot.gait_beat.pop("snake_a")  # killed (snake_b's topic goes on: a gait node per snake)
     wall, calls = time.monotonic(), len(robot.gait_calls)
     m = robot.wait_modes({"snake_a": "fault"}, 20)
     assert time.monotonic() - wall < 5.0
     assert "the gait node is gone: no /snake_a/gait for" in m.last_result
     assert "while it played biped_walk" in m.last_result
-    assert robot.modes()["snake_b"] == "snake"
+    assert robot.modes()["snake_b"] == "biped"
     robot.run_until(lambda: len(robot.traj["snake_a"].last.points) == 1, 10, "the hold")
     r = robot.request("snake", ["snake_a"])
     assert r.accepted and "recover" in r.message
@@ -410,7 +419,15 @@ def test_the_gait_node_killed_mid_step_is_noticed_and_the_biped_comes_down(robot
     assert "recover done" in m.last_result
     assert np.abs(robot.q["snake_a"]).max() < 1e-6  # lying straight
     assert ("snake_a", "stop") not in robot.gait_calls[calls:]  # nobody to stop
-    assert robot.proc.find_log(r"way down: biped_walk .* then biped_to_snake")
+    assert robot.proc.find_log(r"recover \[snake_a\].*way down: biped_walk .* then "
+                               r"biped_to_snake")
+    r = robot.request("snake", ["snake_b"])
+    assert r.accepted and "biped->snake [snake_b]" in r.message
+    m = robot.wait_modes({"snake_b": "snake"}, 180)
+    assert "biped->snake done" in m.last_result and np.abs(robot.q["snake_b"]).max() < 1e-6
+    assert robot.proc.find_log(r"biped->snake \[snake_b\].*keyframes biped_to_snake from "
+                               r"the present pose of snake_b: .*static margin.*; way down: "
+                               r"biped_walk")
 
 
 def test_fifty_callers_at_once_all_get_an_answer(robot):
