@@ -39,6 +39,8 @@ setup(
             'gait = requbis_ros.gait_node:main',
             'mode_manager = requbis_ros.mode_manager:main',
             'bringup = requbis_ros.bringup:main',
+            'recorder = requbis_ros.recorder_node:main',
+            'live_view = requbis_ros.live_view:main',
             'virtual_bus = requbis_sim.virtual_bus:main',
             'attachment_board = requbis_sim.attachment_board:main',
         ],

@@ -53,6 +53,8 @@ MODULES = {
     "gait": "requbis_ros.gait_node",
     "mode_manager": "requbis_ros.mode_manager",
     "bringup": "requbis_ros.bringup",
+    "recorder": "requbis_ros.recorder_node",
+    "live_view": "requbis_ros.live_view",
 }
 
 DEFAULT_STOP_TIMEOUT = 15.0

@@ -1,0 +1,225 @@
+"""The recorder node: every topic of the suite into one ROS 2 bag (rosbag2, MCAP storage).
+
+    ros2 run requbis_ros recorder --ros-args -p dir:=bags/run1
+    bringup --record [DIR]                 # with the suite (ros2 launch ... record:=true)
+
+Writes ``<dir>/<name>.mcap`` and ``<dir>/metadata.yaml`` (:mod:`requbis_ros.bag`: what
+``ros2 bag info/play`` and Foxglove read): every topic it finds, as the publishers
+serialized it (:class:`requbis_ros.topic_tap.TopicTap`: raw subscriptions, taken every
+``batch_period`` without an executor), with its receive and publish time; plus ``/tf``
+made from the joint states and ground truth (:class:`requbis_ros.topic_tap.TfSynth`),
+``/tf_static`` and ``/robot_description``, so a viewer shows the robot with no other
+package.
+
+Refused at start with the reason, exit 1, nothing written: a directory that cannot be
+created or written, or that already holds a bag. While running: when the disk cannot give
+the space the bag keeps ahead (a full disk), the recorder stops recording, closes the bag
+(complete up to then) and says why in its log and on ``/diagnostics`` (name ``recorder:
+bag``, ERROR), and keeps running idle until stopped, so bringup and the robot go on.
+SIGINT / SIGTERM: the messages waiting are taken, the bag closed, exit 0. Killed (SIGKILL,
+power loss): the file is readable up to its last complete chunk, at most ``chunk_period``
+(wall) or ``chunk_bytes`` of messages before the kill is lost, and metadata.yaml counts
+up to that chunk (``python -m requbis_ros.bag info|recover``).
+
+Parameters: ``dir`` (required), ``name`` (run), ``chunk_period`` (1.0 wall s),
+``chunk_bytes`` (1 MB of messages), ``compression`` (zstd | lz4 | none),
+``batch_period`` (0.05 wall s between takes), ``depth`` (500 messages of history per
+topic), ``exclude`` (topics not to record), ``snakes``, ``tf`` (true: make /tf,
+/tf_static and /robot_description), ``tf_rate`` (50 Hz of joint-state time without
+ground truth), ``diagnostics_period`` (1.0 wall s).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import ParameterException
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+from requbis_ros import bag, msgdefs
+from requbis_ros.core import tf_frames
+from requbis_ros.core.urdf import SNAKES
+from requbis_ros.nodes import as_number
+from requbis_ros.topic_tap import (
+    DESCRIPTION_TOPIC,
+    LATCHED_QOS,
+    STRING_TYPE,
+    TF_STATIC_TOPIC,
+    TF_TOPIC,
+    VOLATILE_QOS,
+    TfSynth,
+    TopicTap,
+)
+
+OK, WARN, ERROR = b"\x00", b"\x01", b"\x02"
+STOP = threading.Event()  # SIGINT / SIGTERM
+
+
+class RecorderNode(Node):
+    """Takes the tap's messages into a :class:`requbis_ros.bag.BagWriter` (:meth:`run`)."""
+
+    def __init__(self, **kwargs):
+        super().__init__("recorder", start_parameter_services=False, **kwargs)
+
+        def declare(name, default, text, number=False):
+            desc = ParameterDescriptor(description=text, dynamic_typing=number)
+            value = self.declare_parameter(name, default, desc).value
+            return as_number(name, value) if number else value
+
+        directory = str(declare("dir", "", "bag directory (created; must not hold a bag)"))
+        name = str(declare("name", "run", "bag file name without .mcap"))
+        self.chunk_period = declare("chunk_period", 1.0, "wall s between chunks", True)
+        chunk_bytes = int(declare("chunk_bytes", 1_000_000, "bytes of messages per chunk", True))
+        compression = str(declare("compression", "zstd", "chunk compression: zstd, lz4, none"))
+        self.batch_period = declare("batch_period", 0.05, "wall s between takes", True)
+        depth = int(declare("depth", 500, "messages kept per topic between takes", True))
+        exclude = list(declare("exclude", [""], "topics not to record"))
+        self.snakes = list(declare("snakes", list(SNAKES), "snakes whose TF is made"))
+        self.make_tf = bool(declare("tf", True, "make /tf, /tf_static, /robot_description"))
+        tf_rate = declare("tf_rate", 50.0, "TF per joint-state second without ground truth",
+                          True)
+        self.diag_period = declare("diagnostics_period", 1.0, "wall s between diagnostics",
+                                   True)
+        for pname, value in (("chunk_period", self.chunk_period),
+                             ("batch_period", self.batch_period),
+                             ("diagnostics_period", self.diag_period)):
+            if not value > 0:
+                raise ValueError(f"{pname} must be > 0, got {value}")
+        if depth < 1:
+            raise ValueError(f"depth must be >= 1, got {depth}")
+        if not directory.strip():
+            raise ValueError("parameter dir (the bag directory) is required")
+        self.writer = bag.BagWriter(directory, name, chunk_bytes=chunk_bytes,
+                                    compression=compression)
+        self.reason = ""  # why recording stopped early
+        made = {TF_TOPIC, TF_STATIC_TOPIC, DESCRIPTION_TOPIC} if self.make_tf else set()
+        self.tap = TopicTap(self, self._on_topic, self._on_message, depth=depth,
+                            exclude=[t for t in exclude if t], skip=made)
+        self.synth = TfSynth(self.snakes, tf_rate) if self.make_tf else None
+        if self.make_tf:
+            now = time.time_ns()
+            self._tf_id = self.writer.add_topic(TF_TOPIC, tf_frames.TF_MESSAGE_TYPE,
+                                                msgdefs.definition(tf_frames.TF_MESSAGE_TYPE),
+                                                VOLATILE_QOS)
+            sid = self.writer.add_topic(TF_STATIC_TOPIC, tf_frames.TF_MESSAGE_TYPE,
+                                        msgdefs.definition(tf_frames.TF_MESSAGE_TYPE),
+                                        LATCHED_QOS)
+            self.writer.write(sid, TfSynth.static_message(self.snakes), now, now)
+            did = self.writer.add_topic(DESCRIPTION_TOPIC, STRING_TYPE,
+                                        msgdefs.definition(STRING_TYPE), LATCHED_QOS)
+            self.writer.write(did, TfSynth.description_message(self.snakes), now, now)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.get_logger().info(f"recording into {self.writer.path}")
+
+    # -- the tap's callbacks --
+
+    def _on_topic(self, topic) -> None:
+        try:
+            topic.key = self.writer.add_topic(topic.name, topic.type, topic.definition,
+                                              topic.qos, topic.type_hash)
+        except ValueError as e:
+            self.get_logger().warning(str(e))
+            topic.key = None
+            return
+        self.get_logger().info(f"recording {topic.name} ({topic.type}, "
+                               f"{'latched' if topic.latched else 'volatile'})")
+
+    def _on_message(self, topic, data, recv_ns, pub_ns, seq) -> None:
+        if topic.key is None:
+            return
+        self.writer.write(topic.key, data, recv_ns, pub_ns, seq)
+        if self.synth is not None:
+            for stamp, tf in self.synth.feed(topic.name, data):
+                self.writer.write(self._tf_id, tf, recv_ns, recv_ns)
+
+    # -- the loop --
+
+    def run(self) -> None:
+        next_chunk = next_diag = time.monotonic()
+        while not STOP.is_set() and self.context.ok():
+            if not self.writer.stopped:
+                self.tap.discover()
+                self.tap.take_all()
+            now = time.monotonic()
+            if now >= next_chunk:
+                self.writer.flush()
+                next_chunk = now + self.chunk_period
+            if self.writer.stopped and not self.reason:
+                self.reason = self.writer.stopped
+                s = self.writer.summary()
+                self.get_logger().error(
+                    f"recording stopped: {self.reason}; the bag {s.path} holds {s.messages} "
+                    f"messages ({s.bytes / 1e6:.1f} MB); the other nodes are not affected")
+                self._publish_diagnostics()
+            if now >= next_diag:
+                self._publish_diagnostics()
+                next_diag = now + self.diag_period
+            time.sleep(max(0.0, self.batch_period - (time.monotonic() - now)))
+
+    def _publish_diagnostics(self) -> None:
+        s = self.writer.summary()
+        lost = sum(t.lost for t in self.tap.topics.values())
+        if self.reason:
+            level, text = ERROR, f"stopped: {self.reason}"
+        else:
+            level, text = (WARN, f"{lost} messages lost") if lost else (OK, "recording")
+        values = {"path": s.path, "topics": len(self.writer.topics), "messages": s.messages,
+                  "bytes": s.bytes, "lost": lost, "taken": self.tap.stats.taken}
+        msg = DiagnosticArray(status=[DiagnosticStatus(
+            level=level, name="recorder: bag", hardware_id="recorder", message=text,
+            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        try:
+            self._diag_pub.publish(msg)
+        except Exception:  # noqa: BLE001 - shutting down
+            pass
+
+    def close(self) -> bag.BagSummary:
+        """Take what is waiting and close the bag (idempotent)."""
+        if not self.writer.closed and self.context.ok():
+            try:
+                self.tap.take_all()
+            except Exception:  # noqa: BLE001 - best effort at shutdown
+                pass
+        s = self.writer.close() if not self.writer.closed else self.writer.summary()
+        lost = sum(t.lost for t in self.tap.topics.values())
+        state = f"stopped early: {self.reason}" if self.reason else "closed"
+        print(f"[recorder] bag {state}: {s.path}, {s.messages} messages of {len(s.counts)} "
+              f"topics, {s.bytes / 1e6:.2f} MB, {s.duration_s:.1f} s"
+              + (f", {lost} lost (sequence gaps)" if lost else ""), flush=True)
+        return s
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    code = 0
+
+    def on_signal(signum, frame):
+        STOP.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    try:
+        node = RecorderNode()
+        node.run()
+    except (bag.BagError, ValueError, ParameterException) as e:
+        print(f"[recorder] refused: {e}", file=sys.stderr, flush=True)
+        code = 1
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
