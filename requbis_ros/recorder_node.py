@@ -172,6 +172,9 @@ class RecorderNode(Node):
             level, text = (WARN, f"{lost} messages lost") if lost else (OK, "recording")
         values = {"path": s.path, "topics": len(self.writer.topics), "messages": s.messages,
                   "bytes": s.bytes, "lost": lost, "taken": self.tap.stats.taken}
+        for t in self.writer.topics.values():  # given to the bag / in chunks on disk
+            values[f"count {t.name}"] = t.count
+            values[f"flushed {t.name}"] = t.flushed
         msg = DiagnosticArray(status=[DiagnosticStatus(
             level=level, name="recorder: bag", hardware_id="recorder", message=text,
             values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])])

@@ -1,0 +1,234 @@
+"""Bags and TF without ROS nodes: the TF chain against the core's FK, TFMessage bytes
+against independent decoders (rosbags, mcap_ros2), the bag writer against rosbags'
+rosbag2 reader and mcap's reader, a full disk, a writer that was not closed."""
+
+from __future__ import annotations
+
+import functools
+import io
+import shutil
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from requbis_ros import bag, msgdefs
+from requbis_ros.core import model, tf_frames
+
+RNG = np.random.default_rng(12)
+
+
+def random_pose():
+    q = RNG.normal(size=4)
+    return RNG.uniform(-2, 2, 3).tolist(), (q / np.linalg.norm(q)).tolist()
+
+
+def chain(transforms, root: str) -> dict[str, np.ndarray]:
+    """Every frame's pose in ``root`` from (parent, child, p, q) edges."""
+    poses = {root: np.eye(4)}
+    pending = list(transforms)
+    while pending:
+        for t in list(pending):
+            if t[0] in poses:
+                poses[t[1]] = poses[t[0]] @ tf_frames.to_matrix(t)
+                pending.remove(t)
+                break
+        else:
+            raise AssertionError(f"frames not connected to {root}: {pending}")
+    return poses
+
+
+def test_tf_chain_is_the_core_fk_rooted_at_the_ground_truth():
+    lo, hi = model.joint_limits()
+    for _ in range(20):
+        q = RNG.uniform(lo, hi)
+        position, orientation = random_pose()
+        centre = tf_frames.pose_matrix(position, orientation)
+        rp, rq = tf_frames.root_transform(q.tolist(), position, orientation)
+        edges = [(tf_frames.WORLD, "snake_b_link_0", rp, rq)]
+        edges += tf_frames.joint_transforms("snake_b", q)
+        poses = chain(edges, tf_frames.WORLD)
+        base = poses["snake_b_link_0"]
+        frames = model.link_frames(q, base)
+        assert np.allclose(frames[model.CENTRE_LINK], centre, atol=1e-12)
+        for i, f in enumerate(frames):
+            assert np.allclose(poses[f"snake_b_link_{i}"], f, atol=1e-12), i
+
+
+def test_tf_message_bytes_decode_with_independent_readers():
+    from mcap_ros2._dynamic import generate_dynamic
+
+    q = RNG.uniform(-1, 1, 7)
+    edges = tf_frames.joint_transforms("snake_a", q) + tf_frames.static_transforms("snake_a")
+    data = tf_frames.encode_tf_message(3_250_000_001, edges)
+    store = _store()  # rosbags' own tf2_msgs definition
+    msg = store.deserialize_cdr(data, "tf2_msgs/msg/TFMessage")
+    decode = generate_dynamic(tf_frames.TF_MESSAGE_TYPE,
+                              msgdefs.definition(tf_frames.TF_MESSAGE_TYPE))
+    msg2 = decode[tf_frames.TF_MESSAGE_TYPE](data)
+    assert len(msg.transforms) == len(msg2.transforms) == len(edges)
+    for t, t2, (parent, child, p, r) in zip(msg.transforms, msg2.transforms, edges):
+        for m in (t, t2):
+            assert (m.header.stamp.sec, m.header.stamp.nanosec) == (3, 250_000_001)
+            assert (m.header.frame_id, m.child_frame_id) == (parent, child)
+            tr, ro = m.transform.translation, m.transform.rotation
+            assert np.allclose([tr.x, tr.y, tr.z], p) and np.allclose([ro.x, ro.y, ro.z, ro.w], r)
+    assert [(s, e) for s, e in tf_frames.decode_tf_message(data)] == \
+        [(3_250_000_001, e) for e in edges]
+
+
+def test_robot_description_has_every_frame_tf_gives():
+    root = ET.fromstring(tf_frames.robot_description())
+    links = {e.get("name") for e in root.findall("link")}
+    joints = {(j.find("parent").get("link"), j.find("child").get("link")): j.get("type")
+              for j in root.findall("joint")}
+    assert len(root.findall("material")) == 3  # defined once for both snakes
+    for s in ("snake_a", "snake_b"):
+        edges = [(tf_frames.WORLD, f"{s}_link_0")] + [
+            e[:2] for e in tf_frames.joint_transforms(s, np.zeros(7))
+            + tf_frames.static_transforms(s)]
+        assert joints[(tf_frames.WORLD, f"{s}_link_0")] == "floating"
+        for parent, child in edges:
+            assert parent in links and child in links
+            assert (parent, child) in joints
+    assert len(joints) == 2 * (model.N_JOINTS + 2)
+
+
+def test_message_definitions_have_every_dependency_once():
+    text = msgdefs.definition("requbis_msgs/msg/Stability")
+    deps = [line[5:] for line in text.splitlines() if line.startswith("MSG: ")]
+    assert deps == ["std_msgs/msg/Header", "builtin_interfaces/msg/Time",
+                    "geometry_msgs/msg/Point", "geometry_msgs/msg/Polygon",
+                    "geometry_msgs/msg/Point32"]
+    assert text.count(msgdefs.SEPARATOR) == len(deps)
+    with pytest.raises(msgdefs.DefinitionNotFound):
+        msgdefs.definition("no_such_msgs/msg/Thing")
+
+
+@functools.cache
+def _store():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _joint_state_cdr(k: int, q) -> bytes:
+    """A sensor_msgs/JointState in CDR, built by rosbags (no rclpy)."""
+    store = _store()
+    T = store.types
+    msg = T["sensor_msgs/msg/JointState"](
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=k, nanosec=5),
+                                        frame_id=""),
+        name=model.joint_names("snake_a"), position=np.asarray(q, float),
+        velocity=np.zeros(7), effort=np.zeros(7))
+    return bytes(store.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+
+
+def _write_bag(directory, n=400, chunk_bytes=20_000, close=True):
+    w = bag.BagWriter(directory, "run", chunk_bytes=chunk_bytes)
+    qos = [bag.qos_dict(1, 10, 1, 2, 1)]
+    js = w.add_topic("/snake_a/joint_states", "sensor_msgs/msg/JointState",
+                     msgdefs.definition("sensor_msgs/msg/JointState"), qos, "RIHS01_" + "0" * 64)
+    tf = w.add_topic("/tf", tf_frames.TF_MESSAGE_TYPE,
+                     msgdefs.definition(tf_frames.TF_MESSAGE_TYPE), qos)
+    sent = []
+    for k in range(n):
+        q = RNG.uniform(-1, 1, 7)
+        t = 1_800_000_000_000_000_000 + k * 1_000_000
+        w.write(js, _joint_state_cdr(k, q), t, t - 500, k + 1)
+        if k % 4 == 0:
+            w.write(tf, tf_frames.encode_tf_message(k, tf_frames.joint_transforms("snake_a", q)),
+                    t, t)
+        sent.append(q)
+    return w, (w.close() if close else None), sent
+
+
+def test_bag_reads_back_with_rosbags_and_mcap(tmp_path):
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    _, summary, sent = _write_bag(tmp_path / "b")
+    assert summary.counts == {"/snake_a/joint_states": 400, "/tf": 100}
+    store = _store()
+    with Reader(tmp_path / "b") as reader:  # metadata.yaml as rosbag2 writes it
+        assert reader.message_count == 500
+        conns = {c.topic: c for c in reader.connections}
+        assert conns["/snake_a/joint_states"].msgtype == "sensor_msgs/msg/JointState"
+        assert conns["/snake_a/joint_states"].msgcount == 400
+        assert conns["/tf"].msgtype == "tf2_msgs/msg/TFMessage"
+        assert conns["/snake_a/joint_states"].digest == "RIHS01_" + "0" * 64
+        got = [store.deserialize_cdr(raw, c.msgtype).position
+               for c, _, raw in reader.messages([conns["/snake_a/joint_states"]])]
+    assert np.allclose(got, sent)
+    with open(tmp_path / "b" / "run.mcap", "rb") as f:
+        r = make_reader(f)
+        s = r.get_summary()
+        assert s.statistics.message_count == 500
+        assert {s.schemas[c.schema_id].data.decode() for c in s.channels.values()} == {
+            msgdefs.definition("sensor_msgs/msg/JointState"),
+            msgdefs.definition(tf_frames.TF_MESSAGE_TYPE)}
+        msgs = list(r.iter_messages())
+        assert len(msgs) == 500 and all(m.publish_time <= m.log_time for _, _, m in msgs)
+        meta = {m.name: m.metadata for m in r.iter_metadata()}
+        assert "serialized_metadata" in meta["rosbag2"] and meta["rosbag2"]["ROS_DISTRO"]
+    info = bag.read_info(tmp_path / "b")
+    assert info.closed and info.messages == 500
+    out = io.StringIO()
+    assert bag.export_csv(tmp_path / "b", "/snake_a/joint_states", out) == 400
+    rows = out.getvalue().splitlines()
+    assert rows[0].split(",")[:5] == ["log_time_s", "publish_time_s", "header.stamp.sec",
+                                      "header.stamp.nanosec", "header.frame_id"]
+    assert float(rows[1].split(",")[rows[0].split(",").index("position.3")]) == \
+        pytest.approx(sent[0][3])
+
+
+def test_bag_refuses_what_it_cannot_write(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(bag.BagError, match="cannot create the bag directory"):
+        bag.BagWriter(tmp_path / "file" / "bag")
+    _write_bag(tmp_path / "old", n=4)
+    before = sorted(p.name for p in (tmp_path / "old").iterdir())
+    with pytest.raises(bag.BagError, match="exists"):
+        bag.BagWriter(tmp_path / "old")
+    assert sorted(p.name for p in (tmp_path / "old").iterdir()) == before
+    with pytest.raises(bag.BagError, match="compression"):
+        bag.BagWriter(tmp_path / "c", compression="gzip")
+
+
+def test_unclosed_bag_reads_to_its_last_chunk_and_recovers(tmp_path):
+    from rosbags.rosbag2 import Reader
+
+    w, _, _ = _write_bag(tmp_path / "k", n=400, close=False)
+    w.flush()
+    shutil.copytree(tmp_path / "k", tmp_path / "killed")  # as a SIGKILL leaves it
+    w.close()
+    killed = tmp_path / "killed"
+    with open(killed / "run.mcap", "ab") as f:
+        f.write(b"\x06" + b"\x00" * 20)  # and a chunk cut off in the middle
+    info = bag.read_info(killed)
+    assert not info.closed and "breaks off" in info.note
+    assert info.topics["/snake_a/joint_states"].count == 400
+    s = bag.recover(killed, tmp_path / "fixed")
+    assert s.counts == {"/snake_a/joint_states": 400, "/tf": 100}
+    with Reader(tmp_path / "fixed") as reader:
+        assert reader.message_count == 500
+
+
+def test_full_disk_stops_the_writer_with_a_closed_bag(tmp_path, monkeypatch):
+    from rosbags.rosbag2 import Reader
+
+    calls = {"n": 0}
+    real = bag._Space.ensure
+
+    def ensure(self, end):
+        calls["n"] += 1
+        return real(self, end) if calls["n"] < 5 else False  # the disk fills
+
+    monkeypatch.setattr(bag._Space, "ensure", ensure)
+    w, _, _ = _write_bag(tmp_path / "full", n=400, chunk_bytes=4000, close=False)
+    assert w.stopped.startswith("disk full") and w.closed
+    s = w.summary()
+    assert 0 < s.messages < 500 and w.dropped == 500 - s.messages
+    with Reader(tmp_path / "full") as reader:
+        assert reader.message_count == s.messages
+    assert bag.read_info(tmp_path / "full").closed
