@@ -5,6 +5,7 @@
     ros2 launch requbis_ros requbis.launch.py real:=true port_snake_a:=/dev/ttyUSB0
         [port_snake_b:=/dev/ttyUSB1] [attachment_port_snake_a:=/dev/ttyACM0]
         [latency_timer:=1.0] [gait:=false]
+    ... [record:=true [record_dir:=DIR]] [foxglove:=true [foxglove_port:=8765]]
 
 The node list is requbis_ros.nodes.node_specs, shared with ``requbis_ros.bringup`` (the
 launcher for machines without ``ros2 launch``), so both start the same processes with the
@@ -13,8 +14,10 @@ exists, then the overrides. Simulation: sim, a sim driver per snake, gait and th
 manager, on sim time; empty real_time_factor / lockstep keep the values of the yaml
 files. Real robot: no sim, a dynamixel driver (config/driver_dynamixel.yaml) for each
 snake with a non-empty port_<snake>, gait for those snakes and the mode manager when both
-have one, use_sim_time false; empty latency_timer keeps the yaml's. If any node exits,
-the launch shuts down, as bringup does.
+have one, use_sim_time false; empty latency_timer keeps the yaml's. record:=true adds the
+recorder (a bag of every topic in record_dir, default output/bags/requbis_<date>-<time>),
+foxglove:=true the live view. If any node but those two exits, the launch shuts down, as
+bringup does.
 """
 
 import os
@@ -25,7 +28,8 @@ from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from requbis_ros.nodes import PACKAGE, SNAKES, node_specs, parse_bool, parse_optional
+from requbis_ros.nodes import PACKAGE, SNAKES, node_specs, parse_bool, parse_optional, \
+    with_observers
 
 
 def _nodes(context, *args, **kwargs):
@@ -53,6 +57,15 @@ def _nodes(context, *args, **kwargs):
             gait=parse_bool(arg("gait")),
             ports={s: arg(f"port_{s}") for s in SNAKES if arg(f"port_{s}").strip()},
         )
+    record_dir = None
+    if parse_bool(arg("record")):
+        import time
+
+        record_dir = os.path.abspath(arg("record_dir").strip() or os.path.join(
+            "output", "bags", time.strftime("requbis_%Y_%m_%d-%H_%M_%S")))
+    specs = with_observers(specs, record_dir=record_dir,
+                           foxglove_port=int(arg("foxglove_port"))
+                           if parse_bool(arg("foxglove")) else None)
     config = os.path.join(get_package_share_directory(PACKAGE), "config")
     actions = []
     for spec in specs:
@@ -68,7 +81,7 @@ def _nodes(context, *args, **kwargs):
             namespace=spec.namespace or None,
             parameters=parameters,
             output="screen",
-            on_exit=Shutdown(reason=f"{spec.label} exited"),
+            on_exit=Shutdown(reason=f"{spec.label} exited") if spec.required else None,
         ))
     return actions
 
@@ -96,5 +109,14 @@ def generate_launch_description():
         DeclareLaunchArgument("latency_timer", default_value="",
                               description="real: ms USB latency the driver's timeouts assume "
                                           "(1.0 with the FTDI udev rule); empty: the yaml"),
+        DeclareLaunchArgument("record", default_value="false",
+                              description="also record every topic into a bag (recorder)"),
+        DeclareLaunchArgument("record_dir", default_value="",
+                              description="the bag directory; empty: "
+                                          "output/bags/requbis_<date>-<time>"),
+        DeclareLaunchArgument("foxglove", default_value="false",
+                              description="also serve the live view for the Foxglove app"),
+        DeclareLaunchArgument("foxglove_port", default_value="8765",
+                              description="the live view's WebSocket port"),
         OpaqueFunction(function=_nodes),
     ])

@@ -5,6 +5,7 @@
     ros2 run requbis_ros bringup --real --port snake_a:=/dev/ttyUSB0 [--port snake_b:=...]
                                  [--attachment-port snake_a:=/dev/ttyACM0 ...] [--no-gait]
                                  [--driver-param latency_timer:=1.0 ...]
+    ros2 run requbis_ros bringup ... [--record [DIR]] [--foxglove [PORT]]
     python -m requbis_ros.bringup ...
 
 Simulation (default): starts ``sim``, one ``driver`` per snake (namespace /<snake>),
@@ -16,6 +17,12 @@ launch/requbis.launch.py; each node gets ``--ros-args``, the installed config fi
 ``--params-file`` when it exists, and ``-p`` overrides. Executables come from
 <prefix of requbis_ros>/lib/requbis_ros; when the package is not installed,
 ``python -m <module>`` from this source tree.
+
+``--record [DIR]`` also starts the recorder (a bag of every topic in DIR, default
+output/bags/requbis_<date>-<time>), ``--foxglove [PORT]`` the live view (default 8765);
+both are checked before anything starts (a directory that cannot be written or already
+holds a bag, a port that is taken: refused, exit 2), and if one of them exits later the
+robot's nodes run on.
 
 Every child runs in a session of its own, so a Ctrl-C in the terminal reaches bringup only
 and each child gets exactly one SIGINT, from bringup. SIGINT or SIGTERM stops all children
@@ -43,6 +50,7 @@ from requbis_ros.nodes import (
     parse_assignment,
     parse_ports,
     ros_arg_value,
+    with_observers,
 )
 
 PR_SET_PDEATHSIG = 1
@@ -144,8 +152,14 @@ class Bringup:
                 self.procs.append((spec, proc))
                 print(f"[bringup] started {spec.label} (pid {proc.pid}): {shlex.join(cmd)}",
                       flush=True)
+            watched = list(self.procs)
             while not self.signals and failed is None:
-                for spec, proc in self.procs:
+                for spec, proc in watched:
+                    if proc.poll() is not None and not spec.required:
+                        print(f"[bringup] {spec.label} exited ({describe(proc.returncode)}); "
+                              "the other nodes run on", file=sys.stderr, flush=True)
+                        watched.remove((spec, proc))
+                        break
                     if proc.poll() is not None:
                         failed = (spec, proc.returncode)
                         break
@@ -190,6 +204,40 @@ class Bringup:
             pass
 
 
+def default_record_dir() -> str:
+    return os.path.join("output", "bags", time.strftime("requbis_%Y_%m_%d-%H_%M_%S"))
+
+
+def check_record_dir(path: str) -> str:
+    """The bag directory as an absolute path, if a bag can be written there (ValueError)."""
+    from requbis_ros.bag import METADATA, BagError, check_directory
+
+    try:
+        directory = check_directory(path).resolve()
+    except BagError as e:
+        raise ValueError(f"--record: {e}") from None
+    for name in ("run.mcap", METADATA):
+        if (directory / name).exists():
+            raise ValueError(f"--record: {directory / name} exists: record into another "
+                             "directory or remove the old bag")
+    return str(directory)
+
+
+def check_port(port: int, host: str = "127.0.0.1") -> None:
+    """ValueError naming the port if the live view could not listen on it."""
+    import socket
+
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, int(port)))
+        except OSError as e:
+            raise ValueError(f"--foxglove: port {port} on {host} is taken or not allowed "
+                             f"({e.strerror}); choose another: --foxglove PORT") from None
+        except OverflowError:
+            raise ValueError(f"--foxglove: port must be 1..65535, got {port}") from None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="bringup", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -212,7 +260,12 @@ def main(argv=None) -> int:
                     help="with --real: a snake's attachment board, e.g. snake_a:=/dev/ttyACM0")
     ap.add_argument("--only", nargs="+", metavar="NODE",
                     help="start only these nodes (labels: sim, driver_<snake>, gait, "
-                         "mode_manager)")
+                         "mode_manager, recorder, live_view)")
+    ap.add_argument("--record", nargs="?", const="", metavar="DIR",
+                    help="also record every topic into a bag in DIR (default "
+                         "output/bags/requbis_<date>-<time>)")
+    ap.add_argument("--foxglove", nargs="?", const=8765, type=int, metavar="PORT",
+                    help="also serve the live view for the Foxglove app (default port 8765)")
     ap.add_argument("--stop-timeout", type=float, default=10.0, metavar="S",
                     help="seconds to wait after SIGINT before SIGKILL (default 10)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands and exit")
@@ -230,6 +283,14 @@ def main(argv=None) -> int:
                            driver_overrides=dict(parse_assignment(a) for a in args.driver_param),
                            real=args.real, ports=parse_ports(args.port),
                            attachment_ports=parse_ports(args.attachment_port))
+        record_dir = None
+        if args.record is not None:
+            record_dir = args.record or default_record_dir()
+            record_dir = (os.path.abspath(record_dir) if args.dry_run
+                          else check_record_dir(record_dir))
+        if args.foxglove is not None and not args.dry_run:
+            check_port(args.foxglove)
+        specs = with_observers(specs, record_dir=record_dir, foxglove_port=args.foxglove)
     except ValueError as e:
         ap.error(str(e))
     if args.only:
