@@ -572,8 +572,9 @@ class BagWriter:
         counts = {t.name: (t.flushed if flushed else t.count) for t in self.topics.values()}
         start, end = ((self._flushed_start, self._flushed_end) if flushed
                       else (self.start_ns, self.end_ns))
-        duration = max(0, end - start)
-        total = sum(counts.values())
+        return self._metadata_of(counts, start, max(0, end - start), sum(counts.values()))
+
+    def _metadata_of(self, counts: dict, start: int, duration: int, total: int) -> dict:
         return {
             "version": BAG_VERSION,
             "storage_identifier": "mcap",
@@ -597,7 +598,26 @@ class BagWriter:
         }
 
     def _write_metadata(self, flushed: bool) -> None:
-        text = _dump({"rosbag2_bagfile_information": self._metadata(flushed)})
+        """metadata.yaml; the YAML is dumped once per set of topics (PyYAML takes tens of
+        ms for it) and the numbers are filled into that text."""
+        names = [t.name for t in self.topics.values()]
+        if getattr(self, "_template_names", None) != names:
+            base = 9_100_000_000_000_000_000
+            sentinel = {n: base + 3 + i for i, n in enumerate(names)}
+            self._template = _dump({"rosbag2_bagfile_information": self._metadata_of(
+                sentinel, base, base + 1, base + 2)})
+            self._sentinels = [(str(base + 3 + i), n) for i, n in enumerate(names)]
+            self._base = base
+            self._template_names = names
+        counts = {t.name: (t.flushed if flushed else t.count) for t in self.topics.values()}
+        start, end = ((self._flushed_start, self._flushed_end) if flushed
+                      else (self.start_ns, self.end_ns))
+        text = self._template
+        for key, name in reversed(self._sentinels):  # longest numbers first: no prefixes
+            text = text.replace(key, str(counts[name]))
+        text = (text.replace(str(self._base + 2), str(sum(counts.values())))
+                .replace(str(self._base + 1), str(max(0, end - start)))
+                .replace(str(self._base), str(start)))
         tmp = self.directory / f".{METADATA}.tmp"
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)

@@ -37,6 +37,8 @@ its own; ``bench.load_avg_1min`` records the machine's load at the end.
 - ``bus``: ``bus.hz``, ``bus.ratio_to_wire_limit``, ... the dynamixel loop alone against
   the virtual bus (requbis_ros.bench_bus); ``bus.fifo_*`` the same under SCHED_FIFO.
 - ``legged``: the legged modes' figures in DIRECT worlds (requbis_ros.bench_legged).
+- ``record`` (``--record-seconds``): the recorder's cost (``record.rtf_ratio``) and
+  completeness (``record.lost_fraction``), bag bytes per second (requbis_ros.bench_record).
 
 Run ``python -m requbis_ros.bench --help`` for options (``--only`` to run a subset).
 """
@@ -512,6 +514,12 @@ def bench_bus_figures(seconds: float) -> dict:
     return out
 
 
+def bench_record_figures(seconds: float) -> dict:
+    from requbis_ros.bench_record import bench_record
+
+    return bench_record(seconds)
+
+
 def bench_legged_figures(runs: int) -> dict:
     from requbis_ros.bench_legged import bench_legged
 
@@ -525,6 +533,7 @@ BENCHES = {
     "rtf": lambda a: bench_rtf(a.seconds),
     "realtime": lambda a: bench_realtime(a.realtime_seconds, a.samples),
     "gaits": lambda a: bench_gaits(a.cycles, a.gait_rtf),
+    "record": lambda a: bench_record_figures(a.record_seconds),
 }
 
 
@@ -541,6 +550,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=10, help="runs per transformation (legged)")
     ap.add_argument("--bus-runs", type=int, default=10, help="runs of busstream")
     ap.add_argument("--bus-seconds", type=float, default=60.0, help="wall s of each busstream run")
+    ap.add_argument("--record-seconds", type=float, default=20.0,
+                    help="wall s per segment without / with the recorder (3 pairs)")
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args(argv)
 

@@ -206,12 +206,8 @@ class TfSynth:
     """/tf from joint states and ground truth (see the module doc)."""
 
     def __init__(self, snakes=SNAKES, tf_rate: float = 50.0):
-        from geometry_msgs.msg import PoseStamped
-        from sensor_msgs.msg import JointState
-
         self.snakes = list(snakes)
         self.period_ns = int(1e9 / tf_rate) if tf_rate > 0 else 0
-        self._JointState, self._PoseStamped = JointState, PoseStamped
         self._states = {s: collections.deque(maxlen=64) for s in self.snakes}  # (stamp, data)
         self._gt_pending = {s: collections.deque(maxlen=256) for s in self.snakes}
         self._has_gt: set[str] = set()
@@ -236,10 +232,10 @@ class TfSynth:
         return serialize_message(String(data=tf_frames.robot_description(snakes)))
 
     def _q(self, snake: str, data: bytes):
-        from rclpy.serialization import deserialize_message
-
-        msg = deserialize_message(data, self._JointState)
-        pos = dict(zip(msg.name, msg.position))
+        _, names, positions = tf_frames.parse_joint_state(data)
+        if names == self._names[snake]:
+            return positions
+        pos = dict(zip(names, positions))
         try:
             return [pos[n] for n in self._names[snake]]
         except KeyError:
@@ -282,17 +278,14 @@ class TfSynth:
     def _with_ground_truth(self, snake: str, stamp: int, data: bytes):
         """The TF of a ground-truth pose from the joint state nearest its stamp (a joint
         state of that stamp or later has come); None without a full joint state."""
-        from rclpy.serialization import deserialize_message
-
         states = self._states[snake]
         best = min(states, key=lambda s: abs(s[0] - stamp))
         q = self._q(snake, best[1])
         if q is None:
             return None
-        pose = deserialize_message(data, self._PoseStamped).pose
-        p, o = pose.position, pose.orientation
+        _, position, orientation = tf_frames.parse_pose_stamped(data)
         try:
-            rp, rq = tf_frames.root_transform(q, (p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
+            rp, rq = tf_frames.root_transform(q, position, orientation)
         except ValueError:
             return None
         transforms = [(tf_frames.WORLD, f"{snake}_link_0", rp, rq)]

@@ -218,6 +218,64 @@ def decode_tf_message(data: bytes) -> list[tuple[int, Transform]]:
     return out
 
 
+# --- reading the two messages TF is made of, straight from their CDR bytes -----------
+# (rclpy's deserialize_message builds Python message objects: about a millisecond each)
+
+
+class _Cdr:
+    __slots__ = ("data", "pos")
+
+    def __init__(self, data: bytes):
+        if data[:2] != b"\x00\x01":
+            raise ValueError("not little-endian CDR")
+        self.data, self.pos = memoryview(data)[4:], 0
+
+    def u32(self) -> int:
+        self.pos += -self.pos % 4
+        v = _U32.unpack_from(self.data, self.pos)[0]
+        self.pos += 4
+        return v
+
+    def string(self) -> str:
+        n = self.u32()
+        s = bytes(self.data[self.pos:self.pos + n - 1]).decode()
+        self.pos += n
+        return s
+
+    def doubles(self, n: int) -> tuple:
+        self.pos += -self.pos % 8
+        v = struct.unpack_from(f"<{n}d", self.data, self.pos)
+        self.pos += 8 * n
+        return v
+
+    def header(self) -> int:
+        sec, nsec = _STAMP.unpack_from(self.data, 0)
+        self.pos = 8
+        self.string()  # frame_id
+        return sec * 1_000_000_000 + nsec
+
+
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+
+
+def parse_joint_state(data: bytes) -> tuple[int, list[str], tuple]:
+    """(stamp ns, names, positions) of a serialized sensor_msgs/JointState."""
+    r = _Cdr(data)
+    stamp = r.header()
+    names = [r.string() for _ in range(r.u32())]
+    positions = r.doubles(r.u32())
+    return stamp, names, positions
+
+
+def parse_pose_stamped(data: bytes) -> tuple[int, tuple, tuple]:
+    """(stamp ns, (x, y, z), (qx, qy, qz, qw)) of a serialized geometry_msgs/PoseStamped."""
+    r = _Cdr(data)
+    stamp = r.header()
+    v = r.doubles(7)
+    return stamp, v[:3], v[3:]
+
+
 # --- the robot description -----------------------------------------------------------
 
 
