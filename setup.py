@@ -21,7 +21,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{package_name}']),
         (share(), ['package.xml']),
-        (share('config'), sorted(glob('config/*.yaml'))),
+        (share('config'), sorted(glob('config/*.yaml')) + sorted(glob('config/*.json'))),
         (share('config/keyframes'), sorted(glob('config/keyframes/*.yaml'))),
         (share('urdf'), sorted(glob('urdf/*.urdf'))),
         (share('launch'), sorted(glob('launch/*.py'))),

@@ -550,8 +550,8 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=10, help="runs per transformation (legged)")
     ap.add_argument("--bus-runs", type=int, default=10, help="runs of busstream")
     ap.add_argument("--bus-seconds", type=float, default=60.0, help="wall s of each busstream run")
-    ap.add_argument("--record-seconds", type=float, default=20.0,
-                    help="wall s per segment without / with the recorder (3 pairs)")
+    ap.add_argument("--record-seconds", type=float, default=8.0,
+                    help="wall s per segment without / with the recorder (6 with)")
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args(argv)
 

@@ -1,12 +1,15 @@
 """The recorder's cost and completeness (``make bench ARGS="--only record"``).
 
 One stack (bringup, sim free-running, both snakes crawling with linear progression) and
-segments of ``seconds`` wall seconds, alternately without and with a recorder process
-(the command ``bringup --record`` starts), ``pairs`` times, so both sides see the same
-machine over the same minutes:
+segments of ``seconds`` wall seconds, without and with a recorder process (the command
+``bringup --record`` starts; each with-segment begins once it has subscribed), in the
+order off, on, off, on, ..., off (``pairs`` with-segments), so that each segment with
+the recorder is framed by two without it on the same machine seconds apart (other work
+on a shared machine moves the real-time factor by tens of % from minute to minute):
 
-- ``record.rtf_ratio``: the stack's real-time factor (sim s per wall s, from /clock)
-  over the segments with the recorder, divided by the same without it.
+- ``record.rtf_ratio``: the median over the with-segments of the stack's real-time factor
+  (sim s per wall s, from /clock) with the recorder over the mean of the two segments
+  around it without; ``record.rtf_ratio_min`` / ``_max``: the spread of those ratios.
 - ``record.lost_fraction``: messages the publishers sent while the recorder was
   recording and that are not in its bags, over those sent: per topic with one publisher,
   the span of the publisher's sequence numbers (DDS counts every publish) between the
@@ -25,6 +28,7 @@ from __future__ import annotations
 import os
 import shutil
 import signal
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -86,7 +90,7 @@ def _lost(path: str, single: set[str]) -> tuple[int, int, int]:
     return sent, sum(count.values()), total
 
 
-def bench_record(seconds: float = 20.0, pairs: int = 3) -> dict:
+def bench_record(seconds: float = 8.0, pairs: int = 6) -> dict:
     """The figures of the module doc, from ``pairs`` x (without, with) segments."""
     from requbis_ros.bench import Client
 
@@ -95,6 +99,7 @@ def bench_record(seconds: float = 20.0, pairs: int = 3) -> dict:
     stack = _start_stack()
     c = Client("bench_record")
     rtf = {"off": [0.0, 0.0], "on": [0.0, 0.0]}  # sim s, wall s
+    segments = []  # real-time factor of each segment, in order
     sent = kept = checked = total = 0
     bag_bytes, rec_wall, rec_sim, cpu = 0, 0.0, 0.0, 0.0
     try:
@@ -104,7 +109,7 @@ def bench_record(seconds: float = 20.0, pairs: int = 3) -> dict:
             c.gait(s, GAIT)
         t_gait = c.clock
         c.spin_until(lambda: c.clock >= t_gait + 3.0, 120, "the gaits to run")
-        for k in range(2 * pairs):
+        for k in range(2 * pairs + 1):
             side = "on" if k % 2 else "off"
             rec = None
             if side == "on":
@@ -123,6 +128,7 @@ def bench_record(seconds: float = 20.0, pairs: int = 3) -> dict:
             d_sim, d_wall = c.clock - sim0, time.monotonic() - wall0
             rtf[side][0] += d_sim
             rtf[side][1] += d_wall
+            segments.append(d_sim / d_wall)
             print(f"  {side:>3}: real-time factor {d_sim / d_wall:.3f} "
                   f"(load {os.getloadavg()[0]:.1f})", flush=True)
             if rec is not None:
@@ -142,9 +148,12 @@ def bench_record(seconds: float = 20.0, pairs: int = 3) -> dict:
         c.close()
         _stop(stack)
         shutil.rmtree(work, ignore_errors=True)
-    off = rtf["off"][0] / rtf["off"][1]
     on = rtf["on"][0] / rtf["on"][1]
-    return {"record.rtf_ratio": on / off, "record.real_time_factor": on,
+    ratios = [segments[k] / (0.5 * (segments[k - 1] + segments[k + 1]))
+              for k in range(1, len(segments), 2)]
+    return {"record.rtf_ratio": statistics.median(ratios),
+            "record.rtf_ratio_min": min(ratios), "record.rtf_ratio_max": max(ratios),
+            "record.real_time_factor": on,
             "record.lost_fraction": (sent - kept) / sent if sent else float("nan"),
             "record.lost_checked_fraction": checked / total if total else float("nan"),
             "record.bytes_per_s": bag_bytes / rec_wall,
@@ -169,7 +178,7 @@ if __name__ == "__main__":
     rclpy.init()
     try:
         args = [float(a) for a in sys.argv[1:3]]
-        print(json.dumps(bench_record(args[0] if args else 20.0,
-                                      int(args[1]) if len(args) > 1 else 3), indent=2))
+        print(json.dumps(bench_record(args[0] if args else 8.0,
+                                      int(args[1]) if len(args) > 1 else 6), indent=2))
     finally:
         rclpy.try_shutdown()

@@ -17,7 +17,10 @@ Output (in ``--out``, default ``output/demo``): ``demo.gif`` (the sim's TinyRend
 ``frames/``), ``quadruped_leg.png`` (ankle, knee and hip of leg 1 in quadruped walking, as
 the paper's figure), ``biped_leg.png`` (the joints of one leg in biped walking),
 ``stability_margin.png`` (the model's margin over the run), ``summary.json`` and
-``summary.md`` (the metrics of every step). Exit status 1 when a step fails (the summary is
+``summary.md`` (the metrics of every step, the bag's size and per-topic counts), and the
+run as a ROS 2 bag: ``run.mcap`` and ``metadata.yaml`` (every topic, recorded by the
+recorder node that ``bringup --record`` starts; ``ros2 bag info output/demo``, Foxglove).
+Exit status 1 when a step fails (the summary is
 still written, with the failure).
 """
 
@@ -162,11 +165,14 @@ class MissionClient(Node):
         return fut.result()
 
 
-def start_bringup(rtf: float | None, frames: pathlib.Path, fps: float) -> subprocess.Popen:
+def start_bringup(rtf: float | None, frames: pathlib.Path, fps: float,
+                  bag_dir: pathlib.Path | None = None) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "requbis_ros.bringup", "--sim-param", f"record_dir:={frames}",
            "--sim-param", f"record_fps:={fps}"]
     if rtf is not None:
         cmd += ["--real-time-factor", str(rtf)]
+    if bag_dir is not None:
+        cmd += ["--record", str(bag_dir)]
     return subprocess.Popen(cmd, start_new_session=True)
 
 
@@ -232,8 +238,10 @@ def run(out: pathlib.Path, fps: float, rtf: float, mission=MISSION) -> dict:
     frames = out / "frames"
     shutil.rmtree(frames, ignore_errors=True)
     frames.mkdir(parents=True)
+    for old in ("run.mcap", "metadata.yaml"):  # the bag of the last run
+        (out / old).unlink(missing_ok=True)
     wall0 = time.monotonic()
-    proc = start_bringup(rtf, frames.resolve(), fps)
+    proc = start_bringup(rtf, frames.resolve(), fps, bag_dir=out.resolve())
     rclpy.init()
     node = MissionClient()
     summary: dict = {"real_time_factor": 1.0 if rtf is None else rtf, "steps": [], "ok": False}
@@ -283,10 +291,24 @@ def write_outputs(out: pathlib.Path, frames: pathlib.Path, fps: float, node: Mis
     except RuntimeError as e:
         summary["gif"] = {"error": str(e)}
     summary["plots"] = write_plots(out, node, _spans(summary))
+    summary["bag"] = bag_summary(out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "summary.md").write_text(markdown(summary))
     print(f"[demo] wrote {out}/: demo.gif, {', '.join(summary['plots'])}, summary.json, "
-          f"summary.md", flush=True)
+          f"summary.md, run.mcap", flush=True)
+
+
+def bag_summary(out: pathlib.Path) -> dict:
+    """The recorded bag: path, size, duration, per-topic message counts."""
+    from requbis_ros import bag
+
+    try:
+        info = bag.read_info(out)
+    except (OSError, ValueError) as e:
+        return {"error": str(e)}
+    return {"path": info.path, "bytes": info.bytes, "closed": info.closed,
+            "duration_s": round(info.duration_s, 1), "messages": info.messages,
+            "topics": {name: t.count for name, t in sorted(info.topics.items())}}
 
 
 def markdown(summary: dict) -> str:
@@ -302,6 +324,14 @@ def markdown(summary: dict) -> str:
     for s in summary["steps"]:
         row = [str(s.get(c, s.get("failed", "") if c == "result" else "")) for c in cols]
         lines.append("| " + " | ".join(row) + " |")
+    b = summary.get("bag") or {}
+    if "topics" in b:
+        lines += ["", f"Bag: `{b['path']}`, {b['bytes'] / 1e6:.1f} MB, {b['messages']} messages "
+                  f"in {b['duration_s']} s{'' if b['closed'] else ' (not closed)'}", "",
+                  "| topic | messages |", "|---|---|"]
+        lines += [f"| `{t}` | {n} |" for t, n in b["topics"].items()]
+    elif b:
+        lines += ["", f"Bag: {b.get('error')}"]
     return "\n".join(lines) + "\n"
 
 

@@ -8,6 +8,7 @@ import functools
 import io
 import shutil
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -92,6 +93,25 @@ def test_robot_description_has_every_frame_tf_gives():
             assert parent in links and child in links
             assert (parent, child) in joints
     assert len(joints) == 2 * (model.N_JOINTS + 2)
+
+
+def test_joint_state_and_pose_are_read_from_their_cdr_bytes():
+    from rosbags.typesys import Stores, get_typestore
+
+    q = RNG.uniform(-1, 1, 7)
+    stamp, names, positions = tf_frames.parse_joint_state(_joint_state_cdr(42, q))
+    assert stamp == 42 * 10**9 + 5 and names == model.joint_names("snake_a")
+    assert np.allclose(positions, q)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    T = store.types
+    pose = T["geometry_msgs/msg/PoseStamped"](
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=7, nanosec=9),
+                                        frame_id="world"),
+        pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=1, y=2, z=3),
+                                         orientation=T["geometry_msgs/msg/Quaternion"](
+                                             x=0.1, y=0.2, z=0.3, w=0.9)))
+    data = bytes(store.serialize_cdr(pose, "geometry_msgs/msg/PoseStamped"))
+    assert tf_frames.parse_pose_stamped(data) == (7 * 10**9 + 9, (1, 2, 3), (0.1, 0.2, 0.3, 0.9))
 
 
 def test_message_definitions_have_every_dependency_once():
@@ -232,3 +252,23 @@ def test_full_disk_stops_the_writer_with_a_closed_bag(tmp_path, monkeypatch):
     with Reader(tmp_path / "full") as reader:
         assert reader.message_count == s.messages
     assert bag.read_info(tmp_path / "full").closed
+
+
+def test_foxglove_layout_names_the_suites_topics_and_its_own_panels():
+    import json
+    import re
+
+    layout = json.loads((Path(__file__).resolve().parents[1] / "config"
+                         / "foxglove_layout.json").read_text())
+    panels = set(layout["configById"])
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
+    suite = {f"/{s}/{t}" for s in ("snake_a", "snake_b") for t in ("joint_states", "stability")}
+    suite |= {"/quadruped/stability", "/mode_state", "/robot_description"}
+    text = json.dumps(layout["configById"])
+    used = set(re.findall(r'"(?:value|topicPath)": "(/[^".]+)', text))
+    used |= set(layout["configById"]["3D!robot"]["topics"])
+    assert used and used <= suite, used - suite
