@@ -38,7 +38,7 @@ from requbis_ros.core import tf_frames
 from requbis_ros.core.urdf import SNAKES
 from requbis_ros.nodes import as_number
 from requbis_ros.topic_tap import DESCRIPTION_TOPIC, STRING_TYPE, TF_STATIC_TOPIC, TF_TOPIC, \
-    TfSynth, TopicTap
+    TfSynth, TopicTap, batch_scheduling
 
 STOP = threading.Event()
 
@@ -155,6 +155,7 @@ class LiveViewNode(Node):
 
 
 def main(args=None) -> int:
+    batch_scheduling()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: STOP.set())

@@ -56,6 +56,7 @@ from requbis_ros.topic_tap import (
     VOLATILE_QOS,
     TfSynth,
     TopicTap,
+    batch_scheduling,
 )
 
 OK, WARN, ERROR = b"\x00", b"\x01", b"\x02"
@@ -201,6 +202,7 @@ class RecorderNode(Node):
 
 
 def main(args=None) -> int:
+    batch_scheduling()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0

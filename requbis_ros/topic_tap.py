@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import importlib
+import os
 import struct
 import time
 from dataclasses import dataclass, field
@@ -44,6 +45,18 @@ LATCHED_QOS = [qos_dict(1, 1, 1, 1, 1)]  # keep_last 1, reliable, transient_loca
 VOLATILE_QOS = [qos_dict(1, 100, 1, 2, 1)]
 TF_TOPIC, TF_STATIC_TOPIC, DESCRIPTION_TOPIC = "/tf", "/tf_static", "/robot_description"
 STRING_TYPE = "std_msgs/msg/String"
+
+
+def batch_scheduling() -> None:
+    """SCHED_BATCH for this process and the threads it starts (call before rclpy.init):
+    the kernel then never lets its wake-ups preempt a running task. A recorder woken by
+    each of the stack's messages would otherwise cut into the sim's and the drivers' ticks
+    (the lockstep's critical path) on a busy machine; its share of the CPU stays the same,
+    so it keeps up (the middleware holds the messages until it takes them)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass  # not Linux: ordinary scheduling
 
 
 def message_class(type_name: str):
