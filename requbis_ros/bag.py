@@ -499,10 +499,8 @@ class BagWriter:
     def stop(self, reason: str) -> BagSummary:
         """Stop taking messages and close the bag (``reason`` is kept in :attr:`stopped`)."""
         if not self.closed:
-            summary = self.close()
-            self.stopped = reason
-            summary.stopped = reason
-            return summary
+            self.close()
+            self.stopped = reason + (f"; then {self.stopped}" if self.stopped else "")
         return self.summary()
 
     def close(self) -> BagSummary:

@@ -155,6 +155,7 @@ class RecorderNode(Node):
             if self.writer.stopped and not self.reason:
                 self.reason = self.writer.stopped
                 s = self.writer.summary()
+                self.tap.close()  # no more messages to this node: the stack runs as before
                 self.get_logger().error(
                     f"recording stopped: {self.reason}; the bag {s.path} holds {s.messages} "
                     f"messages ({s.bytes / 1e6:.1f} MB); the other nodes are not affected")

@@ -182,6 +182,16 @@ class TopicTap:
         self.on_topic(topic)
         return topic
 
+    def close(self) -> None:
+        """Unsubscribe from everything: the publishers stop sending to this node."""
+        for t in self.topics.values():
+            if t.subscription is not None:
+                try:
+                    self.node.destroy_subscription(t.subscription)
+                except Exception:  # noqa: BLE001 - shutting down
+                    pass
+                t.subscription = None
+
     def count_publishers(self) -> None:
         for t in self.topics.values():
             t.publishers = self.node.count_publishers(t.name)
@@ -191,6 +201,8 @@ class TopicTap:
         n = 0
         on_message = self.on_message
         for topic in self.topics.values():
+            if topic.subscription is None:
+                continue
             handle = topic.subscription.handle
             msg_type = topic.subscription.msg_type
             while True:

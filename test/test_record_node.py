@@ -261,6 +261,9 @@ def test_full_disk_stops_recording_with_a_closed_bag(ros, env, tmp_path):
     rec.proc.wait_for_log(r"recording stopped: disk full", 10)
     assert rec.proc.alive()  # idle, not gone: bringup and the robot go on
     assert "disk full" in rec.status()["message"]
+    ros.spin_until(lambda: pub.get_subscription_count() == 0, 20,
+                   "the recorder to unsubscribe (the publishers send it nothing more)",
+                   [rec.proc])
     inside = f"/proc/{rec.proc.pid}/root{disk}/bag"  # the tmpfs, seen through the recorder
     with Reader(inside) as reader:
         images = [c for c in reader.connections if c.topic == "/test/image"][0]
