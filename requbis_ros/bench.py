@@ -154,10 +154,10 @@ class Client:
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
         manual = ManualCallbackGroup()
         self._poses = {s: LatestMessage(self.node.create_subscription(
-            PoseStamped, f"/{s}/ground_truth", None, latest, callback_group=manual))
+            PoseStamped, f"/{s}/ground_truth", _ignore, latest, callback_group=manual))
             for s in SNAKES}
         self._clock = LatestMessage(self.node.create_subscription(
-            Clock, "/clock", None, latest, callback_group=manual))
+            Clock, "/clock", _ignore, latest, callback_group=manual))
         self.set_gait = self.node.create_client(SetGait, "/set_gait")
         self.SetGait = SetGait
 
@@ -204,6 +204,10 @@ class Client:
         self.executor.shutdown()
         self.node.destroy_node()
         self.rclpy.try_shutdown(context=self.context)
+
+
+def _ignore(msg) -> None:
+    """A subscription's callback where LatestMessage takes the messages (rclpy wants one)."""
 
 
 def heading(quat: np.ndarray) -> float:

@@ -45,11 +45,6 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _start_stack() -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "requbis_ros.bringup", "--real-time-factor", "0"]
-    return subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL)
-
-
 def _stop(proc: subprocess.Popen, timeout: float = 30.0) -> int:
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGINT)
@@ -92,19 +87,19 @@ def _lost(path: str, single: set[str]) -> tuple[int, int, int]:
 
 def bench_record(seconds: float = 8.0, pairs: int = 6) -> dict:
     """The figures of the module doc, from ``pairs`` x (without, with) segments."""
-    from requbis_ros.bench import Client
+    from requbis_ros.bench import Client, Stack
 
     load = os.getloadavg()[0]
     work = tempfile.mkdtemp(prefix="requbis-bench-record-")
-    stack = _start_stack()
-    c = Client("bench_record")
+    stack = Stack(rtf=0.0)  # on a ROS domain of its own
+    c = None
     rtf = {"off": [0.0, 0.0], "on": [0.0, 0.0]}  # sim s, wall s
     segments = []  # real-time factor of each segment, in order
     sent = kept = checked = total = 0
     bag_bytes, rec_wall, rec_sim, cpu = 0, 0.0, 0.0, 0.0
     try:
-        c.spin_until(lambda: c.clock is not None and c.set_gait.service_is_ready(), 120,
-                     "the stack")
+        c = Client("bench_record", stack)
+        c.wait_ready(120.0)
         for s in SNAKES:
             c.gait(s, GAIT)
         t_gait = c.clock
@@ -115,7 +110,8 @@ def bench_record(seconds: float = 8.0, pairs: int = 6) -> dict:
             if side == "on":
                 directory = os.path.join(work, f"bag{k}")
                 rec = subprocess.Popen(_recorder_command(directory), start_new_session=True,
-                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                       env=stack.env)
                 # measured once it has subscribed to the stack's topics
                 want = {f"/{s}/{t}" for s in SNAKES
                         for t in ("joint_states", "sim/joint_states", "sim/joint_command",
@@ -145,8 +141,9 @@ def bench_record(seconds: float = 8.0, pairs: int = 6) -> dict:
                 sent, kept, total = sent + s_, kept + k_, total + t_
                 checked += k_
     finally:
-        c.close()
-        _stop(stack)
+        if c is not None:
+            c.close()
+        stack.close()
         shutil.rmtree(work, ignore_errors=True)
     on = rtf["on"][0] / rtf["on"][1]
     ratios = [segments[k] / (0.5 * (segments[k - 1] + segments[k + 1]))
@@ -173,12 +170,6 @@ def _subscribed(node) -> set[str]:
 if __name__ == "__main__":
     import json
 
-    import rclpy
-
-    rclpy.init()
-    try:
-        args = [float(a) for a in sys.argv[1:3]]
-        print(json.dumps(bench_record(args[0] if args else 8.0,
-                                      int(args[1]) if len(args) > 1 else 6), indent=2))
-    finally:
-        rclpy.try_shutdown()
+    args = [float(a) for a in sys.argv[1:3]]
+    print(json.dumps(bench_record(args[0] if args else 8.0,
+                                  int(args[1]) if len(args) > 1 else 6), indent=2))

@@ -253,6 +253,10 @@ def test_a_dying_child_stops_bringup(tmp_path):
     assert not leftovers, f"{leftovers} still running:\n{text}"
 
 
+# the recorder's and live view's launch arguments, off (test_record_bringup.py tests them on)
+WATCHERS = {"record": "false", "record_dir": "", "foxglove": "false", "foxglove_port": "8765"}
+
+
 def test_launch_file_builds_the_nodes_with_stub_launch(monkeypatch, tmp_path):
     """Run the launch file against stand-ins for `launch` / `launch_ros` (not on PyPI)."""
     import types
@@ -297,12 +301,12 @@ def test_launch_file_builds_the_nodes_with_stub_launch(monkeypatch, tmp_path):
     assert declared == {"gui": "false", "real_time_factor": "", "lockstep": "", "gait": "true",
                         "real": "false", "port_snake_a": "", "port_snake_b": "",
                         "attachment_port_snake_a": "", "attachment_port_snake_b": "",
-                        "latency_timer": ""}
+                        "latency_timer": "", **WATCHERS}
     opaque = [e for e in entities if "function" in e.kwargs][0]
     context = {"gui": "true", "real_time_factor": "0.5", "lockstep": "false", "gait": "true",
                "real": "false", "port_snake_a": "", "port_snake_b": "",
                "attachment_port_snake_a": "", "attachment_port_snake_b": "",
-               "latency_timer": ""}
+               "latency_timer": "", **WATCHERS}
     built = opaque.kwargs["function"](context)
     specs = nodes.node_specs(gui=True, real_time_factor=0.5, lockstep=False)
     assert [n.kwargs["executable"] for n in built] == [s.executable for s in specs]
