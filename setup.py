@@ -21,7 +21,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{package_name}']),
         (share(), ['package.xml']),
-        (share('config'), sorted(glob('config/*.yaml'))),
+        (share('config'), sorted(glob('config/*.yaml')) + sorted(glob('config/*.json'))),
         (share('config/keyframes'), sorted(glob('config/keyframes/*.yaml'))),
         (share('urdf'), sorted(glob('urdf/*.urdf'))),
         (share('launch'), sorted(glob('launch/*.py'))),
@@ -39,6 +39,8 @@ setup(
             'gait = requbis_ros.gait_node:main',
             'mode_manager = requbis_ros.mode_manager:main',
             'bringup = requbis_ros.bringup:main',
+            'recorder = requbis_ros.recorder_node:main',
+            'live_view = requbis_ros.live_view:main',
             'virtual_bus = requbis_sim.virtual_bus:main',
             'attachment_board = requbis_sim.attachment_board:main',
         ],
