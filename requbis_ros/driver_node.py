@@ -122,7 +122,12 @@ from requbis_ros.backends import (
 )
 from requbis_ros.backends.factory import make_backend
 from requbis_ros.core import model
-from requbis_ros.core.trajectory import TrajectoryError, TrajectoryFollower, parse_trajectory
+from requbis_ros.core.trajectory import (
+    TrajectoryError,
+    TrajectoryFollower,
+    message_arrays,
+    parse_trajectory,
+)
 from requbis_ros.nodes import as_number
 from requbis_ros.waiting import SWITCH_INTERVAL, spin_in_thread
 
@@ -168,14 +173,6 @@ def topic_prefix(namespace: str, snake: str) -> tuple[str, str | None]:
         return "", None
     return "", (f"namespace {namespace!r} is not '/{snake}': topics are "
                 f"{namespace.rstrip('/')}/joint_trajectory and .../joint_states")
-
-
-def trajectory_arrays(msg: JointTrajectory):
-    """(joint_names, times, positions, velocities) of a message, as plain lists."""
-    times = [pt.time_from_start.sec + pt.time_from_start.nanosec * 1e-9 for pt in msg.points]
-    positions = [list(pt.positions) for pt in msg.points]
-    velocities = [list(pt.velocities) for pt in msg.points]
-    return list(msg.joint_names), times, positions, velocities
 
 
 def diagnostic_status(prefix: str, d: DiagStatus) -> DiagnosticStatus:
@@ -373,7 +370,8 @@ class DriverNode(LifecycleNode):
         self._setpoint = np.clip(present, self.lower, self.upper)
         self._written = None
         with self._follower_lock:
-            self.follower = TrajectoryFollower(self._setpoint)  # holds the present positions
+            self.follower = TrajectoryFollower(  # holds the present positions
+                self._setpoint, model.velocity_limits(), self.joint_names)
         self.active = True
         self._start_loop()
         pace = ("paced by the backend" if self.backend.paced else f"{self.rate:g} Hz")
@@ -470,20 +468,22 @@ class DriverNode(LifecycleNode):
                                     "state: activate it first)")
             return
         stamp = msg.header.stamp
-        start = self._now() if (stamp.sec == 0 and stamp.nanosec == 0) else (
+        now = self._now()
+        start = now if (stamp.sec == 0 and stamp.nanosec == 0) else (
             stamp.sec + stamp.nanosec * 1e-9)
-        names, times, positions, velocities = trajectory_arrays(msg)
         try:
+            names, times, positions, velocities = message_arrays(msg.joint_names, msg.points)
             traj = parse_trajectory(self.joint_names, self.lower, self.upper, names, times,
-                                    positions, velocities, start)
+                                    positions, velocities, start, now=now)
+            with self._follower_lock:
+                if self.follower is not None:
+                    self.follower.set(traj)
         except TrajectoryError as e:
             self.get_logger().error(f"trajectory refused: {e}")
             return
-        with self._follower_lock:
-            if self.follower is not None:
-                self.follower.set(traj)
         self.get_logger().debug(
-            f"trajectory accepted: {len(times)} points for {names}, start {start:.3f} s")
+            f"trajectory accepted: {len(times)} points for {len(names)} joints, start "
+            f"{traj.start:.3f} s (stamped {traj.late:.3f} s late, {traj.skipped} skipped)")
 
     # -- the control loop (its own thread) --
 
