@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import signal
 import sys
 import multiprocessing
 import threading
@@ -86,7 +87,10 @@ def plan_legged(name: str):
 
 
 def _plan_worker(conn) -> None:
-    """The planning process: sends (gait, plan or the exception) for every legged gait."""
+    """The planning process: sends (gait, plan or the exception) for every legged gait.
+    A Ctrl-C in the terminal reaches the whole process group: the node stops this process
+    (a daemon) itself, so it ignores SIGINT rather than print a traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     for name in LEGGED:
         try:
             conn.send((name, plan_legged(name)))
@@ -509,7 +513,11 @@ class GaitNode(Node):
         gait, speed = snake.pending
         snake.pending = None
         pose = np.clip(pose, self._lo, self._hi)
-        self._begin(snake, gait, speed, now[1], pose, np.zeros_like(pose))
+        # the blend starts ahead by what a message may lag and still join the stream:
+        # the first message is then taken however late it reaches the driver (up to that),
+        # the snake holding its pose until the blend starts
+        lead = self._horizon - self._publish_period
+        self._begin(snake, gait, speed, now[1] + lead, pose, np.zeros_like(pose))
         self._publish(snake, *now)
         return True
 
@@ -539,7 +547,9 @@ class GaitNode(Node):
         now = self._now()
         if now is not None:
             pose, _ = snake.motion.state(now[1])
-            self._send(snake, now[0], np.array([0.0]), pose[None, :], np.zeros((1, len(pose))))
+            # stamp 0: the driver holds it from its own now (a stamp of the gait's now,
+            # a point at 0 s, would end in the past on the driver's clock: refused)
+            self._send(snake, 0, np.array([0.0]), pose[None, :], np.zeros((1, len(pose))))
         snake.motion = None
         snake.gait = "stop"
         snake.gait_pub.publish(String(data="stop"))

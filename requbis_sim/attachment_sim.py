@@ -1,11 +1,9 @@
 """The ReQuBiS attachment mechanism in PyBullet: rack, magnets and the joint they make.
 
-Every function here takes a PyBullet client id and works on any client: the sim's own
-(:class:`requbis_sim.sim_node.World`, which looks at each pair with :func:`step_pair` and
-applies the magnets before every physics step), a ``DIRECT`` client in tests, or a
-driver's shared-memory client in another process
-(:class:`requbis_sim.pybullet_backend.PyBulletBackend`, ``sync=True``). Nothing is kept in
-Python objects: the rack is a joint of each snake, the joint between the snakes a PyBullet
+Every function here takes a PyBullet client id: the sim's own
+(:class:`requbis_sim.world.World`, which looks at each pair with :func:`step_pair` and
+applies the magnets before every physics step) or a ``DIRECT`` client in tests. Nothing is
+kept in Python objects: the rack is a joint of each snake, the joint between the snakes a PyBullet
 constraint with a user-data tag, and everything else is computed from the bodies' poses.
 
 The mechanism (numbers in :mod:`requbis_ros.core.model` and below):
@@ -32,9 +30,7 @@ The mechanism (numbers in :mod:`requbis_ros.core.model` and below):
   of that pose; removed when no rack of the pair is deployed any more. Its max force is the
   rack's plus the magnets' (11.1 + 6 = 17.1 N), so it pulls the last millimetres of
   misalignment in like the rack entering its slot, and cannot hold more than they could.
-  Tagged with user data ``requbis_attachment`` = the constraint id on both bodies: other
-  processes find it after ``syncUserData`` (``getNumConstraints`` of a shared-memory client
-  never forgets a removed constraint; measured with pybullet 3.2.7).
+  Tagged with user data ``requbis_attachment`` = the constraint id on both bodies.
 """
 
 from __future__ import annotations
@@ -115,30 +111,8 @@ def has_rack(client: int, body: int) -> bool:
     return info[1].decode() == f"{body_name(client, body)}_rack"
 
 
-def _flush(client: int) -> None:
-    """Two plain round trips after a sync: a shared-memory client finishes a sync's chain
-    of requests during its next commands (measured: back-to-back syncs take 8x longer
-    without these), and those must not be another process's (the caller holds ShmLock)."""
-    for _ in range(2):
-        p.getNumBodies(physicsClientId=client)
-        p.getPhysicsEngineParameters(physicsClientId=client)
-
-
-def sync_bodies(client: int) -> None:
-    p.syncBodyInfo(physicsClientId=client)
-    _flush(client)
-
-
-def sync_user_data(client: int) -> None:
-    p.syncUserData(physicsClientId=client)
-    _flush(client)
-
-
-def snakes(client: int, sync: bool = False) -> dict[str, int]:
-    """Name -> body id of every body with an attachment rack (``sync``: other clients'
-    bodies too, for a shared-memory client)."""
-    if sync:
-        sync_bodies(client)
+def snakes(client: int) -> dict[str, int]:
+    """Name -> body id of every body with an attachment rack."""
     out = {}
     for i in range(p.getNumBodies(physicsClientId=client)):
         b = p.getBodyUniqueId(i, physicsClientId=client)
@@ -214,14 +188,8 @@ def alignment(client: int, x: int, y: int) -> Alignment:
     return Alignment(rel_p - want_p, rotation_angle(want_r.T @ rel_r))
 
 
-def joint_of(client: int, body: int, sync: bool = False) -> tuple[int, int] | None:
-    """(constraint id, other body) of the attachment joint ``body`` is in, or None.
-
-    ``sync``: first fetch the server's user data and bodies (a shared-memory client of a
-    world another process changes); the sim's own client and DIRECT clients need not.
-    """
-    if sync:
-        sync_user_data(client)
+def joint_of(client: int, body: int) -> tuple[int, int] | None:
+    """(constraint id, other body) of the attachment joint ``body`` is in, or None."""
     tag = p.getUserDataId(body, TAG, physicsClientId=client)
     if tag < 0:
         return None
@@ -229,24 +197,16 @@ def joint_of(client: int, body: int, sync: bool = False) -> tuple[int, int] | No
     try:
         info = p.getConstraintInfo(uid, physicsClientId=client)
     except p.error:
-        if not sync:
-            return None
-        sync_bodies(client)  # a constraint made since this client looked
-        try:
-            info = p.getConstraintInfo(uid, physicsClientId=client)
-        except p.error:
-            return None
+        return None
     if body not in (info[0], info[2]):
         return None
     return uid, info[2] if info[0] == body else info[0]
 
 
 def constraint_alive(client: int, uid: int) -> tuple[int, int] | None:
-    """(parent body, child body) of constraint ``uid`` if the server still has it, else None.
+    """(parent body, child body) of constraint ``uid`` if the world still has it, else None.
 
-    Asks the server itself (``getConstraintState``), where a shared-memory client's
-    ``getNumConstraints`` / ``getConstraintInfo`` answer from a cache that keeps removed
-    constraints. A constraint id is never reused. PyBullet prints a line when it is gone.
+    A constraint id is never reused. PyBullet prints a line when it is gone.
     """
     try:
         p.getConstraintState(uid, physicsClientId=client)
@@ -256,9 +216,9 @@ def constraint_alive(client: int, uid: int) -> tuple[int, int] | None:
     return info[0], info[2]
 
 
-def find_joint(client: int, a: int, b: int, sync: bool = False) -> int | None:
+def find_joint(client: int, a: int, b: int) -> int | None:
     """Id of the attachment constraint between bodies ``a`` and ``b``, or None."""
-    found = joint_of(client, a, sync)
+    found = joint_of(client, a)
     return found[0] if found is not None and found[1] == b else None
 
 
@@ -276,8 +236,8 @@ class PairState:
         return self.joint is not None
 
 
-def pair_state(client: int, a: int, b: int, sync: bool = False) -> PairState:
-    joint = find_joint(client, a, b, sync)
+def pair_state(client: int, a: int, b: int) -> PairState:
+    joint = find_joint(client, a, b)
     return PairState((body_name(client, a), body_name(client, b)),
                      (rack_state(client, a), rack_state(client, b)),
                      (alignment(client, a, b), alignment(client, b, a)), joint)

@@ -303,9 +303,11 @@ def test_a_late_trajectory_skips_its_past_and_moves_from_the_present_setpoint():
     tr = parse(j(1), times.tolist(), ramp, start=8.98, now=10.0)
     assert tr.skipped == 20 and tr.late == pytest.approx(1.02)
     assert tr.start == 10.0 and tr.times[0] == pytest.approx(0.03)
-    with pytest.raises(TrajectoryError, match=r"needs 14 rad/s on snake_a_joint_1, more than "
+    with pytest.raises(TrajectoryError, match=r"where it would be now lies 0\.408 rad from the "
+                                              r"present setpoint: joining it within 0\.05 s "
+                                              r"needs 8\.16 rad/s on snake_a_joint_1, more than "
                                               r"its limit 6\.18"):
-        f.set(tr)  # from 0 to 0.42 rad in 30 ms: refused, nothing changed
+        f.set(tr)  # 0.408 rad off its curve now: refused, nothing changed
     assert f.active.end == 1.0 and f.sample(10.01)[1] == 0.0
     # the same ramp, the setpoint where its own curve is now (a stream from the same sender)
     f.hold(np.array([0, 0.408, 0, 0, 0, 0, 0.0]))
@@ -320,13 +322,41 @@ def test_a_late_trajectory_skips_its_past_and_moves_from_the_present_setpoint():
     assert f.sample(14.0)[1] == pytest.approx(1.6)  # and ends where it ends
 
 
-def test_a_late_hermite_trajectory_is_judged_on_its_peak_speed():
+def test_a_stream_a_little_late_is_taken_however_soon_its_next_point_comes():
+    """A gait node's stream, stamped with its clock, arrives a few ms to 0.3 s after its
+    stamp; each message lies on the curve the driver plays. The move into a next point 8 ms
+    away is fast by the ratio of those times, but the setpoint is on the curve: taken,
+    every message, and the setpoint never moves faster than the curve (a judgement of the
+    move into the next point refused every message of a rolling gait and stopped it)."""
+    w, amp = 2.618, 1.0  # a joint at 1 rad amplitude, 2.6 rad/s peak: under its limit
     f = follower()
+    rng = np.random.default_rng(3)
+    t, prev = 0.0, 0.0
+    for k in range(40):
+        stamp = 0.1 * k
+        times = np.arange(9) * 0.05  # 0.4 s of points every 50 ms, Hermite
+        pos = [[amp * math.sin(w * (stamp + x))] for x in times]
+        vel = [[amp * w * math.cos(w * (stamp + x))] for x in times]
+        now = stamp + (float(rng.uniform(0.001, 0.3)) if k else 0.0)  # the first on time
+        while t < now:
+            cur = f.sample(t)[2]
+            # at most 1.5x the curve's speed: the move into a message's first point is a
+            # Hermite from rest (the takeover's rule for every message, late or not)
+            assert abs(cur - prev) <= 1.5 * amp * w * 0.01 + 1e-3
+            prev, t = cur, t + 0.01
+        f.set(parse(j(2), times.tolist(), pos, vel, start=stamp, now=t))
+    assert f.sample(t)[2] == pytest.approx(amp * math.sin(w * t), abs=0.02)
+
+
+def test_a_late_trajectory_far_from_its_curve_is_refused_by_the_hermite_curve():
+    f = follower()  # joint 2 held at 0
+    # Hermite 0 -> 0.2 over 0.5 s arriving at 6 rad/s: at 0.1 s past point 0 it lies below 0
     tr = parse(j(2), [0.5, 1.0], [[0.0], [0.2]], [[0.0], [6.0]], start=9.4, now=10.0)
     assert tr.skipped == 1 and tr.times[0] == pytest.approx(0.4)
-    f.set(tr)  # 0 -> 0.2 rad in 0.4 s, arriving at 6 rad/s: under joint 2's 6.18
-    tr = parse(j(2), [0.5, 1.0], [[0.0], [0.2]], [[0.0], [6.5]], start=9.4, now=10.0)
-    with pytest.raises(TrajectoryError, match="on snake_a_joint_2"):
+    assert tr.joined[0] == pytest.approx(0.104 * 0.2 - 0.032 * 0.5 * 6.0)
+    f.set(tr)  # 0.075 rad from the setpoint: joined in 0.05 s at 1.5 rad/s
+    tr = parse(j(2), [0.5, 1.0], [[1.5], [1.8]], start=9.4, now=10.0)
+    with pytest.raises(TrajectoryError, match="lies 1.56 rad .* on snake_a_joint_2"):
         f.set(tr)
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -34,6 +35,7 @@ START = 60.0  # s for a process to come up on a loaded 2-core machine
 MOVE = 30.0  # s (wall) for a motion of about 1 s of sim time to finish
 TOL = 0.03  # rad: reached the goal
 STILL = 0.01  # rad: did not move
+PERIOD = 1.0 / 120.0  # sim s: the control period (config/sim.yaml servo_rate)
 
 
 def duration(t: float) -> Duration:
@@ -257,6 +259,41 @@ def test_malformed_trajectory_is_refused_without_motion(at_rest, case):
     assert len(window) >= 10
     moved = max(float(np.max(np.abs(np.array(s.position) - before))) for s in window)
     assert moved < STILL, f"{case}: joints moved by {moved:.4f} rad"
+
+
+STAMPED = {  # (seconds from the sim's now, or None for the wall clock; reason)
+    "ends_in_the_past": (-30.0, "ends in the past"),  # issue 10 case 1: a biped fell
+    "far_future": (60.0, "ahead of the driver's clock"),
+    "wall_clock": (None, "a wall-clock stamp sent to a driver on sim time"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(STAMPED))
+def test_stamps_are_judged_against_the_drivers_clock(at_rest, case):
+    system = at_rest
+    offset, reason = STAMPED[case]
+    before = system.q()
+    stamp = time.time() if offset is None else system.sim_now() + offset
+    since = system.send(trajectory(NAMES, [(2.0, [0.3] * 7), (4.0, [0.5] * 7)], stamp=stamp))
+    system.driver.wait_for_log(rf"trajectory refused: .*{reason}", MOVE, since=since)
+    window = system.window(0.3)
+    moved = max(float(np.max(np.abs(np.array(s.position) - before))) for s in window)
+    assert moved < STILL, f"{case}: joints moved by {moved:.4f} rad"
+
+
+def test_oversized_trajectories_are_refused_before_they_stall_the_loop(at_rest):
+    """Issue 10 case 2: 30 000 repeated names (a quadratic duplicate check stalled the loop
+    for 20 s) and 20 000 points are refused by their sizes; the loop keeps its ticks."""
+    system = at_rest
+    for msg, reason in (
+            (trajectory([NAMES[0]] * 30_000, [(1.0, [0.1] * 30_000)]), "more than this driver"),
+            (trajectory(NAMES, [(0.01 * (i + 1), [0.1] * 7) for i in range(20_000)]),
+             "more than the 10000")):
+        since = system.send(msg)
+        system.driver.wait_for_log(rf"trajectory refused: .*{reason}", MOVE, since=since)
+    window = system.window(1.0)
+    stamps = np.array([stamp_s(s.header.stamp) for s in window])
+    assert np.max(np.diff(stamps)) <= 3 * PERIOD + 1e-6, np.max(np.diff(stamps))
 
 
 def test_malformed_trajectory_leaves_the_running_one_running(system):

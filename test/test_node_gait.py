@@ -285,8 +285,15 @@ def test_stop_freezes_then_silence(node):
         last = msgs[-1]
         t, pos, vel = arrays(last)
         assert len(t) == 1 and np.allclose(vel, 0.0)  # one point: hold the pose
+        # stamped 0: held from the driver's now (a point at 0 s stamped with the gait's
+        # clock would end in the past on the driver's clock, and be refused)
+        assert stamp(last) == 0.0
         check_well_formed(last, snake)
-        check_continuous(msgs)
+        check_continuous(msgs[:-1])
+        prev = msgs[-2]  # the hold is a pose of the stream it ends
+        gap = min(np.max(np.abs(evaluate(prev, dt) - pos[0]))
+                  for dt in np.linspace(0.0, HORIZON, 400))
+        assert gap < 5e-3, gap
         count = len(msgs)
         client.spin_for(5 * PERIOD)
         assert len(client.trajs[snake]) == count  # nothing after the freeze

@@ -146,6 +146,9 @@ class Blend:
         return self.start + self.duration
 
     def state(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Before ``start`` a blend from rest holds its start (a gait started ahead)."""
+        if t < self.start and not np.any(self.v0):
+            return self.p0.copy(), np.zeros_like(self.p0)
         return hermite(self.p0, self.v0, self.p1, self.v1, self.duration, t - self.start)
 
 

@@ -52,6 +52,7 @@ from .gait_motion import hermite_peak_velocity
 
 MAX_AHEAD = 10.0  # s a stamp may lie ahead of the driver's clock
 MAX_POINTS = 10_000  # points in one trajectory (100 s at 100 Hz)
+CATCH_UP = 0.05  # s a late trajectory may take to join its own curve, at the velocity limits
 CLOCKS_APART = 1.0e6  # s: a stamp this far from the clock is of another clock (sim vs wall)
 
 
@@ -68,6 +69,7 @@ class Trajectory:
     start: float  # absolute start time, s (``now`` for one that started before it)
     late: float = 0.0  # s its stamp lay before the clock when it arrived (its part skipped)
     skipped: int = 0  # points of the message before now, dropped
+    joined: np.ndarray | None = None  # where its own curve is at ``start`` (when skipped)
 
     @property
     def end(self) -> float:
@@ -175,9 +177,14 @@ def parse_trajectory(
     # started before now: the points before now are skipped, times re-based on now
     first = int(np.searchsorted(start + t, now, side="left"))  # first point at or after now
     rest = slice(first, None)
+    joined = None
+    if first > 0:  # its own curve at now, on the segment from the last point past
+        seg = Trajectory(joints, t[first - 1:first + 1] - t[first - 1], pos[first - 1:first + 1],
+                         None if vel is None else vel[first - 1:first + 1], 0.0)
+        joined = _interpolate(seg, pos[first - 1], now - start - t[first - 1])
     return Trajectory(joints, (start + t[rest]) - now, pos[rest],
                       None if vel is None else vel[rest], float(now),
-                      late=float(now - start), skipped=first)
+                      late=float(now - start), skipped=first, joined=joined)
 
 
 def _clocks_hint(stamp: float, now: float) -> str:
@@ -256,22 +263,31 @@ class TrajectoryFollower:
             hold = _evaluate(hold, active, seed, q.start)
             active, seed = q, hold[list(q.joints)].copy()
         p0 = _evaluate(hold, active, seed, traj.start)[list(traj.joints)]
-        p1, t1 = traj.positions[0], float(traj.times[0])
-        if traj.velocities is None:
-            need = np.abs(p1 - p0) / t1 if t1 > 0 else np.where(p1 == p0, 0.0, math.inf)
-        else:
-            need = hermite_peak_velocity(p0, np.zeros_like(p0), p1, traj.velocities[0], t1) \
-                if t1 > 0 else np.where(p1 == p0, 0.0, math.inf)
         vmax = self._vmax[list(traj.joints)]
+        if traj.joined is not None:
+            # a stream's next message: the present setpoint lies on (or near) its curve;
+            # what counts is how far it is from where the curve is now, not how soon the
+            # next point comes (a few ms after now, on a stream a little late)
+            need = np.abs(traj.joined - p0) / CATCH_UP
+            what = (f"where it would be now lies {{gap:.3g}} rad from the present setpoint: "
+                    f"joining it within {CATCH_UP:g} s")
+        else:  # no point past: the move into its first point, on what is left of its time
+            p1, t1 = traj.positions[0], float(traj.times[0])
+            if traj.velocities is None:
+                need = np.abs(p1 - p0) / t1 if t1 > 0 else np.where(p1 == p0, 0.0, math.inf)
+            else:
+                need = hermite_peak_velocity(p0, np.zeros_like(p0), p1, traj.velocities[0],
+                                             t1) if t1 > 0 else np.where(p1 == p0, 0.0, math.inf)
+            what = f"reaching its first point in {t1:.3f} s from the present setpoint"
         over = np.nonzero(need > vmax)[0]
         if over.size:
             j = int(over[np.argmax(need[over] / vmax[over])])
             joint = traj.joints[j]
             name = self._names[joint] if self._names else f"joint {joint}"
+            gap = float(abs(traj.joined[j] - p0[j])) if traj.joined is not None else 0.0
             raise TrajectoryError(
-                f"it started {traj.late:.3f} s before the driver's clock: its first "
-                f"{traj.skipped} point(s) are past, and reaching the next one in "
-                f"{t1:.3f} s from the present setpoint needs {need[j]:.3g} rad/s on {name}, "
+                f"it started {traj.late:.3f} s before the driver's clock ({traj.skipped} "
+                f"point(s) past); {what.format(gap=gap)} needs {need[j]:.3g} rad/s on {name}, "
                 f"more than its limit {vmax[j]:.3g} rad/s; stamp it now (or 0: start at once)")
 
     def sample(self, now: float) -> np.ndarray:
