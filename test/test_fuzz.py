@@ -27,8 +27,9 @@ and checks, from what the nodes publish:
   watchdogs (a stall on both clocks) never fired;
 - every service call gets an answer;
 - ``/mode_state`` stays truthful: every message names both snakes with known modes, and
-  once the calls stop and no transition runs, a snake said to be a biped stands and one
-  said to be a snake lies (ground truth of its centre link).
+  once the calls stop and no transition runs, a snake said to be a biped stands (ground
+  truth of its centre link; in snake mode random trajectories may arch a snake up, which
+  makes it no biped).
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ SPEED_TOL = 1.25
 MODES = {"snake", "biped", "quadruped", "transition", "fault"}
 GAITS = ["linear_progression", "lateral_undulation", "sidewinding", "rolling", "biped_walk",
          "quadruped_creep", "stop", ""]
-STANDING_Z = 0.06  # m: the centre link of a standing biped is well above this, a lying one below
+STANDING_Z = 0.06  # m: the centre link of a standing biped is well above this (lying: 0.02)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 DEEP = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -328,13 +329,10 @@ def test_ten_thousand_random_and_malformed_inputs(suite):
         return st is not None and not st.transition and "transition" not in st.modes
     ros.spin_until(settled, 120.0, "no transition running", procs)
 
-    def truthful():
+    def truthful():  # a biped stands (in snake mode any pose goes: an arch is no biped)
         st = mode_state.last
-        for snake, mode in zip(st.snakes, st.modes):
-            z = truth[snake].last.pose.position.z
-            if (mode == "biped") != (z > STANDING_Z) and mode in ("biped", "snake"):
-                return False
-        return True
+        return all(truth[snake].last.pose.position.z > STANDING_Z
+                   for snake, mode in zip(st.snakes, st.modes) if mode == "biped")
     ros.spin_until(lambda: all(i.last is not None for i in truth.values()), 10.0,
                    "ground truth", procs)
     try:
