@@ -302,7 +302,7 @@ def test_a_late_trajectory_skips_its_past_and_moves_from_the_present_setpoint():
     f.sample(10.0)
     tr = parse(j(1), times.tolist(), ramp, start=8.98, now=10.0)
     assert tr.skipped == 20 and tr.late == pytest.approx(1.02)
-    assert tr.start == 10.0 and tr.times[0] == pytest.approx(0.03)
+    assert tr.start == 10.0 and tr.times[0] == pytest.approx(-0.02)  # the last point past
     with pytest.raises(TrajectoryError, match=r"where it would be now lies 0\.408 rad from the "
                                               r"present setpoint: joining it within 0\.05 s "
                                               r"needs 8\.16 rad/s on snake_a_joint_1, more than "
@@ -340,9 +340,7 @@ def test_a_stream_a_little_late_is_taken_however_soon_its_next_point_comes():
         now = stamp + (float(rng.uniform(0.001, 0.3)) if k else 0.0)  # the first on time
         while t < now:
             cur = f.sample(t)[2]
-            # at most 1.5x the curve's speed: the move into a message's first point is a
-            # Hermite from rest (the takeover's rule for every message, late or not)
-            assert abs(cur - prev) <= 1.5 * amp * w * 0.01 + 1e-3
+            assert abs(cur - prev) <= amp * w * 0.01 + 1e-3  # at most the curve's speed
             prev, t = cur, t + 0.01
         f.set(parse(j(2), times.tolist(), pos, vel, start=stamp, now=t))
     assert f.sample(t)[2] == pytest.approx(amp * math.sin(w * t), abs=0.02)
@@ -352,7 +350,7 @@ def test_a_late_trajectory_far_from_its_curve_is_refused_by_the_hermite_curve():
     f = follower()  # joint 2 held at 0
     # Hermite 0 -> 0.2 over 0.5 s arriving at 6 rad/s: at 0.1 s past point 0 it lies below 0
     tr = parse(j(2), [0.5, 1.0], [[0.0], [0.2]], [[0.0], [6.0]], start=9.4, now=10.0)
-    assert tr.skipped == 1 and tr.times[0] == pytest.approx(0.4)
+    assert tr.skipped == 1 and tr.times[0] == pytest.approx(-0.1)
     assert tr.joined[0] == pytest.approx(0.104 * 0.2 - 0.032 * 0.5 * 6.0)
     f.set(tr)  # 0.075 rad from the setpoint: joined in 0.05 s at 1.5 rad/s
     tr = parse(j(2), [0.5, 1.0], [[1.5], [1.8]], start=9.4, now=10.0)
@@ -364,8 +362,8 @@ def test_the_catch_up_is_judged_from_the_setpoint_a_queued_trajectory_leaves():
     f = follower()
     f.set(parse(j(0), [0.1], [[1.0]], start=5.0, now=4.0))  # queued: joint 0 at 1 by 5.1
     late = parse(j(0), [0.1, 2.0], [[0.0], [1.0]], start=4.5, now=6.0)
-    f.set(late)  # from 1.0 (the queued one's end) into 1.0: nothing to catch up
-    assert f.sample(6.0)[0] == pytest.approx(1.0)
+    f.set(late)  # its curve at 6.0 (0.74) lies 0.26 rad from 1.0 (the queued one's end)
+    assert f.sample(6.0)[0] == pytest.approx(1.4 / 1.9)  # sampled on its own curve
     f2 = follower()
     f2.set(parse(j(0), [0.1], [[1.0]], start=5.0, now=4.0))
     with pytest.raises(TrajectoryError, match="snake_a_joint_0"):

@@ -24,15 +24,17 @@ joint_trajectory_controller does, with two differences named below):
 - it starts more than ``max_ahead`` (default :data:`MAX_AHEAD`, 10 s) after now: refused
   (JTC queues it, in silence). A wall-clock stamp sent to a driver on sim time lies about
   1.7e9 s ahead; the reason says so;
-- it started before now and ends after: the part before now is skipped. The trajectory
-  takes over at ``now`` from the setpoint held then, moves from it into the first point
-  whose time is not yet past, at that point's own time, and goes on from there (JTC does
-  the same when now lies before its first point; when now lies later, JTC samples the
-  trajectory at now, i.e. jumps to where the trajectory would be: here that jump is
-  never made). The move from the held setpoint into that point is the one segment whose
-  start the sender did not give: :meth:`TrajectoryFollower.set` refuses the trajectory
-  when it would need more than the joints' velocity limits (a stamp seconds old on a
-  trajectory of many points would otherwise jump at the servos' full speed).
+- it started before now and ends after, with points already past: it is sampled on its
+  own curve from ``now`` on, as JTC does (the points before the last one past are
+  dropped), when the setpoint held then lies within what the joints' velocity limits
+  cover in :data:`CATCH_UP` (50 ms) of where that curve is at now; else
+  :meth:`TrajectoryFollower.set` refuses it (a 4 s trajectory stamped 1 s ago would
+  otherwise jump at the servos' full speed). A stream a little late (a gait node's,
+  stamped with its own now, its messages on one curve) is taken seamlessly, however soon
+  its next point comes;
+- it started before now with no point past: it takes over at ``now`` from the setpoint
+  held then into its first point, refused when that move needs more than the velocity
+  limits in the time left.
 
 Sizes are checked first and in linear time (more joint names than the driver has, more
 than ``max_points`` points, rows of the wrong length), and a refusal never echoes
@@ -174,9 +176,10 @@ def parse_trajectory(
             f"it ends in the past: stamp {start:.3f} s + {t[-1]:.3f} s ends {now - end:.3f} s "
             f"before the driver's clock ({now:.3f} s)"
             + (_clocks_hint(start, now) or "; stamp it now (or 0: start at once)"))
-    # started before now: the points before now are skipped, times re-based on now
+    # started before now: the points before the last one past are dropped, times re-based
+    # on now (that point's is negative: the trajectory is sampled on its own curve at now)
     first = int(np.searchsorted(start + t, now, side="left"))  # first point at or after now
-    rest = slice(first, None)
+    rest = slice(max(first - 1, 0), None)
     joined = None
     if first > 0:  # its own curve at now, on the segment from the last point past
         seg = Trajectory(joints, t[first - 1:first + 1] - t[first - 1], pos[first - 1:first + 1],
@@ -318,7 +321,7 @@ def _interpolate(tr: Trajectory, seed: np.ndarray, t: float) -> np.ndarray:
     times, pos = tr.times, tr.positions
     if t >= times[-1]:
         return pos[-1].copy()
-    if t <= 0.0:
+    if t <= 0.0 and times[0] >= 0.0:  # (a late one's first point lies before 0: see there)
         return seed.copy()
     i = int(np.searchsorted(times, t, side="right"))  # segment ends at point i
     t0 = 0.0 if i == 0 else times[i - 1]
