@@ -2,6 +2,7 @@
 #
 #   make setup   create .venv, install the pinned packages, colcon build
 #   make test    setup, then ruff and pytest
+#   make fuzz    setup, then the fuzz test against a running bringup (about 2 min)
 #   make demo    setup, then python -m requbis_ros.demo  (ARGS="..." passes arguments)
 #   make bench   setup, then python -m requbis_ros.bench (ARGS="..." passes arguments)
 #   make clean   remove build products (build/ install/ log/ caches); distclean also .venv
@@ -33,7 +34,7 @@ mkdir -p "$$ROS_LOG_DIR"
 endef
 export TEST_ROS_DOMAIN_ID
 
-.PHONY: system-deps setup build test lint demo bench clean distclean constraints
+.PHONY: system-deps setup build test lint fuzz demo bench clean distclean constraints
 
 setup: build
 
@@ -60,6 +61,10 @@ test: setup lint
 	$(ENV) && $(ROS_TEST_ENV) && \
 	  echo "ROS_DOMAIN_ID=$$ROS_DOMAIN_ID" && \
 	  python -m pytest $(PYTEST_ARGS)
+
+# the fuzz test (test/test_fuzz.py, about 2 min; not in make test), e.g. FUZZ_SEED=7 make fuzz
+fuzz: setup
+	$(ENV) && $(ROS_TEST_ENV) && python -m pytest -m fuzz $(PYTEST_ARGS)
 
 demo: setup
 	$(ENV) && python -m requbis_ros.demo $(ARGS)

@@ -1,5 +1,8 @@
 """Fuzz: 10 000 random and malformed trajectories and service calls against a running suite.
 
+Not in ``make test`` (about 2 min, and the suite's 15 min budget is nearly spent):
+``make fuzz`` runs it.
+
 ``bringup`` starts the whole simulated suite (sim in lockstep at real time, both drivers,
 the gait node, the mode manager). A seeded generator (``FUZZ_SEED``, default below; the
 seed is in the failure message) sends, in one run:
@@ -244,6 +247,7 @@ def suite(tmp_path):
             proc.stop(timeout=20.0)
 
 
+@pytest.mark.fuzz
 @pytest.mark.timeout(900)
 def test_ten_thousand_random_and_malformed_inputs(suite):
     proc, ros = suite
@@ -257,7 +261,10 @@ def test_ten_thousand_random_and_malformed_inputs(suite):
     diagnostics = ros.subscribe("/diagnostics", DiagnosticArray, DEEP)
     pubs = {s: node.create_publisher(JointTrajectory, f"/{s}/joint_trajectory", 1000)
             for s in SNAKES}
-    clients = {name: node.create_client(t, name) for name, t in (
+    # deep reply readers: a Fast DDS reply reader keeps every client's replies of that
+    # service, the mode manager's calls of /set_gait too (docs/HOSTILE.md, case 8)
+    clients = {name: node.create_client(t, name, qos_profile=QoSProfile(depth=100))
+               for name, t in (
         ("/set_mode", SetMode), ("/set_gait", SetGait),
         ("/snake_a/set_attachment", SetAttachment), ("/snake_b/set_attachment", SetAttachment))}
 
