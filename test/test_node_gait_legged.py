@@ -85,6 +85,9 @@ def robot(tmp_path_factory):
     r = Robot()
     try:
         r.ros.spin_until(r.cli.service_is_ready, 30, "/set_gait", procs=[proc])
+        for pub in r.js.values():  # the node hears the joint states (discovery can lag)
+            r.ros.wait_for_subscribers(pub, timeout=30, procs=[proc])
+        r.settle()
         r.ros.spin_until(lambda: all(r.gait[s] == "stop" for s in SNAKES), 10, "latched stop")
         yield r
     finally:

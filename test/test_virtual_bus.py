@@ -488,7 +488,12 @@ def test_silent_servo(bus, client):
     assert bus.register(3, "goal_position") == 700
 
 
-def test_corrupt_replies(bus, client):
+def test_corrupt_replies(bus, client, monkeypatch):
+    # a truncated reply is corrupt only if its bytes arrive before the SDK's packet timeout
+    # (2 x its 16 ms latency timer + 2 ms): this in-process emulator's thread can be later
+    # than that on a busy machine, and the SDK then says timeout (seen once)
+    import dynamixel_sdk.port_handler as ph
+    monkeypatch.setattr(ph, "LATENCY_TIMER", 100)
     port, pk = client
     bus.corrupt_next(1, dxl_id=2)
     assert pk.read2ByteTxRx(port, 1, 36)[1] == COMM_SUCCESS  # another ID: untouched
