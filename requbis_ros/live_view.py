@@ -28,7 +28,6 @@ import threading
 import time
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -36,7 +35,7 @@ from rclpy.signals import SignalHandlerOptions
 from requbis_ros import msgdefs
 from requbis_ros.core import tf_frames
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.nodes import as_number
+from requbis_ros.nodes import declare_parameter
 from requbis_ros.topic_tap import DESCRIPTION_TOPIC, STRING_TYPE, TF_STATIC_TOPIC, TF_TOPIC, \
     TfSynth, TopicTap, batch_scheduling
 
@@ -66,9 +65,7 @@ class LiveViewNode(Node):
         super().__init__("live_view", start_parameter_services=False, **kwargs)
 
         def declare(name, default, text, number=False):
-            desc = ParameterDescriptor(description=text, dynamic_typing=number)
-            value = self.declare_parameter(name, default, desc).value
-            return as_number(name, value) if number else value
+            return declare_parameter(self, name, default, text, number)
 
         self.host = str(declare("host", "127.0.0.1", "address to serve on"))
         port = declare("port", 8765, "WebSocket port", True)

@@ -38,7 +38,6 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -46,7 +45,7 @@ from rclpy.signals import SignalHandlerOptions
 from requbis_ros import bag, msgdefs
 from requbis_ros.core import tf_frames
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.nodes import as_number
+from requbis_ros.nodes import declare_parameter
 from requbis_ros.topic_tap import (
     DESCRIPTION_TOPIC,
     LATCHED_QOS,
@@ -70,9 +69,7 @@ class RecorderNode(Node):
         super().__init__("recorder", start_parameter_services=False, **kwargs)
 
         def declare(name, default, text, number=False):
-            desc = ParameterDescriptor(description=text, dynamic_typing=number)
-            value = self.declare_parameter(name, default, desc).value
-            return as_number(name, value) if number else value
+            return declare_parameter(self, name, default, text, number)
 
         directory = str(declare("dir", "", "bag directory (created; must not hold a bag)"))
         name = str(declare("name", "run", "bag file name without .mcap"))
