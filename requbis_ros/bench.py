@@ -369,9 +369,12 @@ def bench_realtime(seconds: float, samples: int) -> dict:
 def gait_run(name: str, cycles: float, rtf: float, period: float, busy: int = 0
              ) -> tuple[float, float]:
     """(body lengths per cycle, |heading change| deg per cycle) of snake_a's gait."""
-    # lateral undulation needs anisotropic friction on flat ground (README, Simulation)
-    sim_params = {"anisotropic_friction": "[0.1,1.0,1.0]"} if name == "lateral_undulation" \
-        else {}
+    # lateral undulation needs anisotropic friction on flat ground (README, Simulation);
+    # snake_b lies 3 m away: rolling and sidewinding move snake_a sideways, into snake_b at
+    # its default spawn 0.3 m beside it within a cycle or two (then they measured the crash)
+    sim_params = {"snake_b.spawn": "[-0.225,3.0,0.02,0.0]"}
+    if name == "lateral_undulation":
+        sim_params["anisotropic_friction"] = "[0.1,1.0,1.0]"
     with busy_processes(busy), Stack(rtf=rtf, sim_params=sim_params) as stack:
         c = Client("bench_gait", stack)
         try:
