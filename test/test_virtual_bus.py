@@ -489,11 +489,13 @@ def test_silent_servo(bus, client):
 
 
 def test_corrupt_replies(bus, client, monkeypatch):
-    # a truncated reply is corrupt only if its bytes arrive before the SDK's packet timeout
-    # (2 x its 16 ms latency timer + 2 ms): this in-process emulator's thread can be later
-    # than that on a busy machine, and the SDK then says timeout (seen once)
+    # A corrupt reply is reported as corrupt only if its bytes arrive before the SDK's packet
+    # timeout (2 x its latency timer + 2 ms, 34 ms by default); this in-process emulator's
+    # thread can be later than that on a busy machine, and the SDK then says timeout (seen
+    # with the timer at 16 ms and, 4 times in 40 reads in one CI run, at 100 ms). A 1 s
+    # timer (2 s timeout) leaves a timeout only where no reply was sent ("drop").
     import dynamixel_sdk.port_handler as ph
-    monkeypatch.setattr(ph, "LATENCY_TIMER", 100)
+    monkeypatch.setattr(ph, "LATENCY_TIMER", 1000)
     port, pk = client
     bus.corrupt_next(1, dxl_id=2)
     assert pk.read2ByteTxRx(port, 1, 36)[1] == COMM_SUCCESS  # another ID: untouched
@@ -505,10 +507,13 @@ def test_corrupt_replies(bus, client, monkeypatch):
     assert pk.read2ByteTxRx(port, 2, 36) == (512, COMM_SUCCESS, 0)
     bus.corrupt_next(1, mode="drop")
     assert pk.read2ByteTxRx(port, 2, 36)[1] == COMM_RX_TIMEOUT
+    corrupted = bus.stats["corrupted"]
     bus.set_corruption_rate(0.5, mode="checksum", seed=1)
     results = [pk.read2ByteTxRx(port, 1 + k % 7, 36)[1] for k in range(40)]
     bad = results.count(COMM_RX_CORRUPT)
-    assert 8 <= bad <= 32 and bad + results.count(COMM_SUCCESS) == 40
+    why = f"results {results}, bus stats {bus.stats}, timing {bus.timing_stats()}"
+    assert bad == bus.stats["corrupted"] - corrupted, why  # each corrupted reply seen so
+    assert 8 <= bad <= 32 and bad + results.count(COMM_SUCCESS) == 40, why
     bus.set_corruption_rate(0.0)
     assert all(pk.read2ByteTxRx(port, i, 36)[1] == COMM_SUCCESS for i in range(1, 8))
 
