@@ -1,0 +1,64 @@
+"""The drive in DIRECT PyBullet worlds (no ROS), judged by ground truth: each mode moves
+the way linear.x / linear.y say and turns the way angular.z says (REP 103: positive is
+counter-clockwise seen from above), and its odometry follows. Short runs (a few gait
+cycles or one stride each); the longer measurements are in requbis_ros.bench_drive."""
+
+import math
+
+import pybullet as p
+import pytest
+
+from requbis_ros.core import drive as dv
+from requbis_ros.core import odometry as odo
+from requbis_sim import snake_runner as sr
+
+D = math.radians
+
+
+@pytest.fixture
+def client():
+    c = p.connect(p.DIRECT)
+    try:
+        yield c
+    finally:
+        p.disconnect(c)
+
+
+@pytest.fixture(scope="module")
+def snake_drive():
+    return dv.SnakeDrive()
+
+
+def _course(client, drive, twist, seconds):
+    c = sr.drive_course(client, drive, [(seconds, twist)])
+    plan = c.plans[0][2]
+    assert not plan.refused, plan.refused
+    return c, plan
+
+
+@pytest.mark.parametrize("vx, wz", [(0.03, D(6)), (-0.03, D(-3))])
+def test_snake_crawl_moves_and_turns_as_commanded(client, snake_drive, vx, wz):
+    c, plan = _course(client, snake_drive, dv.Twist(vx, 0.0, wz), 10.0)
+    assert plan.limits == () or all(lm.axis == "linear.y" for lm in plan.limits)
+    # after the start blend and the first cycle, over whole cycles
+    t0 = c.times[-1] - 2 / plan.cycles_per_second
+    d = c.between(t0, c.times[-1])
+    dt = c.times[-1] - t0
+    v, w = odo.se2_log(d)[0] / dt, d[2] / dt
+    assert math.copysign(1, v) == math.copysign(1, vx) and math.copysign(1, w) == \
+        math.copysign(1, wz), (v, w)
+    assert v / vx == pytest.approx(1.0, abs=0.2)
+    assert w / wz == pytest.approx(1.0, abs=0.25)
+    assert max(c.tilts) < D(60), "the snake stays upright"
+    err, yaw_err = c.final_error()
+    assert err < 0.25 * c.distance() + 0.01
+    assert abs(math.degrees(yaw_err)) < 10
+
+
+def test_snake_roll_moves_sideways_left(client, snake_drive):
+    c, plan = _course(client, snake_drive, dv.Twist(0.0, 0.04, 0.0), 8.0)
+    assert plan.gait == "roll"
+    d = c.between(c.times[0], c.times[-1])
+    assert d[1] > 0.15 and abs(d[1]) > 3 * abs(d[0]), d
+    err, _ = c.final_error()
+    assert err < 0.25 * c.distance() + 0.01
