@@ -62,3 +62,22 @@ def test_snake_roll_moves_sideways_left(client, snake_drive):
     assert d[1] > 0.15 and abs(d[1]) > 3 * abs(d[0]), d
     err, _ = c.final_error()
     assert err < 0.25 * c.distance() + 0.01
+
+
+def test_quadruped_arc_stride_goes_forward_and_left(client):
+    from requbis_ros.core import quad_drive as qdr
+    from requbis_ros.core import quad_turn as qt
+    from requbis_sim import drive_world as dw
+
+    plan = qdr.QuadDrive().plan(dv.Twist(0.004, 0.0, D(0.5)))
+    assert plan.motion[0] > 0.05 and plan.motion[2] > D(5), plan.motion
+    seq, rep = qt.turn_cycle(plan.motion, check=False, order=plan.order)
+    w = dw.quadruped_ready(client)
+    r = dw.play_quad(w, [seq])
+    assert not r.fell, r.fall_reason
+    d = odo.relative(r.truth[0], r.truth[-1])
+    assert d[0] == pytest.approx(plan.motion[0], rel=0.2)
+    assert d[2] == pytest.approx(plan.motion[2], rel=0.2)  # counter-clockwise, as wz > 0
+    err, yaw_err = r.final_error()
+    assert err < 0.1 * math.hypot(d[0], d[1]), (err, d)  # the leg odometry, posts rolling
+    assert abs(yaw_err) < D(2)

@@ -132,55 +132,74 @@ def fit_planar(local: np.ndarray, world: np.ndarray) -> tuple[float, np.ndarray]
 class LegOdometry:
     """Leg odometry of a legged agent (module doc).
 
-    ``feet(q) -> {foot: (x, y, z) in the base frame}`` gives the foot contact points from
-    the measured joint angles (``q`` as the caller keeps it, e.g. {snake: angles});
-    ``yaw_of(q, planted)`` optionally gives the base's yaw relative to a planted foot's
-    frame when a single foot stands (a flat foot fixes the yaw; a point foot does not),
-    as (foot, yaw of the base in that foot's frame).
+    ``feet(q) -> {foot: (x, y, z) in the base frame}`` gives the feet's contact points from
+    the measured joint angles (``q`` as the caller keeps it, e.g. {snake: angles}).
+    ``foot_yaw(q) -> {foot: yaw of the foot's frame in the base frame}`` (optional) lets a
+    single standing flat foot carry the yaw. ``rolling(q) -> {foot: (direction (2,) in the
+    base frame, angle rad, radius m)}`` (optional) models a rounded foot that rolls without
+    slipping: its contact point moves along the ground by radius x the change of the
+    angle since it landed, along the direction (the quadruped's foot posts).
 
     :meth:`update` each tick with the measured joint angles and the names of the feet on
-    the ground. With two or more planted feet the base pose is the least-squares rigid
-    motion keeping them where they were put down; with one, the position follows that
-    foot and the yaw follows the foot's frame (``foot_yaw``) or stays."""
+    the ground. With two or more standing feet the base pose is the least-squares rigid
+    motion keeping them where they were put down (moved by their rolling); with one, the
+    position follows that foot and the yaw follows its frame (``foot_yaw``) or stays."""
 
-    def __init__(self, feet, pose=(0.0, 0.0, 0.0), foot_yaw=None):
+    def __init__(self, feet, pose=(0.0, 0.0, 0.0), foot_yaw=None, rolling=None):
         self._feet = feet
         self._foot_yaw = foot_yaw
+        self._rolling = rolling
         self.pose = np.asarray(pose, dtype=float).copy()
-        self.world: dict[str, np.ndarray] = {}  # planted foot -> its world (x, y)
-        self.world_yaw: dict[str, float] = {}  # planted foot -> its frame's world yaw
+        self.world: dict[str, np.ndarray] = {}  # standing foot -> world (x, y) at landing
+        self.world_yaw: dict[str, float] = {}  # standing foot -> its frame's world yaw
+        self._roll0: dict[str, tuple] = {}  # standing foot -> (world direction, angle, r)
         self.distance = 0.0
         self._last = self.pose.copy()
 
-    def _to_world(self, pose, pts: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        r = np.array([[c, -s], [s, c]])
-        return {k: r @ np.asarray(v, float)[:2] + pose[:2] for k, v in pts.items()}
+    def _rot(self, yaw: float) -> np.ndarray:
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.array([[c, -s], [s, c]])
+
+    def _where(self, f: str, rolls: Mapping) -> np.ndarray:
+        """Where standing foot f's contact is now: where it landed, rolled since."""
+        if f not in self._roll0 or f not in rolls:
+            return self.world[f]
+        d, a0, r = self._roll0[f]
+        return self.world[f] + r * (rolls[f][1] - a0) * d
 
     def update(self, q, planted: Sequence[str]) -> np.ndarray:
         pts = self._feet(q)
         planted = [f for f in planted if f in pts]
         kept = [f for f in planted if f in self.world]
         yaws = self._foot_yaw(q) if self._foot_yaw is not None else {}
+        rolls = self._rolling(q) if self._rolling is not None else {}
         if len(kept) >= 2:
             yaw, t = fit_planar(np.array([pts[f] for f in kept]),
-                                np.array([self.world[f] for f in kept]))
+                                np.array([self._where(f, rolls) for f in kept]))
             self.pose = np.array([t[0], t[1], self.pose[2] + wrap(yaw - self.pose[2])])
         elif len(kept) == 1:
             f = kept[0]
             yaw = self.pose[2]
             if f in yaws and f in self.world_yaw:
-                yaw = self.world_yaw[f] - yaws[f]  # foot's world yaw minus its yaw in base
+                yaw = self.world_yaw[f] - yaws[f]  # the foot's world yaw minus its yaw in base
                 yaw = self.pose[2] + wrap(yaw - self.pose[2])
-            c, s = math.cos(yaw), math.sin(yaw)
-            r = np.array([[c, -s], [s, c]])
-            xy = self.world[f] - r @ np.asarray(pts[f], float)[:2]
+            xy = self._where(f, rolls) - self._rot(yaw) @ np.asarray(pts[f], float)[:2]
             self.pose = np.array([xy[0], xy[1], yaw])
         # feet that lifted are forgotten; feet that landed are put where they are now
-        w = self._to_world(self.pose, pts)
-        self.world = {f: (self.world[f] if f in self.world else w[f]) for f in planted}
-        self.world_yaw = {f: (self.world_yaw[f] if f in self.world_yaw else
-                              self.pose[2] + yaws[f]) for f in planted if f in yaws}
+        r = self._rot(self.pose[2])
+        for f in [f for f in self.world if f not in planted]:
+            self.world.pop(f)
+            self.world_yaw.pop(f, None)
+            self._roll0.pop(f, None)
+        for f in planted:
+            if f in self.world:
+                continue
+            self.world[f] = r @ np.asarray(pts[f], float)[:2] + self.pose[:2]
+            if f in yaws:
+                self.world_yaw[f] = self.pose[2] + yaws[f]
+            if f in rolls:
+                d, a, rad = rolls[f]
+                self._roll0[f] = (r @ np.asarray(d, float), float(a), float(rad))
         self.distance += float(np.hypot(*(self.pose[:2] - self._last[:2])))
         self._last = self.pose.copy()
         return self.pose.copy()
@@ -221,10 +240,100 @@ def quad_feet(q) -> dict[str, np.ndarray]:
     return {leg: qd.foot_contact(q[lg.snake], leg) - off for leg, lg in qd.LEGS.items()}
 
 
-class QuadOdometry(LegOdometry):
-    """Leg odometry of the joined quadruped's base (:func:`quad_feet`): ``update(q,
-    planted)`` with q = {snake: measured joint angles} and the standing legs
-    (:func:`quad_planted` of the gait's stances)."""
+def quad_rolling(q) -> dict[str, tuple]:
+    """Per leg, how its rounded foot post rolls (:class:`LegOdometry`'s ``rolling``): the
+    post is a cylinder of radius quadruped.POST_R across the foot (axis = the foot link's
+    y); rolling by an angle a about its axis moves the contact by POST_R x a along
+    axis x z on the ground."""
+    from . import quadruped as qd
 
-    def __init__(self, pose=(0.0, 0.0, 0.0)):
-        super().__init__(quad_feet, pose)
+    out = {}
+    for leg, lg in qd.LEGS.items():
+        rel = m.link_frames(np.asarray(q[lg.snake], float))
+        centre = np.eye(4) if lg.snake == qd.SNAKE_A else qd.B_IN_A
+        f = centre @ np.linalg.inv(rel[m.CENTRE_LINK]) @ rel[lg.foot]
+        a = f[:3, 1] / np.linalg.norm(f[:3, 1])
+        u = np.cross(a, [0.0, 0.0, 1.0])
+        x = f[:3, 0]
+        out[leg] = (u[:2] / max(np.linalg.norm(u[:2]), 1e-9),
+                    math.atan2(-float(x[2]), float(x @ u)), qd.POST_R)
+    return out
+
+
+class QuadOdometry(LegOdometry):
+    """Leg odometry of the joined quadruped's base (:func:`quad_feet`, the posts rolling
+    as :func:`quad_rolling` says): ``update(q, planted)`` with q = {snake: measured joint
+    angles} and the standing legs (:func:`quad_planted` of the gait's stances).
+    ``rolling=False`` treats the contacts as fixed points (for comparison)."""
+
+    def __init__(self, pose=(0.0, 0.0, 0.0), rolling: bool = True):
+        super().__init__(quad_feet, pose, rolling=quad_rolling if rolling else None)
+
+
+FOOT_CENTRE = m.TERMINAL_LINK / 2.0  # m from the ankle along the foot's x, to its middle
+
+
+def _biped_feet_planar(q) -> np.ndarray:
+    """Foot B's planar pose (x, y, yaw) in foot A's ground frame (foot A's link frame
+    turned half round x: z up; the standing feet's link z axes point down)."""
+    rel = m.link_frames(np.asarray(q, float))[m.N_LINKS - 1]
+    return np.array([rel[0, 3], -rel[1, 3], -math.atan2(rel[1, 0], rel[0, 0])])
+
+
+def biped_base(foot_a, foot_b) -> np.ndarray:
+    """The biped's base (x, y, yaw) from its feet's planar poses (link frames' origins =
+    the ankles, yaw of their x axes): the middle of the feet's centres, y from foot A's
+    centre towards foot B's (REP 103 left; the sidestep walks that way), x forward."""
+    ca = compose(foot_a, (-FOOT_CENTRE, 0.0, 0.0))[:2]
+    cb = compose(foot_b, (FOOT_CENTRE, 0.0, 0.0))[:2]
+    y = cb - ca
+    mid = (ca + cb) / 2
+    return np.array([mid[0], mid[1], math.atan2(y[1], y[0]) - math.pi / 2])
+
+
+class BipedOdometry:
+    """Leg odometry of a biped (module doc): the pose of the *anchor* foot (the one
+    standing, or of two standing the one that landed last) is known in ``odom``; the other
+    foot's from the joint angles (forward kinematics); the base (:func:`biped_base`)
+    from both. ``update(q, stance)`` with the plan's stance (``foot_a``, ``foot_b`` or
+    ``both_feet``). The turn in place lets an unloading foot pivot in double support
+    (:mod:`biped_turn`): anchoring on the foot that landed last follows the one that does
+    not."""
+
+    def __init__(self, q0, base=(0.0, 0.0, 0.0)):
+        rel = _biped_feet_planar(q0)
+        base0 = biped_base(np.zeros(3), rel)  # the base with foot A at the origin
+        # foot A's pose that puts the base at ``base``
+        self.anchor = "a"
+        self.anchor_pose = compose(np.asarray(base, float), relative(base0, np.zeros(3)))
+        self.pose = np.asarray(base, float).copy()
+        self._last_single: str | None = None
+
+    def feet(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """World planar poses of foot A and foot B now."""
+        rel = _biped_feet_planar(q)
+        if self.anchor == "a":
+            return self.anchor_pose, compose(self.anchor_pose, rel)
+        inv = relative(rel, np.zeros(3))  # foot A in foot B's ground frame
+        return compose(self.anchor_pose, inv), self.anchor_pose
+
+    def update(self, q, stance: str | None) -> np.ndarray:
+        fa, fb = self.feet(q)
+        # the foot that stands alone is the anchor; in double support the one that stood
+        # alone last (the other has just landed: it is put where it is and becomes the
+        # anchor)
+        if stance == "foot_a" and self.anchor != "a":
+            self.anchor, self.anchor_pose = "a", fa
+        elif stance == "foot_b" and self.anchor != "b":
+            self.anchor, self.anchor_pose = "b", fb
+        elif stance == "both_feet" and self._last_single is not None:
+            landed = "b" if self._last_single == "foot_a" else "a"
+            if self.anchor != landed:
+                self.anchor, self.anchor_pose = landed, (fb if landed == "b" else fa)
+        if stance in ("foot_a", "foot_b"):
+            self._last_single = stance
+        fa, fb = self.feet(q)
+        base = biped_base(fa, fb)
+        base[2] = self.pose[2] + wrap(base[2] - self.pose[2])
+        self.pose = base
+        return self.pose.copy()
