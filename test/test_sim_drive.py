@@ -81,3 +81,21 @@ def test_quadruped_arc_stride_goes_forward_and_left(client):
     err, yaw_err = r.final_error()
     assert err < 0.1 * math.hypot(d[0], d[1]), (err, d)  # the leg odometry, posts rolling
     assert abs(yaw_err) < D(2)
+
+
+def test_biped_turns_counter_clockwise_for_positive_wz(client):
+    from requbis_ros.core import biped_drive as bd
+    from requbis_sim import drive_world as dw
+
+    plan = bd.BipedDrive(check=False).plan(dv.Twist(0.0, 0.0, 0.02))
+    assert plan.gait == "turn"
+    c0 = bd.gait("turn", 1, False)[0]
+    w = dw.biped_ready(client)
+    r = dw.play_biped(w, plan.sequences, c0)
+    assert not r.fell, r.fall_reason
+    d = odo.relative(r.truth[0], r.truth[-1])
+    # the model turns 10 deg a cycle; the world 11.5-12.4 (friction 0.3-0.8: docs/drive.md)
+    assert 8.0 < math.degrees(d[2]) < 14.0, d
+    assert math.hypot(d[0], d[1]) < 0.015
+    err, yaw_err = r.final_error()
+    assert err < 0.01 and abs(math.degrees(yaw_err)) < 4.0

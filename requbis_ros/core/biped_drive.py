@@ -1,0 +1,155 @@
+"""Velocity commands for one biped (no ROS): Twist -> a checked walk cycle and a speed.
+
+The biped's base (:func:`requbis_ros.core.odometry.biped_base`): the middle of its feet,
+y from foot A's middle towards foot B's (along the chain; REP 103 left), x forward
+(across the chain's plane), z up. Three gaits, every one a keyframe cycle from and to
+the sidestep cycle's centre pose (:func:`requbis_ros.core.biped.walk_cycle`'s c0), so
+that one follows another at a cycle's end, each checked on the model
+(:func:`keyframes.check_sequence`) before it is played:
+
+- angular.z: the turn in place (:mod:`requbis_ros.core.biped_turn`), ``TURN_ANGLE`` a
+  cycle, played at speed |wz| / (angle / cycle time) <= 1;
+- linear.y > 0: the sidestep along the chain towards foot B (``biped_walk``,
+  :func:`biped.walk_cycle`): step_length a cycle. linear.y < 0 is refused: the sidestep
+  towards foot A is not planned (the attachment module on link 3 makes the chain
+  asymmetric; biped.py plans foot B's side only);
+- linear.x: the twisting walk: a turn by -angle with foot B swinging first, then by
+  +angle with foot A first (biped_turn's ``first``); each turn's pivot is off the base
+  (the hips' yaw turns a foot about an axis 87 mm from the other ankle), so the pair
+  moves the base forward and leaves its heading. Backwards: the signs swapped. Measured
+  in the world it makes about half the model's progress (docs/drive.md).
+
+The gaits do not compose: of two or three axes the one with the largest share of its
+reach is kept, the others limited to 0 with the reason. The expected velocities are the
+model's (the leg odometry over the planned cycle, no slip).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import biped as bp
+from . import biped_turn as bt
+from . import keyframes as kf
+from . import odometry as odo
+from .drive import Limit, Twist
+
+TURN_ANGLE = math.radians(10.0)  # rad a turn cycle (the world turns 17-21 % more)
+WALK_ANGLE = math.radians(15.0)  # rad of each turn of the twisting walk (10: half the speed)
+
+
+@dataclass(frozen=True)
+class BipedPlan:
+    gait: str  # "turn", "sidestep", "twist_walk" or "stop"
+    sequences: tuple  # keyframe cycles to play in turn, from and to c0
+    speed: float  # in (0, 1]
+    per_cycle: tuple  # (dx, dy, dyaw) of the base over the sequences (the model's)
+    duration: float  # s of the sequences at speed 1
+    expected: Twist
+    limits: tuple = ()
+    refused: str = ""
+
+
+def model_motion(c0, sequences) -> np.ndarray:
+    """(dx, dy, dyaw) of the base over ``sequences`` played from c0 on the model: the
+    biped's leg odometry fed the planned joint angles and stances (no slip)."""
+    o = odo.BipedOdometry(c0)
+    start = np.asarray(c0, float)
+    for seq in sequences:
+        for t in np.arange(0.0, seq.duration + 1e-9, 0.05):
+            q = seq.sample(float(t), start, kf.DEFAULT_SNAKE)
+            o.update(q, stance_between(*odo.seq_stance(seq, float(t), "both_feet")))
+        start = seq.keyframes[-1].q(kf.DEFAULT_SNAKE)
+    d = odo.relative(np.zeros(3), o.pose)
+    d[2] = o.pose[2]
+    return d
+
+
+def stance_between(before, after) -> str:
+    """A single support at either end holds from the lift's start to the landing's end."""
+    for s in (before, after):
+        if s in ("foot_a", "foot_b"):
+            return s
+    return "both_feet"
+
+
+@functools.lru_cache(maxsize=8)
+def gait(name: str, sign: int = 1, check: bool = True):
+    """(c0, sequences, model per-cycle motion, duration) of a biped drive gait; each
+    sequence checked on the model when ``check``."""
+    if name == "turn":
+        c0, seq, _, _ = bt.turn_cycle(bt.TurnParams(angle=sign * TURN_ANGLE), check=check)
+        seqs = (seq,)
+    elif name == "sidestep":
+        c0, seq, _ = bp.walk_cycle()
+        if check:
+            kf.check_sequence(seq, start=c0, start_stance="both_feet")
+        seqs = (seq,)
+    elif name == "twist_walk":
+        c0, s1, _, _ = bt.turn_cycle(bt.TurnParams(angle=-sign * WALK_ANGLE, first="b"),
+                                     check=check)
+        _, s2, _, _ = bt.turn_cycle(bt.TurnParams(angle=sign * WALK_ANGLE, first="a"),
+                                    check=check)
+        seqs = (s1, s2)
+    else:
+        raise ValueError(f"unknown biped gait {name!r}")
+    motion = model_motion(c0, seqs)
+    return c0, seqs, tuple(float(v) for v in motion), float(sum(s.duration for s in seqs))
+
+
+class BipedDrive:
+    """Twist -> :class:`BipedPlan` for one biped (module doc). ``check``: run the model
+    checks of a gait the first time it is planned (seconds; cached)."""
+
+    def __init__(self, check: bool = True):
+        self.check = check
+
+    def _rate(self, name: str, sign: int) -> tuple[np.ndarray, tuple]:
+        c0, seqs, motion, duration = gait(name, sign, self.check)
+        return np.asarray(motion) / duration, (c0, seqs, motion, duration)
+
+    def reach(self, axis: str) -> float:
+        """The largest |velocity| along ``axis`` (the model's, at speed 1)."""
+        name = {"linear.x": "twist_walk", "linear.y": "sidestep", "angular.z": "turn"}[axis]
+        k = {"linear.x": 0, "linear.y": 1, "angular.z": 2}[axis]
+        return abs(float(self._rate(name, 1)[0][k]))
+
+    def plan(self, twist: Twist) -> BipedPlan:
+        if twist.is_zero():
+            return BipedPlan("stop", (), 0.0, (0.0, 0.0, 0.0), math.inf, Twist())
+        want = twist.as_tuple()
+        axes = ("linear.x", "linear.y", "angular.z")
+        shares = [abs(w) / self.reach(a) if abs(w) > 0 else 0.0 for a, w in zip(axes, want)]
+        k = int(np.argmax(shares))
+        limits = []
+        for i, a in enumerate(axes):
+            if i != k and abs(want[i]) > 0:
+                limits.append(Limit(a, want[i], 0.0, (
+                    f"the biped's gaits do not compose: {axes[k]} is kept (the larger "
+                    f"share of its gait's reach, {shares[k]:.0%} against {shares[i]:.0%})")))
+        w = want[k]
+        if k == 1 and w < 0:
+            return BipedPlan("stop", (), 0.0, (0.0, 0.0, 0.0), math.inf, Twist(), refused=(
+                "linear.y < 0 (towards foot A): the sidestep is planned towards foot B "
+                "only (biped.py); send linear.y > 0 or turn round (angular.z)"))
+        name = ("twist_walk", "sidestep", "turn")[k]
+        sign = 1 if w > 0 else -1
+        rate, (c0, seqs, motion, duration) = self._rate(name, sign)
+        speed = abs(w) / abs(rate[k])
+        if speed > 1.0:
+            limits.append(Limit(axes[k], w, float(rate[k]), (
+                f"the {name} gives at most {abs(rate[k]):.4g} at the checked timing "
+                "(speed 1)")))
+            speed = 1.0
+        exp = Twist(*(float(v) * speed for v in rate))
+        for i, a in enumerate(axes):  # what else the gait does (the turn's pivot drift)
+            tol = 0.005 if a == "angular.z" else 2e-4
+            if i != k and abs(exp.as_tuple()[i]) > tol:
+                limits = [lm for lm in limits if lm.axis != a]
+                limits.append(Limit(a, want[i], exp.as_tuple()[i],
+                                    f"the {name} moves this way too (the model's plan)"))
+        return BipedPlan(name, seqs, speed, motion, duration, exp, tuple(limits))
