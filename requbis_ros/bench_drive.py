@@ -1,6 +1,8 @@
 """The drive (issue 11) measured in DIRECT PyBullet worlds (no ROS), by ground truth.
 
     python -m requbis_ros.bench_drive calibrate [--out config/drive.yaml]
+    python -m requbis_ros.bench_drive bench [--only snake quadruped biped] [--runs N]
+    python -m requbis_ros.bench_drive explore
 
 ``calibrate`` measures every snake gait family of :mod:`requbis_ros.core.drive` on a grid
 of speed factors and steering inputs u, in both directions: one snake lying straight, the
@@ -10,12 +12,26 @@ frame at the cycle's start (:func:`requbis_sim.snake_runner.measure_per_cycle`).
 which link_3 rolls or pitches past 60 deg (the crawl falling on its side) is marked
 ``tipped``; the planner keeps u inside the range that never tipped. The nominal world:
 lateral friction 0.5, isotropic (undulation: anisotropic [0.1, 1, 1]), the model's masses.
+
+``bench`` drives each mode through the planners of the core and measures by ground truth
+(figures into ``build/bench/results.json``, merged, and printed; docs/drive.md explains
+them): per mode and axis the velocity achieved at the largest command
+(``drive.<mode>.vx_max_mps``, ``vy_max_mps``, ``wz_max_dps``, signed as commanded, positive
+commands), the ratio achieved / commanded at half of it (``drive.<mode>.<axis>_half_ratio``),
+the turning radius at full turn and half speed (``drive.<mode>.radius_m``), and the
+odometry's error after a course as a percentage of the distance driven
+(``odom.<mode>.error_pct``: the nominal world; ``odom.<mode>.error_pct_max``: the worst of
+``--runs`` runs with the friction and every link's mass scaled by U(0.9, 1.1), seeded, as
+the transformation benchmark does). Courses: the snake a 1 m square (four 1 m legs, four
+90 deg turns on the tightest arc at half speed), the quadruped 0.48 m forward and a 90 deg
+turn in place, the biped a 90 deg turn in place and two pairs of the twisting walk.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import math
 import pathlib
 import sys
@@ -26,6 +42,7 @@ import pybullet as p
 import yaml
 
 from requbis_ros.core import drive as dv
+from requbis_ros.core.steering import WaveParams
 
 RESULTS = pathlib.Path("build/bench/results.json")
 SPEEDS = (0.5, 1.0, 1.5, 2.0)
@@ -116,6 +133,367 @@ def calibrate(out: pathlib.Path, families=None, log=print) -> dict:
     return data
 
 
+# --- why the families are what they are (docs/drive.md) -----------------------------------
+
+
+def _explorations():
+    from dataclasses import replace
+
+    D = math.radians
+    lp = WaveParams(ay=D(60), dy=D(120))
+    lat = {"dx": D(22.5), "phx": D(-45)}
+    roll = dv.FAMILIES["roll"].wave
+    return [
+        ("linear progression, modifier on, bias 0", replace(lp, modifier=1.0), 1.0),
+        ("linear progression, modifier on, bias 5 deg", replace(lp, modifier=1.0, bias=D(5)), 1.0),
+        ("linear progression, modifier on, bias 10 deg", replace(lp, modifier=1.0, bias=D(10)),
+         1.0),
+        ("linear progression, bias 5 deg", replace(lp, bias=D(5)), 1.0),
+        ("linear progression, bias 10 deg", replace(lp, bias=D(10)), 1.0),
+        ("linear progression, bias 15 deg", replace(lp, bias=D(15)), 1.0),
+        ("linear progression, lateral wave 8 deg", replace(lp, ax=D(8), **lat), 1.0),
+        ("linear progression, lateral wave 12 deg", replace(lp, ax=D(12), **lat), 1.0),
+        ("crawl u = +1 (bias 10, lateral wave 12 deg)", dv.FAMILIES["crawl"].params(1, 1.0), 1.0),
+        ("crawl back u = +1 (bias 8, lateral wave 6 deg)", dv.FAMILIES["crawl"].params(-1, 1.0),
+         1.0),
+        ("crawl back, bias 10, lateral wave 12 deg", replace(lp, direction=-1.0, bias=D(10),
+                                                              ax=D(12), **lat), 1.0),
+        ("roll, taper 0.2", replace(roll, taper=0.2), 1.0),
+        ("roll, taper 0.3", replace(roll, taper=0.3), 1.0),
+        ("roll, taper -0.2", replace(roll, taper=-0.2), 1.0),
+        ("roll, taper -0.3", replace(roll, taper=-0.3), 1.0),
+        ("roll 60 deg (config/gaits.yaml's rolling)", replace(roll, ax=D(60), ay=D(60)), 1.0),
+        ("sidewinding (config/gaits.yaml)", WaveParams(ax=D(30), ay=D(30), dx=D(60), dy=D(60),
+                                                       phi=D(-90)), 1.0),
+        ("sidewinding, direction -1", WaveParams(ax=D(30), ay=D(30), dx=D(60), dy=D(60),
+                                                 phi=D(-90), direction=-1.0), 1.0),
+    ]
+
+
+def explore(log=print) -> list:
+    """Measure the alternatives docs/drive.md compares (one snake, nominal world)."""
+    from requbis_sim import snake_runner as sr
+
+    rows = []
+    for label, params, speed in _explorations():
+        c = p.connect(p.DIRECT)
+        try:
+            r = sr.measure_per_cycle(c, params, speed)
+        finally:
+            p.disconnect(c)
+        pc = r.per_cycle
+        rows.append((label, pc, r.max_tilt))
+        side = label.startswith(("linear", "crawl")) and \
+            math.degrees(r.max_tilt) > dv.TIPPED_DEG  # rolling and sidewinding turn link_3
+        log(f"{label:<48} dx {pc[0] * 1e3:7.1f} dy {pc[1] * 1e3:7.1f} mm, dyaw "
+            f"{math.degrees(pc[2]):7.2f} deg/cycle, link_3 tilt {math.degrees(r.max_tilt):3.0f} "
+            f"deg{' (on its side)' if side else ''}")
+    return rows
+
+
+# --- the drive figures -------------------------------------------------------------------
+
+SEED = 20261216
+PLOT_DIR = pathlib.Path("build/bench")
+COURSES: dict = {}  # mode -> (truth, odometry) of the nominal course, for the plots
+
+
+def plot_courses(directory: pathlib.Path = PLOT_DIR) -> list:
+    """Top-down plots of each nominal course, ground truth against odometry
+    (``drive_<mode>.png``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = []
+    directory.mkdir(parents=True, exist_ok=True)
+    for mode, (truth, odom) in COURSES.items():
+        t, o = np.asarray(truth), np.asarray(odom)
+        fig, ax = plt.subplots(figsize=(5, 5))
+        ax.plot(t[:, 0], t[:, 1], label="ground truth")
+        ax.plot(o[:, 0], o[:, 1], "--", label="odometry")
+        ax.plot(t[0, 0], t[0, 1], "ko", label="start")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"{mode}: drive course, base frame from above")
+        ax.legend(loc="best")
+        path = directory / f"drive_{mode}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        out.append(path)
+    return out
+
+
+def _variation(rng):
+    if rng is None:
+        return 0.5, None
+    return 0.5 * rng.uniform(0.9, 1.1, 8), rng.uniform(0.9, 1.1, 8)
+
+
+def _velocity(motion, seconds: float) -> np.ndarray:
+    from requbis_ros.core import odometry as odo
+
+    return odo.se2_log(motion) / seconds
+
+
+def snake_measure(drive, twist, cycles: int = 3, rng=None) -> tuple[np.ndarray, object]:
+    """The chassis' mean twist over ``cycles`` whole cycles after one settling cycle."""
+    from requbis_sim import snake_runner as sr
+
+    plan = drive.plan(twist)
+    if plan.refused:
+        raise ValueError(plan.refused)
+    period = 1.0 / plan.cycles_per_second
+    fric, masses = _variation(rng)
+    c = p.connect(p.DIRECT)
+    try:
+        course = sr.drive_course(c, drive, [(3.0 + (cycles + 1) * period, twist)],
+                                 lateral_friction=fric, mass_scale=masses,
+                                 anisotropic_friction=ANISOTROPIC if drive.linear ==
+                                 "undulation" else (1.0, 1.0, 1.0))
+    finally:
+        p.disconnect(c)
+    t1 = course.times[-1]
+    return _velocity(course.between(t1 - cycles * period, t1), cycles * period), plan
+
+
+def snake_square(drive, rng=None, side: float = 1.0) -> dict:
+    """The 1 m square: the odometry's error at the end, % of the distance driven."""
+    from requbis_sim import snake_runner as sr
+
+    fast = drive.plan(dv.Twist(1.0, 0.0, 0.0)).expected.vx
+    v = fast / 2
+    turn = drive.plan(dv.Twist(v, 0.0, 10.0))  # the tightest arc at half speed
+    w = turn.expected.wz
+    script = []
+    for _ in range(4):
+        script += [(side / v, dv.Twist(v, 0.0, 0.0)), (math.pi / 2 / w, dv.Twist(v, 0.0, w))]
+    fric, masses = _variation(rng)
+    c = p.connect(p.DIRECT)
+    try:
+        course = sr.drive_course(c, drive, script, lateral_friction=fric, mass_scale=masses)
+    finally:
+        p.disconnect(c)
+    err, yaw = course.final_error()
+    return {"error_pct": 100 * err / course.distance(), "error_m": err,
+            "yaw_error_deg": math.degrees(yaw), "distance_m": course.distance(),
+            "course": course}
+
+
+def bench_snake(runs: int, log=print) -> dict:
+    out = {}
+    d = dv.SnakeDrive()
+    top = d.plan(dv.Twist(1.0, 0.0, 0.0)).expected.vx
+    got, _ = snake_measure(d, dv.Twist(1.0, 0.0, 0.0))
+    out["drive.snake.vx_max_mps"] = float(got[0])
+    got, _ = snake_measure(d, dv.Twist(top / 2, 0.0, 0.0))
+    out["drive.snake.vx_half_ratio"] = float(got[0] / (top / 2))
+    got, _ = snake_measure(d, dv.Twist(-1.0, 0.0, 0.0))
+    out["drive.snake.vx_back_max_mps"] = float(got[0])
+    wmax = d.plan(dv.Twist(top / 2, 0.0, 10.0)).expected.wz
+    got, _ = snake_measure(d, dv.Twist(top / 2, 0.0, 10.0))
+    out["drive.snake.wz_max_dps"] = math.degrees(float(got[2]))
+    out["drive.snake.radius_m"] = float(math.hypot(got[0], got[1]) / abs(got[2]))
+    got, _ = snake_measure(d, dv.Twist(top / 2, 0.0, wmax / 2))
+    out["drive.snake.wz_half_ratio"] = float(got[2] / (wmax / 2))
+    ytop = d.plan(dv.Twist(0.0, 1.0, 0.0)).expected.vy
+    got, _ = snake_measure(d, dv.Twist(0.0, 1.0, 0.0))
+    out["drive.snake.vy_max_mps"] = float(got[1])
+    got, _ = snake_measure(d, dv.Twist(0.0, ytop / 2, 0.0))
+    out["drive.snake.vy_half_ratio"] = float(got[1] / (ytop / 2))
+    sq = snake_square(d)
+    COURSES["snake"] = (sq["course"].truth, sq["course"].odom)
+    end = np.asarray(sq["course"].truth[-1]) - np.asarray(sq["course"].truth[0])
+    log(f"snake square: ends {np.hypot(end[0], end[1]):.3f} m from its start, turned "
+        f"{math.degrees(end[2]):.0f} deg")
+    out["odom.snake.error_pct"] = sq["error_pct"]
+    log(f"snake square: error {sq['error_m']:.3f} m over {sq['distance_m']:.2f} m, yaw "
+        f"{sq['yaw_error_deg']:.1f} deg")
+    rng = np.random.default_rng(SEED)
+    worst = sq["error_pct"]
+    for k in range(runs):
+        r = snake_square(d, rng)
+        log(f"snake square, varied run {k}: error {r['error_m']:.3f} m over "
+            f"{r['distance_m']:.2f} m ({r['error_pct']:.1f} %), yaw {r['yaw_error_deg']:.1f} deg")
+        worst = max(worst, r["error_pct"])
+    out["odom.snake.error_pct_max"] = worst
+    return out
+
+
+def _quad_world(rng):
+    from requbis_sim import drive_world as dw
+
+    fric, masses = _variation(rng)
+    c = p.connect(p.DIRECT)
+    ms = None if masses is None else {"snake_a": masses, "snake_b": masses[::-1]}
+    return c, dw.quadruped_ready(c, lateral_friction=fric, mass_scale=ms)
+
+
+def quad_measure(world, drive, twist, strides: int = 1):
+    from requbis_ros.core import quad_turn as qt
+    from requbis_ros.core import quadruped as qd
+    from requbis_sim import drive_world as dw
+
+    plan = drive.plan(twist)
+    seqs = [qt.turn_cycle(plan.motion, check=False, order=plan.order)[0]]
+    if strides > 1:
+        try:
+            alt = qd.mirrored(qd.CreepParams(order=plan.order)).order
+            seqs.append(qt.turn_cycle(plan.motion, check=False, order=alt)[0])
+        except qd.QuadrupedError:
+            seqs.append(seqs[0])
+    r = dw.play_quad(world, [seqs[k % len(seqs)] for k in range(strides)], speed=plan.speed)
+    from requbis_ros.core import odometry as odo
+
+    d = odo.relative(r.truth[0], r.truth[-1])
+    d[2] = r.truth[-1][2] - r.truth[0][2]
+    return _velocity(d, r.times[-1] - r.times[0]), plan, r
+
+
+def bench_quadruped(runs: int, log=print) -> dict:
+    from requbis_ros.core import odometry as odo
+    from requbis_ros.core.quad_drive import QuadDrive
+
+    out = {}
+    d = QuadDrive()
+    c, w = _quad_world(None)
+    try:
+        got, plan, _ = quad_measure(w, d, dv.Twist(1.0, 0.0, 0.0))
+        out["drive.quadruped.vx_max_mps"] = float(got[0])
+        got, _, _ = quad_measure(w, d, dv.Twist(plan.expected.vx / 2, 0.0, 0.0))
+        out["drive.quadruped.vx_half_ratio"] = float(got[0] / (plan.expected.vx / 2))
+        got, plan, _ = quad_measure(w, d, dv.Twist(0.0, 0.0, 1.0))
+        out["drive.quadruped.wz_max_dps"] = math.degrees(float(got[2]))
+        wmax = plan.expected.wz
+        got, _, _ = quad_measure(w, d, dv.Twist(0.0, 0.0, wmax / 2))
+        out["drive.quadruped.wz_half_ratio"] = float(got[2] / (wmax / 2))
+        got, plan, _ = quad_measure(w, d, dv.Twist(0.0, 1.0, 0.0))
+        out["drive.quadruped.vy_max_mps"] = float(got[1])
+        arc = d.plan(dv.Twist(out["drive.quadruped.vx_max_mps"] / 2, 0.0, 1.0))
+        got, _, _ = quad_measure(w, d, dv.Twist(arc.expected.vx, 0.0, arc.expected.wz))
+        out["drive.quadruped.radius_m"] = float(math.hypot(got[0], got[1]) / abs(got[2]))
+    finally:
+        p.disconnect(c)
+    rng = np.random.default_rng(SEED)
+    errs = []
+    for k in range(runs + 1):
+        c, w = _quad_world(None if k == 0 else rng)
+        try:
+            fwd = d.plan(dv.Twist(1.0, 0.0, 0.0))
+            turn = d.plan(dv.Twist(0.0, 0.0, 1.0))
+            from requbis_ros.core import quad_turn as qt
+            from requbis_ros.core import quadruped as qd
+            from requbis_sim import drive_world as dw
+
+            f1 = qt.turn_cycle(fwd.motion, check=False, order=fwd.order)[0]
+            f2 = qt.turn_cycle(fwd.motion, check=False, order=qd.mirrored(
+                qd.CreepParams(order=fwd.order)).order)[0]
+            t1 = qt.turn_cycle(turn.motion, check=False, order=turn.order)[0]
+            n_turn = int(round(math.pi / 2 / turn.motion[2]))
+            r = dw.play_quad(w, [f1, f2, f1, f2] + [t1] * n_turn)
+            tr = np.asarray(r.truth)
+            dist = float(np.hypot(*(tr[-1, :2] - tr[0, :2])))  # forward; the turn is in place
+            err = float(np.hypot(*(np.asarray(r.odom[-1])[:2] - tr[-1, :2])))
+            yaw = math.degrees(odo.wrap(r.odom[-1][2] - tr[-1, 2]))
+            errs.append(100 * err / dist)
+            if k == 0:
+                COURSES["quadruped"] = (r.truth, r.odom)
+            log(f"quadruped course {'nominal' if k == 0 else f'varied run {k}'}: error "
+                f"{err:.3f} m over {dist:.3f} m ({errs[-1]:.1f} %), yaw {yaw:.1f} deg, fell "
+                f"{r.fell} {r.fall_reason}")
+        finally:
+            p.disconnect(c)
+    out["odom.quadruped.error_pct"] = errs[0]
+    out["odom.quadruped.error_pct_max"] = max(errs)
+    return out
+
+
+def biped_measure(world, drive, twist, cycles: int = 1):
+    from requbis_ros.core import biped_drive as bd
+    from requbis_ros.core import odometry as odo
+    from requbis_sim import drive_world as dw
+
+    plan = drive.plan(twist)
+    if plan.refused:
+        raise ValueError(plan.refused)
+    c0 = bd.gait(plan.gait, 1, False)[0]
+    r = dw.play_biped(world, list(plan.sequences) * cycles, c0, speed=plan.speed)
+    d = odo.relative(r.truth[0], r.truth[-1])
+    d[2] = r.truth[-1][2] - r.truth[0][2]
+    return _velocity(d, r.times[-1] - r.times[0]), plan, r
+
+
+def bench_biped(runs: int, log=print) -> dict:
+    from requbis_ros.core import biped_drive as bd
+    from requbis_ros.core import odometry as odo
+    from requbis_sim import drive_world as dw
+
+    out = {}
+    d = bd.BipedDrive(check=False)
+    c = p.connect(p.DIRECT)
+    try:
+        w = dw.biped_ready(c)
+        for axis, k, key in (("angular.z", 2, "wz"), ("linear.x", 0, "vx"),
+                             ("linear.y", 1, "vy")):
+            big = dv.Twist(*[1.0 if i == k else 0.0 for i in range(3)])
+            got, plan, r = biped_measure(w, d, big)
+            v = float(got[k])
+            unit = "dps" if k == 2 else "mps"
+            out[f"drive.biped.{key}_max_{unit}"] = math.degrees(v) if k == 2 else v
+            half = plan.expected.as_tuple()[k] / 2
+            got, _, r = biped_measure(w, d, dv.Twist(*[half if i == k else 0.0
+                                                       for i in range(3)]))
+            out[f"drive.biped.{key}_half_ratio"] = float(got[k] / half)
+            if r.fell:
+                log(f"biped fell measuring {axis}: {r.fall_reason}")
+    finally:
+        p.disconnect(c)
+    rng = np.random.default_rng(SEED)
+    errs = []
+    for k in range(runs + 1):
+        fric, masses = _variation(None if k == 0 else rng)
+        c = p.connect(p.DIRECT)
+        try:
+            w = dw.biped_ready(c, lateral_friction=fric, mass_scale=masses)
+            turn = d.plan(dv.Twist(0.0, 0.0, 1.0))
+            walk = d.plan(dv.Twist(1.0, 0.0, 0.0))
+            c0 = bd.gait("turn", 1, False)[0]
+            r = dw.play_biped(w, list(turn.sequences) * 9 + list(walk.sequences) * 2, c0)
+            tr = np.asarray(r.truth)
+            dist = float(np.sum(np.hypot(*np.diff(tr[::85, :2], axis=0).T)))
+            err = float(np.hypot(*(np.asarray(r.odom[-1])[:2] - tr[-1, :2])))
+            yaw = math.degrees(odo.wrap(r.odom[-1][2] - tr[-1, 2]))
+            turned = math.degrees(tr[-1, 2] - tr[0, 2])
+            errs.append(100 * err / dist)
+            if k == 0:
+                COURSES["biped"] = (r.truth, r.odom)
+            log(f"biped course {'nominal' if k == 0 else f'varied run {k}'}: turned "
+                f"{turned:.1f} deg, error {err * 1000:.1f} mm over {dist * 1000:.1f} mm "
+                f"({errs[-1]:.0f} %), yaw error {yaw:.1f} deg, fell {r.fell} {r.fall_reason}")
+        finally:
+            p.disconnect(c)
+    out["odom.biped.error_pct"] = errs[0]
+    out["odom.biped.error_pct_max"] = max(errs)
+    return out
+
+
+BENCHES = {"snake": bench_snake, "quadruped": bench_quadruped, "biped": bench_biped}
+
+
+def bench(only=None, runs: int = 2, log=print) -> dict:
+    out = {}
+    for name in only or BENCHES:
+        t0 = time.time()
+        res = BENCHES[name](runs, log)
+        for k, v in sorted(res.items()):
+            log(f"  {k} = {v:.4g}")
+        log(f"[bench_drive] {name}: {time.time() - t0:.0f} s")
+        out.update(res)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -123,11 +501,26 @@ def main(argv=None) -> int:
     c = sub.add_parser("calibrate", help="measure the snake families into drive.yaml")
     c.add_argument("--out", default=str(dv.CONFIG))
     c.add_argument("--families", nargs="+", choices=sorted(dv.FAMILIES))
+    sub.add_parser("explore", help="the alternatives docs/drive.md compares")
+    b = sub.add_parser("bench", help="the drive and odometry figures")
+    b.add_argument("--only", nargs="+", choices=sorted(BENCHES))
+    b.add_argument("--runs", type=int, default=2, help="runs with friction and masses varied")
+    b.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args(argv)
     if args.cmd == "calibrate":
         calibrate(pathlib.Path(args.out), args.families)
         return 0
-    return 2
+    if args.cmd == "explore":
+        explore()
+        return 0
+    results = bench(args.only, args.runs)
+    path = pathlib.Path(args.out)
+    old = json.loads(path.read_text()) if path.exists() else {}
+    old.update(results)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(old, indent=2, sort_keys=True) + "\n")
+    print(f"written to {path}; plots: {', '.join(map(str, plot_courses()))}")
+    return 0
 
 
 if __name__ == "__main__":
