@@ -184,7 +184,11 @@ def test_forward_with_a_turn_by_hand(drive):
     assert plan.per_cycle == pytest.approx((0.1, 0.0, 0.1))
     assert plan.expected.wz == pytest.approx(0.05, rel=1e-9)
     assert plan.expected.vx == pytest.approx(0.05 * odo.se2_log((0.1, 0, 0.1))[0] / 0.1)
-    assert plan.limits == () or all(lm.axis == "linear.y" for lm in plan.limits)
+    # the arc's mean twist has a sideways part, half a cycle's chord angle: vy = -0.0025,
+    # under the 10 % of vx at which the sideways slip is reported
+    assert plan.expected.vy == pytest.approx(0.5 * odo.se2_log((0.1, 0, 0.1))[1])
+    assert plan.expected.vy == pytest.approx(-0.0025, abs=1e-5)
+    assert plan.limits == ()
     assert plan.cycles_per_second == pytest.approx(0.5)
 
 

@@ -7,7 +7,7 @@ why (:class:`Limit`); a command the mode cannot do at all is refused with a reas
 (``refused``), never silently clamped. Non-finite numbers raise :class:`DriveError`.
 
 Snakes (:class:`SnakeDrive`), base = the virtual chassis (:func:`odometry.snake_chassis`,
-x from foot A towards foot B). Two gait families, each a steerable wave
+x from foot A towards foot B). Gait families, each a steerable wave
 (:class:`requbis_ros.core.steering.WaveParams`) with a steering input u in [-1, 1]:
 
 - ``crawl`` (linear.x): linear progression without the terminal modifier (the vertical wave

@@ -16,8 +16,9 @@ velocity command needs, all continuous so that any two parameter sets can be ble
   phase), so the wave reverses without a jump;
 - ``phx``: a phase of the lateral wave against the vertical one (the paper's formula has
   0), signed with ``direction``. The drive's crawl steers with a small lateral wave at the
-  vertical wave's frequency besides the bias (measured: the two add up; either alone turns
-  the crawl at most 5-8 deg a cycle before it tips over).
+  vertical wave's frequency besides the bias (measured, a cycle: a 10 deg bias alone turns
+  it 4.4 deg and 15 deg tips it over, a 12 deg lateral wave alone 12.7 deg, the two
+  together 18.0 deg; docs/drive.md).
 
 ``modifier`` in [0, 1] weighs the terminal-link modifier (0 off, 1 the paper's acos(2/3 cos)).
 The drive's gaits (:mod:`requbis_ros.core.drive`) run with it off: measured, linear
