@@ -43,7 +43,7 @@ from typing import Mapping
 import numpy as np
 import yaml
 
-from .odometry import SnakeOdometry, se2_log
+from .odometry import SnakeOdometry, se2_log_many
 from .steering import DriveMotion, WaveParams
 
 CONFIG = pathlib.Path(__file__).resolve().parents[2] / "config" / "drive.yaml"
@@ -198,7 +198,8 @@ class Calibration:
 
     @classmethod
     def load(cls, path=CONFIG) -> "Calibration":
-        return cls.from_mapping(yaml.safe_load(pathlib.Path(path).read_text()))
+        loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # the C parser: 20x faster
+        return cls.from_mapping(yaml.load(pathlib.Path(path).read_text(), Loader=loader))
 
     @classmethod
     def from_mapping(cls, data: Mapping) -> "Calibration":
@@ -313,7 +314,7 @@ class SnakeDrive:
                 us = np.linspace(lo, hi, resolution[1]) if hi > lo else np.array([0.0])
                 pc = tb.per_cycle(s[:, None], us[None, :])
                 # the mean body twist of a cycle (the arc that ends at its pose)
-                tw = np.apply_along_axis(se2_log, -1, pc)
+                tw = se2_log_many(pc)
                 rate = s[:, None] / fam.wave.period()
                 self._grids[(name, sign)] = (s, us, pc, tw * rate[..., None])
 

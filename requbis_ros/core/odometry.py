@@ -68,6 +68,19 @@ def se2_log(pose) -> np.ndarray:
     return np.array([k * (s * x + (1 - c) * y), k * (-(1 - c) * x + s * y), w])
 
 
+def se2_log_many(poses) -> np.ndarray:
+    """:func:`se2_log` of every row of ``poses`` (..., 3), vectorised."""
+    p = np.asarray(poses, dtype=float)
+    x, y, w = p[..., 0], p[..., 1], p[..., 2]
+    small = np.abs(w) < 1e-9
+    ws = np.where(small, 1.0, w)
+    s, c = np.sin(ws), np.cos(ws)
+    k = ws / (2 * (1 - c))
+    vx = np.where(small, x, k * (s * x + (1 - c) * y))
+    vy = np.where(small, y, k * (-(1 - c) * x + s * y))
+    return np.stack([vx, vy, w], axis=-1)
+
+
 def chassis_of_points(points, masses=_MASSES) -> np.ndarray:
     """(x, y, yaw) of the virtual chassis of the links' centres ``points`` (8, 3): the
     mass-weighted mean of their x, y and the direction of their principal axis, the
