@@ -418,6 +418,15 @@ class LeggedMotion:
         if self.end is not None:
             self.end += dt
 
+    def set_speed(self, speed: float, now: float) -> None:
+        """Play on at ``speed`` from ``now`` (the gait time stays continuous)."""
+        if not 0.0 < speed <= 1.0:
+            raise ValueError(f"speed of a legged gait must be in (0, 1], got {speed:g}")
+        if now > self.t0 + self.blend_time:
+            self.tau0 = self.tau(now)
+            self.t0 = now - self.blend_time
+        self.speed = float(speed)
+
     def stop_at_rest(self, now: float) -> float:
         """Stop at the next rest pose at or after ``now``; returns that absolute time."""
         if self.end is not None:
