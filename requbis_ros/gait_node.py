@@ -37,6 +37,8 @@ import numpy as np
 import rclpy
 import yaml
 from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import Twist as TwistMsg
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
@@ -50,7 +52,10 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from requbis_msgs.msg import ModeState
 
+from requbis_ros import drive_ros
 from requbis_ros.core import biped, model
+from requbis_ros.core.drive import Calibration, SnakeDrive, SnakeDriver, Twist
+from requbis_ros.core.drive_agent import LeggedDriver
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import quadruped as qd
 from requbis_ros.core.gait_motion import (LeggedGait, LeggedMotion, SnakeMotion,
@@ -72,7 +77,12 @@ DEFAULTS = {
     "horizon": 0.4,
     "point_period": 0.05,
     "max_speed": 0.0,
+    "cmd_vel_timeout": 0.5,
+    "drive_linear": "crawl",
+    "drive_lateral": "roll",
+    "odom_frame": "odom",
 }
+QUADRUPED = "quadruped"  # the joined agent's name: /quadruped/cmd_vel, /quadruped/odom
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
 
@@ -103,17 +113,17 @@ class ConfigError(Exception):
     """The node's parameters are unusable; the message says why."""
 
 
-def default_params_file() -> str | None:
-    """The installed share/requbis_ros/config/gaits.yaml, else the repository's, else None."""
+def default_params_file(name: str = "gaits.yaml") -> str | None:
+    """The installed share/requbis_ros/config/<name>, else the repository's, else None."""
     try:
         from ament_index_python.packages import get_package_share_directory
 
-        path = os.path.join(get_package_share_directory("requbis_ros"), "config", "gaits.yaml")
+        path = os.path.join(get_package_share_directory("requbis_ros"), "config", name)
         if os.path.isfile(path):
             return path
     except (ImportError, LookupError, ValueError, OSError):
         pass
-    repo = Path(__file__).resolve().parents[1] / "config" / "gaits.yaml"
+    repo = Path(__file__).resolve().parents[1] / "config" / name
     return str(repo) if repo.is_file() else None
 
 
@@ -156,6 +166,29 @@ class _Snake:
     measured: np.ndarray | None = None  # last joint_states positions, joint order
     states: LatestMessage | None = None  # joint_states, taken when a start needs the pose
     commanded: np.ndarray | None = None  # last commanded positions
+    driven_by: str | None = None  # the agent whose cmd_vel drives it (drive_ros)
+
+
+@dataclass
+class _Agent:
+    """One agent driven by cmd_vel: a snake (snake or biped mode) or the quadruped."""
+
+    name: str
+    snakes: tuple
+    odom_pub: object
+    limited_pub: object
+    status_pub: object
+    base_frame: str
+    mode: str | None = None  # the mode it is driven in, while driven
+    snake_drv: SnakeDriver | None = None
+    legged: LeggedDriver | None = None
+    twist: Twist | None = None  # the last command taken
+    last_cmd: float | None = None  # node time of the last finite command
+    status: str = ""
+    pose: np.ndarray | None = None
+    odom_t: float | None = None
+    planning: bool = False
+    refused: str = ""  # the last refusal logged (a repeated one is not logged again)
 
 
 class GaitNode(Node):
@@ -188,6 +221,7 @@ class GaitNode(Node):
             self._snakes[name] = s
 
         self._modes: dict[str, str] | None = None  # from /mode_state, once one arrives
+        self._setup_drive(latched)
         self.create_subscription(ModeState, "/mode_state", self._on_mode_state, latched)
         self._legged: dict[str, object] = {}  # gait -> its plan, or the Exception it raised
         threading.Thread(target=self._plan_legged, name="plan_legged", daemon=True).start()
@@ -241,6 +275,18 @@ class GaitNode(Node):
             return float(v)
 
         self._publish_period = positive("publish_period")
+        self._cmd_vel_timeout = positive("cmd_vel_timeout")
+        self._odom_frame = str(get("odom_frame"))
+        if not _NAME_RE.match(self._odom_frame):
+            raise ConfigError(f"parameter odom_frame: not a frame name: {self._odom_frame!r}")
+        path = default_params_file("drive.yaml")
+        try:
+            cal = Calibration.load(path) if path else Calibration.load()
+            self._snake_drive = SnakeDrive(cal, linear=str(get("drive_linear")),
+                                           lateral=str(get("drive_lateral")))
+        except (OSError, KeyError, ValueError, TypeError) as e:
+            raise ConfigError(f"drive (drive_linear, drive_lateral, config/drive.yaml): "
+                              f"{e}") from e
         self._horizon = positive("horizon")
         self._point_period = positive("point_period")
         if self._horizon <= self._publish_period:
@@ -357,6 +403,7 @@ class GaitNode(Node):
 
     def _on_mode_state(self, msg: ModeState) -> None:
         self._modes = dict(zip(msg.snakes, msg.modes))
+        self._drive_mode_changed()
 
     def _mode_refusal(self, snake: str, gait: str) -> str | None:
         """Why ``gait`` may not start on ``snake`` in the mode the mode manager reports."""
@@ -382,6 +429,12 @@ class GaitNode(Node):
         snake = self._snakes.get(snake_name)
         if snake is None:
             return False, f"unknown snake {show(snake_name)}; known: {', '.join(self._snakes)}"
+        if snake.driven_by is not None:
+            agent = self._agents[snake.driven_by]
+            if gait in STOP_WORDS:
+                return True, self._drive_stop(agent, "/set_gait stop")
+            return False, (f"{snake.name} is driven by /{agent.name}/cmd_vel: stop it first "
+                           f"(/set_gait stop, or no cmd_vel for {self._cmd_vel_timeout:g} s)")
         if gait in STOP_WORDS:
             return True, self._stop(snake)
         if gait not in self._gaits and gait not in LEGGED:
@@ -486,8 +539,14 @@ class GaitNode(Node):
             for legged in {id(s.legged): s.legged for s in self._snakes.values()
                            if s.legged is not None}.values():
                 legged.shift(jump)
+            for agent in self._agents.values():
+                if agent.mode is not None:
+                    self._drive_stop(agent, "the clock jumped back")
         self._last_t = t
+        self._drive_tick(ns, t)
         for s in self._snakes.values():
+            if s.driven_by is not None:
+                continue
             if s.pending is not None:
                 self._try_start(s)
             elif s.motion is not None:
@@ -500,6 +559,345 @@ class GaitNode(Node):
                     self.get_logger().info(f"{s.name}: stopped at a double support")
                 else:
                     self._publish(s, ns, t)
+
+    # --- drive: cmd_vel and odometry (issue 11; requbis_ros.drive_ros) -------------------
+
+    def _setup_drive(self, latched) -> None:
+        names = [(s, (s,)) for s in self._snake_names]
+        if len(self._snake_names) == 2:
+            names.append((QUADRUPED, tuple(self._snake_names)))
+        self._agents: dict[str, _Agent] = {}
+        for name, snakes in names:
+            a = _Agent(
+                name=name, snakes=snakes,
+                odom_pub=self.create_publisher(Odometry, f"/{name}/odom", 10),
+                limited_pub=self.create_publisher(TwistMsg, f"/{name}/cmd_vel_limited", latched),
+                status_pub=self.create_publisher(String, f"/{name}/drive_status", latched),
+                base_frame=f"{name}_base", pose=np.zeros(3))
+            self.create_subscription(TwistMsg, f"/{name}/cmd_vel",
+                                     lambda msg, a=a: self._on_cmd_vel(a, msg), 10)
+            self._agents[name] = a
+        self._planner = None  # (process, connection), started at the first legged command
+
+    def _say(self, agent: _Agent, text: str, level: str = "info") -> None:
+        """Publish ``text`` on /<agent>/drive_status and log it, once while it holds."""
+        if text == agent.status:
+            return
+        agent.status = text
+        agent.status_pub.publish(String(data=text))
+        log = self.get_logger()
+        if level == "warning":
+            log.warning(f"/{agent.name}/cmd_vel: {text}")
+        elif level == "debug":
+            log.debug(f"/{agent.name}/cmd_vel: {text}")
+        else:
+            log.info(f"/{agent.name}/cmd_vel: {text}")
+
+    def _refuse(self, agent: _Agent, why: str) -> None:
+        text = f"refused: {why}"
+        if text == agent.refused:  # said already: published again, not logged again
+            agent.status = text
+            agent.status_pub.publish(String(data=text))
+            return
+        agent.refused = text
+        self._say(agent, text, "warning")
+
+    def _drive_mode(self, agent: _Agent) -> tuple[str | None, str]:
+        """(the mode ``agent`` can be driven in now, "") or (None, why not)."""
+        modes = self._modes
+        if agent.name == QUADRUPED:
+            if modes is None:
+                return None, ("no mode manager reports the snakes joined (/mode_state); "
+                              "the quadruped is driven only when it does")
+            have = [modes.get(s) for s in agent.snakes]
+            if all(m == "quadruped" for m in have):
+                return "quadruped", ""
+            return None, (f"the snakes are not joined as a quadruped (modes "
+                          f"{dict(zip(agent.snakes, have))})")
+        if modes is None:
+            return "snake", ""  # no mode manager: a snake lies as a snake
+        have = modes.get(agent.name)
+        if have in ("snake", "biped"):
+            return have, ""
+        if have == "quadruped":
+            return None, f"{agent.name} is joined as a quadruped: drive /{QUADRUPED}/cmd_vel"
+        if have in ("transition", "fault"):
+            return None, f"{agent.name} is in {have}: a command is not queued; send it again after"
+        return None, f"{agent.name} is in mode {have!r}, which cannot be driven"
+
+    def _on_cmd_vel(self, agent: _Agent, msg: TwistMsg) -> None:
+        twist, why, unused = drive_ros.twist_of(msg)
+        if twist is None:
+            self.get_logger().warning(f"/{agent.name}/cmd_vel dropped ({why}); nothing changes",
+                                      throttle_duration_sec=1.0)
+            agent.status_pub.publish(String(data=f"dropped: {why}"))
+            agent.status = f"dropped: {why}"
+            return
+        now = self._now()
+        if now is None:
+            self._refuse(agent, "no clock yet (/clock under use_sim_time)")
+            return
+        t = now[1]
+        mode, why = self._drive_mode(agent)
+        if mode is None:
+            self._refuse(agent, why)
+            return
+        if agent.mode is not None and agent.mode != mode:
+            self._refuse(agent, f"driven in mode {agent.mode!r} until it stops")
+            return
+        busy = [s for s in agent.snakes if self._snakes[s].driven_by not in (None, agent.name)
+                or (self._snakes[s].driven_by is None and (
+                    self._snakes[s].motion or self._snakes[s].legged or self._snakes[s].pending))]
+        if busy:
+            s = self._snakes[busy[0]]
+            who = (f"/{s.driven_by}/cmd_vel" if s.driven_by else f"/set_gait ({s.gait})")
+            self._refuse(agent, f"{s.name} is moved by {who}: stop it first")
+            return
+        agent.last_cmd = t
+        if agent.twist == twist and agent.mode is not None:
+            return  # the same command again: it keeps the drive alive
+        if mode == "snake":
+            self._drive_snake(agent, twist, unused, now)
+        else:
+            self._drive_legged(agent, mode, twist, unused, now)
+
+    def _claim(self, agent: _Agent, mode: str, gait: str) -> None:
+        agent.mode = mode
+        for name in agent.snakes:
+            s = self._snakes[name]
+            s.driven_by = agent.name
+            if s.gait != gait:
+                s.gait = gait
+                s.gait_pub.publish(String(data=gait))
+
+    def _release(self, agent: _Agent) -> None:
+        agent.mode, agent.snake_drv, agent.legged, agent.twist = None, None, None, None
+        agent.planning = False
+        for name in agent.snakes:
+            s = self._snakes[name]
+            if s.driven_by == agent.name:
+                s.driven_by, s.gait = None, "stop"
+                s.gait_pub.publish(String(data="stop"))
+
+    def _limited(self, agent: _Agent, expected: Twist) -> None:
+        agent.limited_pub.publish(drive_ros.fill_twist(TwistMsg(), expected))
+
+    def _drive_snake(self, agent: _Agent, twist: Twist, unused, now) -> None:
+        ns, t = now
+        snake = self._snakes[agent.name]
+        q0 = None
+        if agent.snake_drv is None:
+            if twist.is_zero():
+                agent.twist = twist
+                self._limited(agent, Twist())
+                self._say(agent, "stopped (a zero command)")
+                return
+            snake.states.take()
+            if snake.measured is None:
+                self._refuse(agent, f"no /{snake.name}/joint_states yet (the start pose)")
+                return
+            q0 = np.clip(snake.measured, self._lo, self._hi)
+            agent.snake_drv = SnakeDriver(self._snake_drive, pose=agent.pose)
+            # the blend starts ahead by what a message may lag (as a /set_gait start)
+            t = t + self._horizon - self._publish_period
+        plan = agent.snake_drv.command(twist, t, q0=q0)
+        if plan.refused:
+            if agent.snake_drv.motion is None:
+                agent.snake_drv = None
+            self._refuse(agent, plan.refused)
+            return
+        agent.twist = twist
+        self._claim(agent, "snake", f"drive_{plan.gait}" if plan.params is not None
+                    else snake.gait if snake.driven_by else "drive")
+        agent.refused = ""
+        self._limited(agent, plan.expected)
+        self._say(agent, drive_ros.describe(
+            f"{plan.gait} (speed factor {plan.speed:.2f}, steer {plan.steer:+.2f})",
+            plan.expected, plan.limits + unused))
+        self._publish_drive(agent, ns, now[1])
+
+    def _drive_legged(self, agent: _Agent, mode: str, twist: Twist, unused, now) -> None:
+        ns, t = now
+        if twist.is_zero():
+            agent.twist = twist
+            self._limited(agent, Twist())
+            if agent.legged is not None and agent.legged.motion is not None:
+                end = agent.legged.stop(t)
+                self._say(agent, f"stopping at the present cycle's end, in {end - t:.1f} s")
+            else:
+                self._say(agent, "stopped (a zero command)")
+            return
+        for name in agent.snakes:
+            self._snakes[name].states.take()
+        missing = [s for s in agent.snakes if self._snakes[s].measured is None]
+        if missing:
+            self._refuse(agent, f"no joint states yet from {', '.join(missing)}")
+            return
+        if self._planner is None:
+            ctx = multiprocessing.get_context("spawn")
+            mine, theirs = ctx.Pipe(duplex=True)
+            proc = ctx.Process(target=drive_ros.plan_worker, args=(theirs,), name="plan_drive",
+                               daemon=True)
+            proc.start()
+            theirs.close()
+            self._planner = (proc, mine)
+        agent.twist = twist
+        agent.planning = True
+        if agent.mode is None:
+            self._claim(agent, mode, "drive_planning")
+        self._planner[1].send((agent.name, mode, twist.as_tuple()))
+        self._say(agent, f"planning {mode} for linear.x {twist.vx:+.4f} linear.y "
+                         f"{twist.vy:+.4f} angular.z {twist.wz:+.4f} (model checks; the present "
+                         f"motion goes on)", "debug")
+        self._pending_unused = getattr(self, "_pending_unused", {})
+        self._pending_unused[agent.name] = unused
+
+    def _take_plans(self, now) -> None:
+        if self._planner is None:
+            return
+        conn = self._planner[1]
+        try:
+            while conn.poll():
+                name, kind, tw, plan, seq, error = conn.recv()
+                agent = self._agents[name]
+                if agent.twist is None or agent.twist.as_tuple() != tw or agent.mode != kind:
+                    continue  # an older command, or the drive ended meanwhile
+                self._apply_legged(agent, kind, plan, seq, error, now)
+        except (EOFError, OSError):
+            self.get_logger().error("the drive's planning process ended; legged drive off")
+            self._planner = None
+            for agent in self._agents.values():
+                if agent.planning:
+                    self._refuse(agent, "the planning process ended")
+                    self._drive_stop(agent, "no planner")
+
+    def _apply_legged(self, agent: _Agent, kind: str, plan, seq, error: str, now) -> None:
+        ns, t = now
+        agent.planning = False
+        idle = agent.legged is None or agent.legged.motion is None
+        if error or plan is None or plan.refused or seq is None:
+            self._refuse(agent, error or (plan.refused if plan is not None else "no plan"))
+            if idle:
+                self._release(agent)
+            return
+        cycle, entry = seq
+        if agent.legged is None:
+            if kind == "biped":
+                roles = {agent.name: kf.DEFAULT_SNAKE}
+                start = {agent.name: np.radians(biped.WALK_STANCE_DEG)}
+            else:
+                roles = dict(zip(agent.snakes, qd.SNAKES))
+                home = qd.home_pose(qd.CreepParams())
+                start = {s: home[r] for s, r in roles.items()}
+            agent.legged = LeggedDriver(kind, roles, start, entry, pose=agent.pose)
+        key = (plan.gait, tuple(plan.per_cycle)) if kind == "biped" else tuple(plan.motion)
+        name = f"drive_{plan.gait}" if kind == "biped" else "drive_creep"
+        poses = {s: np.clip(self._snakes[s].measured, self._lo, self._hi)
+                 for s in agent.snakes}
+        try:
+            what = agent.legged.command(key, name, cycle, plan.speed, t, poses)
+        except ValueError as e:
+            self._refuse(agent, str(e))
+            if idle:
+                self._release(agent)
+            return
+        self._claim(agent, kind, name)
+        agent.refused = ""
+        self._limited(agent, plan.expected)
+        unused = getattr(self, "_pending_unused", {}).get(agent.name, ())
+        self._say(agent, drive_ros.describe(f"{name}, {what}", plan.expected,
+                                            tuple(plan.limits) + tuple(unused)))
+        self._publish_drive(agent, ns, t)
+
+    def _drive_stop(self, agent: _Agent, why: str) -> str:
+        """Stop ``agent``'s drive as /set_gait stop does: a snake holds its pose now, a
+        legged agent stops at its present cycle's end (its rest pose)."""
+        now = self._now()
+        if agent.legged is not None and agent.legged.motion is not None and now is not None:
+            end = agent.legged.stop(now[1])
+            agent.twist = None
+            self._say(agent, f"stopping ({why}) at the present cycle's end, in "
+                             f"{max(0.0, end - now[1]):.1f} s")
+            return f"{agent.name}: stops at its cycle's end in {max(0.0, end - now[1]):.1f} s"
+        if agent.snake_drv is not None and agent.snake_drv.motion is not None and now is not None:
+            agent.pose = agent.snake_drv.odometry(now[1])
+            pose, _ = agent.snake_drv.state(now[1])
+            snake = self._snakes[agent.name]
+            self._send(snake, 0, np.array([0.0]), pose[None, :], np.zeros((1, len(pose))))
+        self._release(agent)
+        self._say(agent, f"stopped ({why}); holding the pose")
+        return f"{agent.name} stopped; holding its pose"
+
+    def _drive_mode_changed(self) -> None:
+        for agent in self._agents.values():
+            if agent.mode is None:
+                continue
+            mode, why = self._drive_mode(agent)
+            if mode != agent.mode:
+                self._drive_stop(agent, f"mode changed: {why or mode}")
+
+    def _drive_tick(self, ns: int, t: float) -> None:
+        self._take_plans((ns, t))
+        for agent in self._agents.values():
+            if agent.mode is not None and agent.last_cmd is not None and \
+                    t - agent.last_cmd > self._cmd_vel_timeout and agent.twist is not None:
+                self._drive_stop(agent, f"no cmd_vel for {self._cmd_vel_timeout:g} s")
+            if agent.legged is not None and agent.legged.motion is not None:
+                if not agent.legged.tick(t):
+                    self._publish_drive(agent, ns, t)  # the rest pose, held from now on
+                    self._odometry(agent, ns, t)
+                    agent.legged.finish()
+                    if not agent.planning:
+                        self._release(agent)
+                        self._say(agent, "stopped at its cycle's end")
+                    continue
+            if agent.mode is not None and (agent.snake_drv is not None
+                                           or agent.legged is not None
+                                           and agent.legged.motion is not None):
+                self._publish_drive(agent, ns, t)
+            self._odometry(agent, ns, t)
+
+    def _publish_drive(self, agent: _Agent, ns: int, t: float) -> None:
+        if agent.snake_drv is not None and agent.snake_drv.motion is not None:
+            snake = self._snakes[agent.name]
+            times, pos, vel = agent.snake_drv.points(t, self._horizon, self._point_period)
+            self._send(snake, ns, times, pos, vel)
+        elif agent.legged is not None and agent.legged.motion is not None:
+            for name in agent.snakes:
+                times, pos, _ = agent.legged.points(name, t, self._horizon, self._point_period)
+                self._send(self._snakes[name], ns, times, pos, None)
+
+    def _odometry(self, agent: _Agent, ns: int, t: float) -> None:
+        """Publish /<agent>/odom: the agent's own estimate (never ground truth), for the
+        agents the mode allows (the snakes apart, or the quadruped joined)."""
+        joined = self._modes is not None and len(self._snake_names) == 2 and all(
+            self._modes.get(s) == "quadruped" for s in self._snake_names)
+        if (agent.name == QUADRUPED) != joined:
+            return
+        before = agent.pose.copy()
+        if agent.snake_drv is not None and agent.snake_drv.motion is not None:
+            agent.pose = agent.snake_drv.odometry(t)
+        elif agent.legged is not None and agent.legged.motion is not None:
+            for name in agent.snakes:
+                self._snakes[name].states.take()
+            if all(self._snakes[s].measured is not None for s in agent.snakes):
+                agent.pose = agent.legged.odometry(
+                    t, {s: self._snakes[s].measured for s in agent.snakes})
+        vel = drive_ros.body_velocity(before, agent.pose, t - agent.odom_t) \
+            if agent.odom_t is not None else np.zeros(3)
+        agent.odom_t = t
+        msg = Odometry()
+        msg.header.stamp = Time(nanoseconds=ns).to_msg()
+        msg.header.frame_id = self._odom_frame
+        msg.child_frame_id = agent.base_frame
+        msg.pose.pose.position.x, msg.pose.pose.position.y = float(agent.pose[0]), \
+            float(agent.pose[1])
+        q = drive_ros.yaw_quaternion(float(agent.pose[2]))
+        o = msg.pose.pose.orientation
+        o.x, o.y, o.z, o.w = q
+        msg.twist.twist.linear.x, msg.twist.twist.linear.y = float(vel[0]), float(vel[1])
+        msg.twist.twist.angular.z = float(vel[2])
+        agent.odom_pub.publish(msg)
 
     # --- motion --------------------------------------------------------------------------
 
