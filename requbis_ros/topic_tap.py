@@ -19,8 +19,11 @@ from the joint states the tap sees: with a snake's ground truth (sim), one messa
 ground-truth pose, ``world`` -> ``link_0`` and the seven joints, at the pose's stamp,
 from the joint states of that stamp (the drivers relay the sim's state of the same
 tick); without ground truth (real robot), the joints alone at ``tf_rate`` per sim/node
-second of the joint states' stamps. Also the latched ``/tf_static`` (racks) and
-``/robot_description`` (the URDF of both snakes).
+second of the joint states' stamps; and, for every ``/<agent>/odom`` (nav_msgs/Odometry:
+the gait node's odometry of a snake or of the quadruped), ``odom`` -> the agent's base
+frame at the message's stamp (the odometry's tree, beside the ground truth's ``world``).
+Also the latched ``/tf_static`` (racks) and ``/robot_description`` (the URDF of both
+snakes).
 """
 
 from __future__ import annotations
@@ -242,6 +245,8 @@ class TfSynth:
         for s in self.snakes:
             self.by_topic[f"/{s}/joint_states"] = (s, "joints")
             self.by_topic[f"/{s}/ground_truth"] = (s, "ground_truth")
+        for agent in self.snakes + (["quadruped"] if len(self.snakes) == 2 else []):
+            self.by_topic[f"/{agent}/odom"] = (agent, "odom")
         self.made = 0
 
     @staticmethod
@@ -273,6 +278,15 @@ class TfSynth:
             return []
         snake, kind = what
         out = []
+        if kind == "odom":
+            try:
+                stamp, frame, child, p, q = tf_frames.parse_odometry(data)
+            except (ValueError, struct.error, UnicodeDecodeError):
+                return []
+            if not frame or not child:
+                return []
+            self.made += 1
+            return [(stamp, tf_frames.encode_tf_message(stamp, [(frame, child, p, q)]))]
         if kind == "ground_truth":
             self._has_gt.add(snake)
             self._gt_pending[snake].append((stamp_ns(data), data))

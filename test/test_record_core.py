@@ -272,3 +272,30 @@ def test_foxglove_layout_names_the_suites_topics_and_its_own_panels():
     used = set(re.findall(r'"(?:value|topicPath)": "(/[^".]+)', text))
     used |= set(layout["configById"]["3D!robot"]["topics"])
     assert used and used <= suite, used - suite
+
+
+def test_odometry_becomes_the_odom_to_base_transform():
+    """TfSynth turns /<agent>/odom (the gait node's odometry) into odom -> <agent>_base."""
+    pytest.importorskip("rclpy")
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+
+    from requbis_ros.topic_tap import TfSynth
+
+    msg = Odometry()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 12, 345
+    msg.header.frame_id, msg.child_frame_id = "odom", "quadruped_base"
+    msg.pose.pose.position.x, msg.pose.pose.position.y = 0.25, -0.5
+    msg.pose.pose.orientation.z, msg.pose.pose.orientation.w = 0.6, 0.8
+    msg.pose.covariance[0] = 7.0  # (after the pose: not read as it)
+    data = bytes(serialize_message(msg))
+    assert tf_frames.parse_odometry(data) == (12 * 10**9 + 345, "odom", "quadruped_base",
+                                              (0.25, -0.5, 0.0), (0.0, 0.0, 0.6, 0.8))
+    synth = TfSynth(("snake_a", "snake_b"))
+    (stamp, tf), = synth.feed("/quadruped/odom", data)
+    assert stamp == 12 * 10**9 + 345
+    assert tf_frames.decode_tf_message(tf) == [
+        (stamp, ("odom", "quadruped_base", (0.25, -0.5, 0.0), (0.0, 0.0, 0.6, 0.8)))]
+    msg.child_frame_id = "snake_b_base"
+    assert len(synth.feed("/snake_b/odom", bytes(serialize_message(msg)))) == 1
+    assert synth.feed("/snake_c/odom", data) == []  # not an agent of these snakes

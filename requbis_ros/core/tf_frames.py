@@ -276,6 +276,18 @@ def parse_pose_stamped(data: bytes) -> tuple[int, tuple, tuple]:
     return stamp, v[:3], v[3:]
 
 
+def parse_odometry(data: bytes) -> tuple[int, str, str, tuple, tuple]:
+    """(stamp ns, frame_id, child_frame_id, (x, y, z), (qx, qy, qz, qw)) of a serialized
+    nav_msgs/Odometry."""
+    r = _Cdr(data)
+    sec, nsec = _STAMP.unpack_from(r.data, 0)
+    r.pos = 8
+    frame = r.string()
+    child = r.string()
+    v = r.doubles(7)
+    return sec * 1_000_000_000 + nsec, frame, child, v[:3], v[3:]
+
+
 # --- the robot description -----------------------------------------------------------
 
 
