@@ -1,6 +1,7 @@
 """The demo: the whole mission in simulation, headless and unattended.
 
     make demo                      # or: python -m requbis_ros.demo --out output/demo
+    make demo ARGS="--drive"       # the drive demo instead (requbis_ros.demo_drive)
 
 It starts the whole suite with ``bringup`` (sim, two drivers, gait, mode manager) as
 separate processes and then, as a plain ROS client, plays the mission through the same
@@ -406,6 +407,11 @@ def write_gif(path: pathlib.Path, frames: pathlib.Path, fps: float) -> int:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--drive" in argv:  # the drive demo (requbis_ros.demo_drive): cmd_vel in every mode
+        from requbis_ros import demo_drive
+
+        return demo_drive.main([a for a in argv if a != "--drive"])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", default="output/demo", help="output folder (default output/demo)")
     ap.add_argument("--fps", type=float, default=4.0, help="GIF frames per sim second")

@@ -153,3 +153,45 @@ def test_planted_legs_follow_the_stances():
     assert odo.seq_stance(seq, 0.5) == ("four_feet", "four_feet")
     assert odo.seq_stance(seq, 1.5) == ("four_feet", "lift_fl")
     assert odo.seq_stance(seq, 2.0) == ("lift_fl", "lift_fl")
+
+
+def test_legged_driver_takes_a_new_stride_at_the_cycle_end_and_stops_there():
+    """core.drive_agent: a command of another stride starts at the present stride's end
+    (the home pose, no jump), a speed change at once with the gait time continuous, a stop
+    at the stride's end; the leg odometry moves forward with the planned stride."""
+    from requbis_ros.core.drive_agent import LeggedDriver
+
+    home = qd.home_pose(qd.CreepParams())
+    roles = {"left": qd.SNAKE_A, "right": qd.SNAKE_B}
+    start = {s: home[r] for s, r in roles.items()}
+    fwd, _ = qt.turn_cycle((0.12, 0.0, 0.0), check=False)
+    turn, _ = qt.turn_cycle((0.0, 0.0, math.radians(10)), check=False)
+    d = LeggedDriver("quadruped", roles, start)
+    d.command("fwd", "fwd", fwd, 1.0, 0.0, start)
+    t_start = d.motion.t0 + d.motion.blend_time
+    assert d.cycle_end(1.0) == pytest.approx(t_start + fwd.duration)
+    # same stride at half the speed: the gait time goes on from where it is
+    tau = d.motion.tau(3.0)
+    d.command("fwd", "fwd", fwd, 0.5, 3.0, start)
+    assert d.motion.tau(3.0) == pytest.approx(tau) and d.motion.tau(5.0) == pytest.approx(tau + 1)
+    end = d.cycle_end(3.0)
+    assert end == pytest.approx(3.0 + (fwd.duration - tau) / 0.5)
+    # another stride: queued for the stride's end, where the two meet at the home pose
+    text = d.command("turn", "turn", turn, 1.0, 3.0, start)
+    assert "present cycle's end" in text and d.next[0] == pytest.approx(end)
+    for s, r in roles.items():
+        before, after = d.state(s, end - 1e-6)[0], d.state(s, end + 1e-6)[0]
+        assert np.allclose(before, home[r], atol=1e-4) and np.allclose(after, home[r], atol=1e-4)
+    assert d.tick(end + 0.01) and d.key == "turn" and d.next is None
+    t_stop = d.stop(end + 1.0)
+    assert t_stop == pytest.approx(d.motion.t0 + d.motion.blend_time + turn.duration)
+    assert d.tick(t_stop - 0.01) and not d.tick(t_stop + 0.01)
+    # odometry of a stride played exactly as planned: the base moves by the stride
+    o = LeggedDriver("quadruped", roles, start)
+    o.command("fwd", "fwd", fwd, 1.0, 0.0, start)
+    t0 = o.motion.t0 + o.motion.blend_time
+    for t in np.arange(0.0, t0 + fwd.duration + 0.05, 0.05):
+        pose = o.odometry(float(t), {s: o.state(s, float(t))[0] for s in roles})
+    # (the odometry lets the posts roll, the plan holds their lowest points: +10 %, the
+    # world's way, docs/drive.md)
+    assert 0.115 < pose[0] < 0.14 and abs(pose[1]) < 0.01 and abs(pose[2]) < 0.02

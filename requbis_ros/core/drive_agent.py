@@ -80,9 +80,9 @@ class LeggedDriver:
         """The first end of a cycle (or of the entry) at or after ``now``."""
         m = self.motion
         start = m.t0 + m.blend_time
-        if now <= start:
+        if now < start - 1e-9:  # still blending into the gait (at a rest pose)
             return start
-        tau = m.tau(now)
+        tau = m.tau(now)  # (after a speed change the gait time at ``start`` is mid-cycle)
         e = m.gait.entry.duration if m.gait.entry is not None else 0.0
         if tau <= e + 1e-9:
             k = e
