@@ -165,7 +165,7 @@ def test_legged_driver_takes_a_new_stride_at_the_cycle_end_and_stops_there():
     roles = {"left": qd.SNAKE_A, "right": qd.SNAKE_B}
     start = {s: home[r] for s, r in roles.items()}
     fwd, _ = qt.turn_cycle((0.12, 0.0, 0.0), check=False)
-    turn, _ = qt.turn_cycle((0.0, 0.0, math.radians(10)), check=False)
+    turn = fwd  # another plan's key, the same stride (one shape to plan: seconds)
     d = LeggedDriver("quadruped", roles, start)
     d.command("fwd", "fwd", fwd, 1.0, 0.0, start)
     t_start = d.motion.t0 + d.motion.blend_time
