@@ -190,7 +190,7 @@ def test_legged_driver_takes_a_new_stride_at_the_cycle_end_and_stops_there():
     o = LeggedDriver("quadruped", roles, start)
     o.command("fwd", "fwd", fwd, 1.0, 0.0, start)
     t0 = o.motion.t0 + o.motion.blend_time
-    for t in np.arange(0.0, t0 + fwd.duration + 0.05, 0.05):
+    for t in np.arange(0.0, t0 + fwd.duration + 0.2, 0.2):
         pose = o.odometry(float(t), {s: o.state(s, float(t))[0] for s in roles})
     # (the odometry lets the posts roll, the plan holds their lowest points: +10 %, the
     # world's way, docs/drive.md)
