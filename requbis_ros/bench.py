@@ -5,6 +5,14 @@ number); ratios are taken between measurements of the same run, never against a 
 from elsewhere. Each stack is the whole suite started by ``bringup`` on a ROS domain of
 its own; ``bench.load_avg_1min`` records the machine's load at the end.
 
+- ``drive`` (``--drive-runs``): the drive's figures of docs/drive.md from ground truth in
+  DIRECT worlds (``requbis_ros.bench_drive bench``: the core's planners and odometry, no
+  ROS): ``drive.<mode>.vx_max_mps``, ``vy_max_mps``, ``wz_max_dps``, the ``*_half_ratio``,
+  ``radius_m``, ``odom.<mode>.error_pct`` (and ``_max`` over the varied runs).
+- ``drivestack``: the drive demo's courses through the whole stack (``requbis_ros.
+  demo_drive``: Twist scripts on ``/<agent>/cmd_vel``, ground truth against
+  ``/<agent>/odom``): ``odom.<mode>.stack_error_pct``, ``stack_path_m``,
+  ``stack_yaw_error_deg``; the plot in build/bench/drive/.
 - ``rtf`` (``--seconds``): ``sim.raw_real_time_factor``: the world stepped by PyBullet
   alone (DIRECT, the same bodies and physics rate, motor commands every step), measured
   before, between and after the stacks and averaged; ``sim.real_time_factor``: the whole
@@ -533,7 +541,37 @@ def bench_legged_figures(runs: int) -> dict:
     return bench_legged(runs)
 
 
+def bench_drive_figures(runs: int) -> dict:
+    """The drive's figures from ground truth in DIRECT worlds (requbis_ros.bench_drive:
+    the core's planners and odometry without ROS; about 10 min)."""
+    from requbis_ros.bench_drive import bench
+
+    return bench(runs=runs)
+
+
+def bench_drive_stack_figures() -> dict:
+    """The drive demo's courses through the whole stack (requbis_ros.demo_drive: bringup,
+    Twist scripts on /<agent>/cmd_vel, ground truth against /<agent>/odom; tens of
+    minutes): ``odom.<mode>.stack_error_pct`` and the path driven."""
+    from requbis_ros import demo_drive
+
+    os.environ.update(_env(random.randint(210, 230)))  # a domain of its own, as every stack
+    s = demo_drive.run(pathlib.Path("build/bench/drive"), None)
+    out = {}
+    for mode, fig in s["modes"].items():
+        if fig.get("error_pct") is not None:
+            out[f"odom.{mode}.stack_error_pct"] = float(fig["error_pct"])
+            out[f"odom.{mode}.stack_path_m"] = float(fig["path_m"])
+            out[f"odom.{mode}.stack_yaw_error_deg"] = float(fig["yaw_odom_deg"]
+                                                            - fig["yaw_truth_deg"])
+    if not s["ok"]:
+        print(f"bench: the drive demo failed: {s.get('failure')}", file=sys.stderr)
+    return out
+
+
 BENCHES = {
+    "drive": lambda a: bench_drive_figures(a.drive_runs),
+    "drivestack": lambda a: bench_drive_stack_figures(),
     "bus": lambda a: bench_bus_figures(a.seconds),
     "busstream": lambda a: bench_bus_stream(a.bus_runs, a.bus_seconds),
     "legged": lambda a: bench_legged_figures(a.runs),
@@ -559,6 +597,8 @@ def main(argv=None) -> int:
     ap.add_argument("--bus-seconds", type=float, default=60.0, help="wall s of each busstream run")
     ap.add_argument("--record-seconds", type=float, default=8.0,
                     help="wall s per segment without / with the recorder (6 with)")
+    ap.add_argument("--drive-runs", type=int, default=2,
+                    help="runs with friction and masses varied (drive)")
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args(argv)
 
