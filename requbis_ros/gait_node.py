@@ -14,8 +14,20 @@ when none). Starting from rest or switching gait blends into the gait within the
 velocity limits (requbis_ros.core.gait_motion); from rest the start pose is the last
 ``/<snake>/joint_states``, so a start waits for the first one (and, in sim, for /clock).
 
+Velocity commands (issue 11, :mod:`requbis_ros.drive_ros`): geometry_msgs/Twist on
+``/<snake>/cmd_vel`` (snake or biped mode) and ``/quadruped/cmd_vel`` (both snakes in
+quadruped mode on /mode_state), planned by the core (:mod:`requbis_ros.core.drive`,
+:mod:`~requbis_ros.core.drive_agent`); published: ``/<agent>/cmd_vel_limited`` (the
+expected Twist after saturation), ``/<agent>/drive_status`` (what it does, limits,
+refusals), ``/<agent>/odom`` (nav_msgs/Odometry, ``odom_frame`` -> ``<agent>_base``, the
+drive's own odometry). No command for ``cmd_vel_timeout`` s stops the drive as ``/set_gait
+stop`` does (a snake holds its pose, a legged agent stops at its cycle's end, its rest
+pose); a refused command changes nothing and is not queued; a non-finite one is dropped.
+
 Parameters (read at start): ``snakes``, ``publish_period``, ``horizon``, ``point_period``,
-``max_speed`` (0: derived per gait from the velocity limits; > 0: also at most this) and
+``max_speed`` (0: derived per gait from the velocity limits; > 0: also at most this),
+``cmd_vel_timeout`` (0.5 s), ``drive_linear`` (crawl | undulation), ``drive_lateral``
+(roll), ``odom_frame`` (odom) and
 ``gaits.<gait>.<key>`` as in config/gaits.yaml. The installed config/gaits.yaml (or the
 repository's, when not installed) is the base layer; parameter overrides (params files,
 ``-p``) replace it key by key. A bad configuration exits with status 2 and the reason.
