@@ -339,7 +339,10 @@ def plot(out: pathlib.Path, courses: dict) -> str:
 def run(out: pathlib.Path, rtf: float | None, only=("snake", "biped", "quadruped")) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.monotonic()
-    cmd = [sys.executable, "-m", "requbis_ros.bringup"]
+    # snake_b lies 3 m away (its default spawn, 0.15 m beside snake_a, is on the square's
+    # last leg); /sim/align_snakes brings it beside snake_a for the quadruped
+    cmd = [sys.executable, "-m", "requbis_ros.bringup", "--sim-param",
+           "snake_b.spawn:=[-0.225,3.0,0.02,0.0]"]
     if rtf is not None:
         cmd += ["--real-time-factor", str(rtf)]
     proc = subprocess.Popen(cmd, start_new_session=True)
