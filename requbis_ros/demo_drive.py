@@ -216,8 +216,12 @@ class Course:
             if state["t0"] is None and (wait_start is None or (
                     s.startswith(f"driving {wait_start}") and s != before)):
                 state["t0"] = t
-            if s.startswith("refused"):
-                raise RuntimeError(f"/{self.agent}/cmd_vel refused: {s}")
+            if s.startswith("refused"):  # (the mode state may reach the gait node later)
+                state.setdefault("refused_at", t)
+                if t - state["refused_at"] > 5.0:
+                    raise RuntimeError(f"/{self.agent}/cmd_vel refused: {s}")
+            else:
+                state.pop("refused_at", None)
         c.spin_until(lambda: state["t0"] is not None and c.now() - state["t0"] >= seconds,
                      timeout, f"{self.agent} driving {twist}", proc, every=tick)
         self.log.append({"twist": twist.as_tuple(), "sim_s": seconds,
