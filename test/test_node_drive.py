@@ -224,8 +224,8 @@ def test_saturation_is_published_and_the_timeout_stops(robot):
     robot.spin_until(lambda: robot.gait["snake_b"] == "drive_crawl", 10, "/snake_b/gait")
     # one command and no more: it stops by itself, as /set_gait stop does (a hold)
     robot.spin_until(lambda: robot.gait["snake_b"] == "stop", 10, "the timeout's stop")
-    hold = robot.trajs["snake_b"].last
-    assert len(hold.points) == 1  # the stop's hold
+    # the stop's hold: one point (it may come after /snake_b/gait: two topics, no order)
+    robot.spin_until(lambda: len(robot.trajs["snake_b"].last.points) == 1, 10, "the hold")
     status = robot.status["snake_b"].last.data
     assert "no cmd_vel for 0.5 s" in status, status
     last_stream = max(stamp(m) for m in robot.trajs["snake_b"].messages if len(m.points) > 1)
