@@ -723,9 +723,13 @@ class GaitNode(Node):
                     else snake.gait if snake.driven_by else "drive")
         agent.refused = ""
         self._limited(agent, plan.expected)
-        self._say(agent, drive_ros.describe(
-            f"{plan.gait} (speed factor {plan.speed:.2f}, steer {plan.steer:+.2f})",
-            plan.expected, plan.limits + unused))
+        if plan.params is None:
+            self._say(agent, "standing: a zero command holds the wave still (the drive "
+                             f"ends after {self._cmd_vel_timeout:g} s without a command)")
+        else:
+            self._say(agent, drive_ros.describe(
+                f"{plan.gait} (speed factor {plan.speed:.2f}, steer {plan.steer:+.2f})",
+                plan.expected, plan.limits + unused))
         self._publish_drive(agent, ns, now[1])
 
     def _drive_legged(self, agent: _Agent, mode: str, twist: Twist, unused, now) -> None:
