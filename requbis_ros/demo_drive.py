@@ -235,11 +235,25 @@ class Course:
                      f"{self.agent} to stop", proc, every=self.sample)
 
     def summary(self) -> dict:
+        """The odometry's final error over the distance driven: the ground truth's path
+        sampled once a sim second (``path_m``: a legged base sways within a step, which
+        the 10 Hz samples would count as distance: ``path_10hz_m``), and over the net
+        displacement (``net_m``)."""
         tr, o = np.array(self.truth), np.array(self.odom)
-        path = float(np.sum(np.hypot(*np.diff(tr[:, :2], axis=0).T)))
+        times = np.array(self.times)
+        keep = [0]
+        for i in range(1, len(times)):
+            if times[i] - times[keep[-1]] >= 1.0:
+                keep.append(i)
+        keep.append(len(times) - 1)
+        path = float(np.sum(np.hypot(*np.diff(tr[keep, :2], axis=0).T)))
+        path10 = float(np.sum(np.hypot(*np.diff(tr[:, :2], axis=0).T)))
+        net = float(np.hypot(*tr[-1, :2]))
         err = float(np.hypot(*(o[-1, :2] - tr[-1, :2])))
-        return {"path_m": round(path, 4), "error_m": round(err, 4),
+        return {"path_m": round(path, 4), "path_10hz_m": round(path10, 4),
+                "net_m": round(net, 4), "error_m": round(err, 4),
                 "error_pct": round(100 * err / path, 1) if path > 0 else None,
+                "error_pct_net": round(100 * err / net, 1) if net > 0 else None,
                 "truth_end": [round(float(v), 4) for v in tr[-1]],
                 "odom_end": [round(float(v), 4) for v in o[-1]],
                 "yaw_truth_deg": round(math.degrees(tr[-1, 2]), 1),
@@ -391,6 +405,9 @@ def run(out: pathlib.Path, rtf: float | None, only=("snake", "biped", "quadruped
         if done:
             summary["plot"] = plot(out, done)
         (out / "drive_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (out / "drive_traces.json").write_text(json.dumps({k: {
+            "t": v.times, "truth": np.asarray(v.truth).tolist(),
+            "odom": np.asarray(v.odom).tolist()} for k, v in done.items()}) + "\n")
         print(f"[drive] wrote {out}/drive_summary.json"
               + (", drive_courses.png" if done else ""), flush=True)
     return summary
