@@ -66,15 +66,24 @@ class Robot:
             self.limited[a] = self.ros.subscribe(f"/{a}/cmd_vel_limited", Twist, LATCHED)
             self.odom[a] = self.ros.subscribe(f"/{a}/odom", Odometry)
             self.cmd[a] = n.create_publisher(Twist, f"/{a}/cmd_vel", 10)
+        self.gait_log = {s: [] for s in SNAKES}  # (wall s received, gait): every change
         for s in SNAKES:
-            n.create_subscription(String, f"/{s}/gait",
-                                  lambda m, s=s: self.gait.__setitem__(s, m.data), LATCHED)
+            n.create_subscription(String, f"/{s}/gait", self._gait_cb(s), QoSProfile(
+                depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL))  # (keeps a change between takes)
         self.js = {s: n.create_publisher(JointState, f"/{s}/joint_states", 10) for s in SNAKES}
         self.mode_pub = n.create_publisher(ModeState, "/mode_state", LATCHED)
         self.cli = n.create_client(SetGait, "/set_gait")
         self._seen = {s: 0 for s in SNAKES}
         n.create_timer(0.05, self._tick)
         self.procs = []
+
+    def _gait_cb(self, s):
+        def cb(m):
+            self.gait[s] = m.data
+            if not self.gait_log[s] or self.gait_log[s][-1][1] != m.data:
+                self.gait_log[s].append((__import__("time").monotonic(), m.data))
+        return cb
 
     def _tick(self):  # the joints follow the first point of the latest trajectory
         for s in SNAKES:
@@ -214,22 +223,24 @@ def test_refusals_say_why_once_and_change_nothing(robot):
 def test_saturation_is_published_and_the_timeout_stops(robot):
     n = robot.status["snake_b"].count
     nl = robot.limited["snake_b"].count
-    t_pub = robot.ros.node.get_clock().now().nanoseconds * 1e-9
+    t_pub = __import__("time").monotonic()
+    n_gait = len(robot.gait_log["snake_b"])
     robot.send("snake_b", twist(vx=1.0))
     text = robot.status_after("snake_b", n, ["driving crawl", "limited: linear.x +1 ->"])
     robot.spin_until(lambda: robot.limited["snake_b"].count > nl, 10, "cmd_vel_limited")
     lim = robot.limited["snake_b"].last
     top = dv.SnakeDrive().plan(dv.Twist(1.0)).expected.vx
     assert lim.linear.x == pytest.approx(top, rel=1e-6) and 0.03 < lim.linear.x < 0.1, text
-    robot.spin_until(lambda: robot.gait["snake_b"] == "drive_crawl", 10, "/snake_b/gait")
-    # one command and no more: it stops by itself, as /set_gait stop does (a hold)
-    robot.spin_until(lambda: robot.gait["snake_b"] == "stop", 10, "the timeout's stop")
+    # one command and no more: it drives, then stops by itself as /set_gait stop does
+    # (/<snake>/gait is latched with depth 1: the history, not the last, shows both)
+    robot.spin_until(lambda: [g for _, g in robot.gait_log["snake_b"][n_gait:]][-2:] == [
+        "drive_crawl", "stop"], 10, "/snake_b/gait drive_crawl, then stop")
+    t_stop = robot.gait_log["snake_b"][-1][0]
     # the stop's hold: one point (it may come after /snake_b/gait: two topics, no order)
     robot.spin_until(lambda: len(robot.trajs["snake_b"].last.points) == 1, 10, "the hold")
     status = robot.status["snake_b"].last.data
     assert "no cmd_vel for 0.5 s" in status, status
-    last_stream = max(stamp(m) for m in robot.trajs["snake_b"].messages if len(m.points) > 1)
-    assert last_stream - t_pub >= TIMEOUT - PERIOD - 0.01  # not before the timeout
+    assert t_stop - t_pub >= TIMEOUT  # not before the timeout (the node's clock: wall)
 
 
 def test_drive_blends_a_turn_in_within_a_cycle_and_odometry_follows(robot):
