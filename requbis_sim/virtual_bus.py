@@ -109,7 +109,8 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-from requbis_sim import dxl_control_table as ct
+from requbis_ros.backends import dxl_protocol as ct
+from requbis_ros.backends.dxl_protocol import checksum, status_packet
 from requbis_sim.pty_port import close_fds, open_raw_pty, point_link, remove_link
 
 BITS_PER_BYTE = 10  # start + 8 data + stop
@@ -124,27 +125,6 @@ def _check_latency_model(name: str) -> str:
 
 
 # --- packets -----------------------------------------------------------------------------
-
-
-def checksum(body: bytes | bytearray) -> int:
-    """Protocol 1.0 checksum of ID, LEN, INSTR/ERROR and parameters."""
-    return (~sum(body)) & 0xFF
-
-
-def _packet(dxl_id: int, code: int, params: bytes | bytearray | list[int] = b"") -> bytes:
-    params = bytes(params)
-    body = bytes([dxl_id, len(params) + 2, code]) + params
-    return b"\xff\xff" + body + bytes([checksum(body)])
-
-
-def instruction_packet(dxl_id: int, instruction: int, params=b"") -> bytes:
-    """An instruction packet (for tools and tests)."""
-    return _packet(dxl_id, instruction, params)
-
-
-def status_packet(dxl_id: int, error: int, params=b"") -> bytes:
-    """A status packet as a servo sends it."""
-    return _packet(dxl_id, error & 0x7F, params)
 
 
 @dataclass

@@ -20,8 +20,9 @@ from requbis_ros.backends.dxl_bus import DxlBus, packet
 from requbis_ros.backends.dynamixel import DynamixelBackend, from_options
 from requbis_ros.backends.servo_table import ServoTable, default_table_path
 from requbis_ros.core import model as m
-from requbis_sim import dxl_control_table as ct
-from requbis_sim.virtual_bus import VirtualBus, default_servos, status_packet
+from requbis_ros.backends import dxl_protocol as ct
+from requbis_ros.backends.dxl_protocol import status_packet
+from requbis_sim.virtual_bus import VirtualBus, default_servos
 
 NAMES = m.joint_names("snake_a")
 LO, HI = m.joint_limits()

@@ -13,7 +13,7 @@ from requbis_ros.backends.servo_table import (
     default_table_path,
 )
 from requbis_ros.core import model as m
-from requbis_sim import dxl_control_table as ct
+from requbis_ros.backends import dxl_protocol as ct
 
 NAMES = m.joint_names("snake_a")
 LO, HI = m.joint_limits()

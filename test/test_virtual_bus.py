@@ -43,15 +43,15 @@ from dynamixel_sdk import (
     PortHandler,
 )
 
-from requbis_sim import dxl_control_table as ct
+from requbis_ros.backends import dxl_protocol as ct
+from requbis_ros.backends.dxl_protocol import build_packet as instruction_packet
+from requbis_ros.backends.dxl_protocol import status_packet
 from requbis_sim.virtual_bus import (
     ControlClient,
     ManualClock,
     PacketParser,
     VirtualBus,
     default_servos,
-    instruction_packet,
-    status_packet,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -177,6 +177,15 @@ def test_control_tables():
     assert [m.name for _, m in ct.snake_models(range(8, 15))] == (
         ["MX-28"] + ["AX-12A"] * 5 + ["MX-28"])
     assert ct.describe_error(0x24) == "overheating|overload"
+
+
+def test_framing_is_the_emanuals():
+    # the Protocol 1.0 e-manual's examples: PING ID 1, READ of ID 1's temperature (1 byte at
+    # 0x2B) and its answer (32 C); the driver and the emulator both frame with these
+    assert instruction_packet(1, ct.INST_PING) == bytes.fromhex("ffff010201fb")
+    assert instruction_packet(1, ct.INST_READ, [0x2B, 1]) == bytes.fromhex("ffff0104022b01cc")
+    assert status_packet(1, 0, b"\x20") == bytes.fromhex("ffff01030020db")
+    assert status_packet(1, 0x80 | ct.ERR_RANGE) == bytes.fromhex("ffff010208f4")
 
 
 def test_parser_is_strict():

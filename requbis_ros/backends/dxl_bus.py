@@ -48,7 +48,8 @@ from functools import lru_cache
 
 import serial
 
-from requbis_sim import dxl_control_table as ct
+from requbis_ros.backends import dxl_protocol as ct
+from requbis_ros.backends.dxl_protocol import build_packet, checksum
 
 BITS_PER_BYTE = 10
 STATUS_OVERHEAD = 6  # FF FF ID LEN ERR .. CHK
@@ -93,20 +94,11 @@ class Status:
     t: float  # time.monotonic() when it was parsed
 
 
-def checksum(body: bytes) -> int:
-    return (~sum(body)) & 0xFF
-
-
-def build_packet(dxl_id: int, instruction: int, params: bytes | bytearray = b"") -> bytes:
-    """An instruction packet ``FF FF ID LEN INSTR PARAMS CHK``."""
-    body = bytes((dxl_id, len(params) + 2, instruction)) + params
-    return b"\xff\xff" + body + bytes((checksum(body),))
-
-
 @lru_cache(maxsize=512)
 def packet(dxl_id: int, instruction: int, params: bytes = b"") -> bytes:
-    """:func:`build_packet`, cached: for packets that repeat (the loop's READs); packets
-    whose parameters change every cycle (goals) use :func:`build_packet`."""
+    """:func:`~requbis_ros.backends.dxl_protocol.build_packet`, cached: for packets that
+    repeat (the loop's READs); packets whose parameters change every cycle (goals) use
+    :func:`build_packet`."""
     return build_packet(dxl_id, instruction, params)
 
 

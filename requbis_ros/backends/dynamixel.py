@@ -78,11 +78,11 @@ from requbis_ros.backends.dxl_bus import (
     DxlPortError,
     DxlTimeout,
     Status,
-    build_packet,
     packet,
 )
+from requbis_ros.backends.dxl_protocol import build_packet
 from requbis_ros.backends.servo_table import ServoConfig, ServoTable, TableError
-from requbis_sim import dxl_control_table as ct
+from requbis_ros.backends import dxl_protocol as ct
 
 READ_ADDR = ct.ADDR_TORQUE_LIMIT  # 34: torque limit, position, speed, load, voltage, temp
 READ_LEN = ct.ADDR_PRESENT_TEMPERATURE + 1 - READ_ADDR  # 10 bytes

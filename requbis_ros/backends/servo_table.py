@@ -50,7 +50,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from requbis_sim import dxl_control_table as ct
+from requbis_ros.backends import dxl_protocol as ct
 
 MODELS = {"AX-12A": ct.AX12A, "MX-28": ct.MX28}
 KEYS = ("id", "model", "direction", "zero_offset_deg", "lower_deg", "upper_deg",

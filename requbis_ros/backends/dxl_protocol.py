@@ -1,10 +1,19 @@
-"""Dynamixel Protocol 1.0 control tables of the AX-12A and the MX-28 (Protocol 1.0 firmware).
+"""Dynamixel Protocol 1.0: the packet framing and the control tables of the AX-12A and the
+MX-28 (Protocol 1.0 firmware).
 
-Pure data, no I/O and no ROS import: the virtual bus (:mod:`requbis_sim.virtual_bus`) builds
-its emulated servos from these tables, and the real driver may use the same names and
-addresses. Sources: the ROBOTIS e-manual pages of the AX-12A, the MX-28 (not "MX-28 2.0",
-which is model 30 with another table) and Protocol 1.0; see also
-``shared/reference/dynamixel-protocol1.md``.
+Pure data and pure functions, no I/O and no ROS import: the one home of these facts. The
+driver's bus client (:mod:`requbis_ros.backends.dxl_bus`), the dynamixel backend and its
+servo table use them, and so does the emulator of the bus (:mod:`requbis_sim.virtual_bus`),
+which builds its emulated servos from these tables. Sources: the ROBOTIS e-manual pages of
+the AX-12A, the MX-28 (not "MX-28 2.0", which is model 30 with another table) and Protocol
+1.0; see also ``shared/reference/dynamixel-protocol1.md``.
+
+Packets: ``FF FF ID LEN INSTR|ERROR PARAMS CHK``, LEN = parameters + 2, CHK the inverted
+low byte of the sum of ID .. the last parameter (:func:`checksum`); an instruction packet
+carries the instruction, a status packet the servo's error byte (:func:`build_packet`,
+:func:`status_packet`). Parsing stays with each side: the client's resync on status packets
+(:class:`~requbis_ros.backends.dxl_bus.DxlBus`) and the emulated servos' on instruction
+packets (:class:`~requbis_sim.virtual_bus.PacketParser`) follow different rules.
 
 Values are raw register units. Multi-byte items are little endian. Ranges are the ones the
 e-manual gives for each item; a WRITE outside them is refused with the range error bit.
@@ -27,6 +36,26 @@ INST_BULK_READ = 0x92  # MX series only
 
 BROADCAST_ID = 0xFE
 MAX_ID = 0xFD  # 253
+
+# --- packets ----------------------------------------------------------------------------------
+
+
+def checksum(body: bytes | bytearray) -> int:
+    """Protocol 1.0 checksum of ID, LEN, INSTR/ERROR and parameters."""
+    return (~sum(body)) & 0xFF
+
+
+def build_packet(dxl_id: int, code: int, params: bytes | bytearray | list[int] = b"") -> bytes:
+    """The packet ``FF FF ID LEN CODE PARAMS CHK``: an instruction packet (``code`` the
+    instruction), or a status packet (the error byte: :func:`status_packet`)."""
+    body = bytes((dxl_id, len(params) + 2, code)) + bytes(params)
+    return b"\xff\xff" + body + bytes((checksum(body),))
+
+
+def status_packet(dxl_id: int, error: int, params: bytes | bytearray | list[int] = b"") -> bytes:
+    """A status packet as a servo sends it."""
+    return build_packet(dxl_id, error & 0x7F, params)
+
 
 # --- status packet error bits ----------------------------------------------------------------
 ERR_VOLTAGE = 0x01
