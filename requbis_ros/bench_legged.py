@@ -30,26 +30,9 @@ from requbis_ros.core import model as m
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
-from requbis_sim.world import World
+from requbis_sim.world import World, random_variation
 
-FRICTION = 0.5
 SEED = 20261214
-
-
-def _scale_masses(world: World, snake: str, scales) -> None:
-    c, body = world.client_id, world.bodies[snake]
-    for i, k in enumerate(scales):
-        info = p.getDynamicsInfo(body, i - 1, physicsClientId=c)
-        p.changeDynamics(body, i - 1, mass=info[0] * float(k),
-                         localInertiaDiagonal=[v * float(k) for v in info[2]],
-                         physicsClientId=c)
-
-
-def _variation(rng: np.random.Generator | None, snakes) -> tuple[np.ndarray, dict | None]:
-    if rng is None:
-        return np.full(m.N_LINKS, FRICTION), None
-    return (FRICTION * rng.uniform(0.9, 1.1, m.N_LINKS),
-            {s: rng.uniform(0.9, 1.1, m.N_LINKS) for s in snakes})
 
 
 def _lying_flat(world: World, snakes) -> bool:
@@ -66,10 +49,10 @@ def biped_transforms(rng: np.random.Generator | None) -> dict:
     """One run of snake -> biped -> snake: {name: (ok, duration, why)}."""
     c = p.connect(p.DIRECT)
     try:
-        fric, masses = _variation(rng, ["snake_a"])
+        fric, masses = random_variation(rng, ["snake_a"])
         w = World.create(c, snakes=["snake_a"], lateral_friction=fric)
         if masses:
-            _scale_masses(w, "snake_a", masses["snake_a"])
+            w.scale_masses("snake_a", masses["snake_a"])
         kr.place(w, "snake_a", np.zeros(m.N_JOINTS), "lying")
         w.step(60)
         out = {}
@@ -96,7 +79,7 @@ def quadruped_run(rng: np.random.Generator | None, strides: int = 0) -> dict:
     c = p.connect(p.DIRECT)
     out: dict = {}
     try:
-        fric, masses = _variation(rng, qd.SNAKES)
+        fric, masses = random_variation(rng, qd.SNAKES)
         w = qr.make_world(c, lateral_friction=fric, mass_scale=masses)
         w.step(60)
         up = kf.load_sequence("snakes_to_quadruped")

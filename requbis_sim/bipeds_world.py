@@ -28,6 +28,7 @@ from requbis_ros.core import model as m
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
+from requbis_sim.world import random_variation
 
 A, B = qd.SNAKE_A, qd.SNAKE_B
 
@@ -71,7 +72,7 @@ class Outcome:
                 and self.tilt_error_deg < 6.0 and self.end_q_error_deg < 3.0)
 
 
-def run(client: int, friction: float = 0.5, mass_scale=None, gap: float = 0.001,
+def run(client: int, friction=0.5, mass_scale=None, gap: float = 0.001,
         settle: float = 1.0) -> Outcome:
     """Place, join, play bipeds_to_quadruped.yaml (checked first), judge."""
     import time
@@ -110,24 +111,19 @@ def run(client: int, friction: float = 0.5, mass_scale=None, gap: float = 0.001,
     return out
 
 
-def random_scales(rng: np.random.Generator, spread: float = 0.1) -> tuple[float, dict]:
-    friction = 0.5 * float(rng.uniform(1 - spread, 1 + spread))
-    masses = {s: rng.uniform(1 - spread, 1 + spread, m.N_LINKS).tolist() for s in qd.SNAKES}
-    return friction, masses
-
-
 def bench(runs: int = 5, seed: int = 1) -> list[Outcome]:  # pragma: no cover - a tool
     rng = np.random.default_rng(seed)
     outs = []
     for k in range(runs):
-        friction, masses = random_scales(rng)
+        friction, masses = random_variation(rng, qd.SNAKES)
         c = p.connect(p.DIRECT)
         try:
             o = run(c, friction, masses)
         finally:
             p.disconnect(c)
         outs.append(o)
-        print(f"run {k}: friction {friction:.3f} ok={o.ok} align {o.align_mm:.1f} mm, "
+        print(f"run {k}: friction {friction.mean():.3f} (mean of the links) ok={o.ok} "
+              f"align {o.align_mm:.1f} mm, "
               f"fell={o.run.fell} {o.run.fall_reason}, tilt error {o.tilt_error_deg:.1f} deg, "
               f"end feet {o.end_feet} others {o.end_non_feet}, tilt {o.end_tilt_deg:.2f} deg, "
               f"height {o.end_height * 1000:.1f} mm, q off {o.end_q_error_deg:.1f} deg, "

@@ -16,7 +16,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet as p
 
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model
@@ -33,18 +32,13 @@ def make_world(client: int, x: float = 0.0, y: float = 0.0, gap: float = 0.0005,
     """A world with both snakes lying straight side by side in the attached pose of the
     simulated mechanism (sim_node.attached_spawns: snake_b ``gap`` m further out than
     the mechanism's face gap). ``mass_scale``: {snake: 8 factors} on the links' masses
-    (and inertias), for robustness runs."""
+    (and inertias), for robustness runs (:func:`requbis_sim.world.random_variation`)."""
     z = model.LINK_HEIGHT / 2.0
     spawn = attached_spawns(A, B, at=Spawn(x, y, z), gap=gap)
     w = World.create(client, snakes=[A, B], spawn=spawn, lateral_friction=lateral_friction,
                      **kwargs)
-    if mass_scale:
-        for s, scales in mass_scale.items():
-            for i, k in enumerate(scales):
-                info = p.getDynamicsInfo(w.bodies[s], i - 1, physicsClientId=client)
-                p.changeDynamics(w.bodies[s], i - 1, mass=info[0] * float(k),
-                                 localInertiaDiagonal=[v * float(k) for v in info[2]],
-                                 physicsClientId=client)
+    for s, scales in (mass_scale or {}).items():
+        w.scale_masses(s, scales)
     return w
 
 

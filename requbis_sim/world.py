@@ -280,6 +280,16 @@ class World:
         return (f"{second} placed beside {first}: link_0 at ({target.x:.3f}, {target.y:.3f}) m, "
                 f"yaw {math.degrees(target.yaw):.1f} deg")
 
+    def scale_masses(self, snake: str, scales: Sequence[float]) -> None:
+        """Scale the masses (and inertias) of ``snake``'s links by ``scales`` (8 factors,
+        link_0..7), for robustness runs (:func:`random_variation`)."""
+        c, body = self.client_id, self.bodies[snake]
+        for i, k in enumerate(scales):  # URDF link_i is PyBullet link i - 1
+            info = p.getDynamicsInfo(body, i - 1, physicsClientId=c)
+            p.changeDynamics(body, i - 1, mass=info[0] * float(k),
+                             localInertiaDiagonal=[v * float(k) for v in info[2]],
+                             physicsClientId=c)
+
     def set_rack(self, snake: str, deploy: bool) -> None:
         """Command ``snake``'s rack out or in (what its driver does through the backend)."""
         attachment_sim.command_rack(self.client_id, self.bodies[snake], deploy)
@@ -348,6 +358,20 @@ class World:
                     return (world.sim_time - sim0) / wall
         finally:
             p.disconnect(physicsClientId=c)
+
+
+def random_variation(rng: np.random.Generator | None, snakes: Sequence[str],
+                     spread: float = 0.1, friction: float = DEFAULT_LATERAL_FRICTION
+                     ) -> tuple[np.ndarray, dict[str, np.ndarray] | None]:
+    """The robustness runs' world: (``lateral_friction`` per link, {snake: mass scale per
+    link} for :meth:`World.scale_masses`), each factor drawn from U(1 - spread, 1 + spread)
+    (the friction's first, then each snake's masses); ``rng`` None: the nominal world
+    (``friction`` on every link, masses as modelled: None)."""
+    if rng is None:
+        return np.full(model.N_LINKS, friction), None
+    lo, hi = 1.0 - spread, 1.0 + spread
+    return (friction * rng.uniform(lo, hi, model.N_LINKS),
+            {s: rng.uniform(lo, hi, model.N_LINKS) for s in snakes})
 
 
 def measure_step_rate(steps: int = 2000, warmup: int = 240, **world_kwargs) -> float:

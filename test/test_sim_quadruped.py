@@ -13,6 +13,7 @@ from requbis_ros.core import model as m
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
+from requbis_sim.world import random_variation
 
 ALL_FEET = ("fl", "fr", "rl", "rr")
 
@@ -24,6 +25,31 @@ def client():
         yield c
     finally:
         p.disconnect(c)
+
+
+def test_the_robustness_runs_vary_friction_and_masses_within_the_spread(client):
+    fric, masses = random_variation(None, qd.SNAKES)
+    assert np.array_equal(fric, np.full(m.N_LINKS, 0.5)) and masses is None
+    fric, masses = random_variation(np.random.default_rng(3), qd.SNAKES)
+    again = random_variation(np.random.default_rng(3), qd.SNAKES)
+    assert np.array_equal(fric, again[0]) and fric.shape == (m.N_LINKS,)
+    assert np.all(np.abs(fric / 0.5 - 1.0) <= 0.1) and np.ptp(fric) > 0
+    assert sorted(masses) == sorted(qd.SNAKES)
+    assert not np.array_equal(masses[qd.SNAKE_A], masses[qd.SNAKE_B])
+    assert all(np.all(np.abs(v - 1.0) <= 0.1) for v in masses.values())
+    # applied: each link weighs its mass times its factor, and has its friction
+    w = qr.make_world(client, lateral_friction=fric)
+    body = w.bodies[qd.SNAKE_B]
+
+    def masses_of() -> np.ndarray:
+        return np.array([p.getDynamicsInfo(body, i - 1, physicsClientId=client)[0]
+                         for i in range(m.N_LINKS)])
+
+    before = masses_of()
+    w.scale_masses(qd.SNAKE_B, masses[qd.SNAKE_B])
+    assert np.allclose(masses_of(), before * masses[qd.SNAKE_B])
+    assert [p.getDynamicsInfo(body, i - 1, physicsClientId=client)[1]
+            for i in range(m.N_LINKS)] == pytest.approx(fric)
 
 
 def test_join_refuses_snakes_out_of_alignment(client):

@@ -22,15 +22,14 @@ from requbis_ros.core import model as m
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
+from requbis_sim.world import random_variation
 
 
 def one_run(strides: int, params: qd.CreepParams, rng: np.random.Generator | None,
             measure_margin: bool = True) -> dict:
     c = p.connect(p.DIRECT)
     try:
-        fric = 0.5 * (rng.uniform(0.9, 1.1, m.N_LINKS) if rng is not None else np.ones(8))
-        masses = ({s: rng.uniform(0.9, 1.1, m.N_LINKS) for s in qd.SNAKES}
-                  if rng is not None else None)
+        fric, masses = random_variation(rng, qd.SNAKES)
         w = qr.make_world(c, lateral_friction=fric, mass_scale=masses)
         w.step(60)
         out = {"align_mm": qr.alignment_error(w) * 1000, "ok": False, "why": ""}
