@@ -27,6 +27,7 @@ import pybullet as p
 from requbis_ros.core import biped
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
+from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
@@ -96,15 +97,15 @@ def quadruped_run(rng: np.random.Generator | None, strides: int = 0) -> dict:
             "" if ok else f"feet {e.feet()}, others {e.non_feet()}"))
         if not ok:
             return out
-        params = qd.CreepParams()
-        cycles = [qd.creep_cycle(params, check=False)[0],
-                  qd.creep_cycle(qd.mirrored(params), check=False)[0]]
+        params = creep.CreepParams()
+        cycles = [creep.creep_cycle(params, check=False)[0],
+                  creep.creep_cycle(creep.mirrored(params), check=False)[0]]
         heading = e.body[:3, 0] * np.array([1.0, 1.0, 0.0])
         heading /= np.linalg.norm(heading)
         pos, steps = [e.centre()], []
         for k in range(strides):
             r = qr.run_sequence(w, cycles[k % 2], settle=0.0, check=False,
-                                start_stance="four_feet", start=qd.home_pose(params))
+                                start_stance="four_feet", start=creep.home_pose(params))
             pos.append(r.final.centre())
             steps.append(float((pos[-1] - pos[-2]) @ heading))
             if r.fell:
@@ -163,7 +164,7 @@ def bench_legged(runs: int = 10, strides: int = 10) -> dict:
         out["quadruped.stride_m"] = float(np.mean(nominal["strides"]))
         out["quadruped.min_stride_m"] = float(np.min(nominal["strides"]))
     out["quadruped.min_margin_m"] = float(
-        qd.creep_cycle(qd.CreepParams())[1].check.min_margin_three)
+        creep.creep_cycle(creep.CreepParams())[1].check.min_margin_three)
     out.update(bench_biped_walk())
     rng = np.random.default_rng(SEED)
     results: dict[str, list] = {}

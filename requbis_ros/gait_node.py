@@ -52,6 +52,7 @@ from requbis_msgs.msg import ModeState
 
 from requbis_ros.core import biped, model
 from requbis_ros.core import keyframes as kf
+from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
 from requbis_ros.core.gait_motion import (LeggedGait, LeggedMotion, SnakeMotion,
                                           check_within_limits, max_speed)
@@ -83,7 +84,7 @@ def plan_legged(name: str):
         return (biped.walk_sequence(biped.WalkParams(steps=1))[0],
                 biped.walk_cycle(biped.WalkParams(steps=1))[1])
     # two strides: the second mirrors the leg order (the drift cancels)
-    return qd.creep_sequence(qd.CreepParams(), strides=2)[0]
+    return creep.creep_sequence(creep.CreepParams(), strides=2)[0]
 
 
 def _plan_worker(conn) -> None:
@@ -352,7 +353,7 @@ class GaitNode(Node):
         if len(self._snake_names) != 2:
             raise ValueError("quadruped_creep needs exactly two snakes in parameter snakes")
         roles = dict(zip(self._snake_names, qd.SNAKES))  # the first snake plays snake_a
-        home = qd.home_pose(qd.CreepParams())
+        home = creep.home_pose(creep.CreepParams())
         return LeggedGait(gait, plan, {s: home[r] for s, r in roles.items()}, roles)
 
     def _on_mode_state(self, msg: ModeState) -> None:

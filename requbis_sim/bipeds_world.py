@@ -25,6 +25,7 @@ import pybullet as p
 from requbis_ros.core import bipeds_to_quadruped as bq
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
+from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
@@ -104,7 +105,7 @@ def run(client: int, friction=0.5, mass_scale=None, gap: float = 0.001,
     end = r.final
     out.end_feet, out.end_non_feet = end.feet(), end.non_feet()
     out.end_tilt_deg, out.end_height = math.degrees(end.tilt), float(end.body[2, 3])
-    home = qd.home_pose()
+    home = creep.home_pose()
     out.end_q_error_deg = max(float(np.degrees(np.abs(end.q[s] - home[s])).max())
                               for s in qd.SNAKES)
     out.wall = time.time() - t0

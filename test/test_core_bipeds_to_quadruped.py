@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from requbis_ros.core import bipeds_to_quadruped as bq
+from requbis_ros.core import creep
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
 from requbis_ros.core import quadruped as qd
@@ -24,7 +25,7 @@ def test_it_starts_from_the_standing_biped_and_ends_in_the_creep_home_pose(seq):
     biped = kf.load_sequence("snake_to_biped").keyframes[-1].q()
     assert np.degrees(biped) == pytest.approx([90, 50, 0, 80, 0, 50, 90])
     first, last = seq.keyframes[0], seq.keyframes[-1]
-    home = qd.home_pose()
+    home = creep.home_pose()
     for s in qd.SNAKES:
         assert np.abs(first.q(s) - biped).max() < 1e-9
         assert np.abs(last.q(s) - home[s]).max() < math.radians(0.01)

@@ -1,5 +1,6 @@
 """The quadruped model (requbis_ros.core.quadruped): joined pose, CoM, stances, margins,
-torques, the two-snake checker and the creep gait. Plain pytest, no ROS, no simulator."""
+torques, the two-snake checker (the creep gait: test_core_creep.py). Plain pytest, no ROS,
+no simulator."""
 
 import math
 
@@ -8,6 +9,7 @@ import pytest
 
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
+from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
 
 Z = np.zeros(m.N_JOINTS)
@@ -106,7 +108,7 @@ def test_foot_forces_and_gravity_torques():
 def test_transition_files_are_two_snake_sequences_that_pass_the_checker():
     up = kf.load_sequence("snakes_to_quadruped")
     down = kf.load_sequence("quadruped_to_snakes")
-    home = qd.home_pose()
+    home = creep.home_pose()
     for seq, start_stance in ((up, "lying"), (down, "four_feet")):
         assert seq.snakes == qd.SNAKES
         rep = qd.check_sequence(seq, start_stance=start_stance)
@@ -126,7 +128,7 @@ def _two(qa, qb, duration=1.0, stance=None):
 
 
 def test_checker_refuses_with_keyframe_and_reason():
-    home = qd.home_pose()
+    home = creep.home_pose()
     a, b = home["snake_a"], home["snake_b"]
     # too fast: a hip turns 20 deg in 0.05 s (the servo: 330 deg/s, 80 % of it allowed)
     fast_a = a.copy()
@@ -145,16 +147,16 @@ def test_checker_refuses_with_keyframe_and_reason():
         qd.check_sequence(seq, start_stance="four_feet")
     # the lab's gait (one body move a stride) lifts its third leg with 3 mm of margin:
     # the model's generator refuses it at a 10 mm requirement, naming the leg ...
-    lab = qd.CreepParams(body_moves=1, min_margin=0.01)
+    lab = creep.CreepParams(body_moves=1, min_margin=0.01)
     with pytest.raises(qd.QuadrupedError, match="lifting leg rl: the CoM is 3.3 mm inside"):
-        qd.creep_cycle(lab, check=False)
+        creep.creep_cycle(lab, check=False)
     # ... and the checker refuses the generated sequence at the keyframe lifting it
-    seq, rep = qd.creep_cycle(qd.CreepParams(body_moves=1, min_margin=0.0), check=False)
+    seq, rep = creep.creep_cycle(creep.CreepParams(body_moves=1, min_margin=0.0), check=False)
     lift_rl = seq.stances().index("lift_rl")
     with pytest.raises(kf.KeyframeCheckError,
                        match=rf"keyframe {lift_rl} .*static margin 3.\d mm < 10.0 mm in stance "
                              "lift_rl"):
-        qd.check_sequence(seq, start=qd.home_pose(), start_stance="four_feet",
+        qd.check_sequence(seq, start=creep.home_pose(), start_stance="four_feet",
                           min_margin=0.01, check_torque=False, dt=0.1)
     # a hip past its limit
     bad = a.copy()
@@ -164,49 +166,9 @@ def test_checker_refuses_with_keyframe_and_reason():
         qd.check_sequence(seq)
 
 
-def test_every_lift_of_a_generated_stride_has_a_positive_margin():
-    p = qd.CreepParams()
-    seq, rep = qd.creep_cycle(p)
-    assert seq.snakes == qd.SNAKES
-    assert sorted(rep.lift_margins) == sorted(qd.LEGS)
-    assert rep.min_lift_margin >= p.min_margin > 0
-    assert rep.check.min_margin_three >= p.min_margin  # every 3-foot sample, not only lifts
-    assert rep.check.worst_torque_ratio < 0.6 and rep.check.worst_speed_ratio < 0.2
-    # independently: at the pose each lift starts from, the CoM is inside the triangle of
-    # the three other feet
-    stances = seq.stances()
-    lifts = [i for i in range(len(stances)) if stances[i] in qd.LIFT_STANCES
-             and (i == 0 or stances[i - 1] == "four_feet")]
-    assert len(lifts) == 4
-    home = qd.home_pose(p)
-    for i in lifts:
-        q = home if i == 0 else {s: seq.keyframes[i - 1].q(s) for s in qd.SNAKES}
-        pose = qd.base_for_stance(q["snake_a"], q["snake_b"], stances[i])
-        assert pose.stability.margin > 0.0
-        assert len(pose.feet) == 3 and qd.LIFT_STANCES[stances[i]] not in pose.feet
-    # the cycle closes on its start and walks along +x (the body's longer axis)
-    for s in qd.SNAKES:
-        assert seq.keyframes[-1].q(s) == pytest.approx(home[s], abs=1e-9)
-        assert np.abs(np.array([k.q(s)[qd.SPINE] for k in seq.keyframes])).max() == 0.0
-    assert rep.stride == pytest.approx(0.12)
-    # the mirrored order (every second stride of creep_sequence) is the mirror image
-    mseq, mrep = qd.creep_cycle(qd.mirrored(p), check=False)
-    assert qd.mirrored(p).order == ("rl", "fl", "rr", "fr")
-    for leg, mg in rep.lift_margins.items():
-        other = leg[0] + {"l": "r", "r": "l"}[leg[1]]
-        assert mrep.lift_margins[other] == pytest.approx(mg, abs=1e-9)
-    many, _ = qd.creep_sequence(p, strides=3, check=False)
-    n = len(seq.keyframes)
-    assert len(many.keyframes) == 3 * n
-    assert many.keyframes[n + 1].q("snake_b") == pytest.approx(mseq.keyframes[1].q("snake_b"))
-    assert many.keyframes[2 * n + 1].q("snake_a") == pytest.approx(seq.keyframes[1].q("snake_a"))
-    with pytest.raises(qd.QuadrupedError, match="strides must be >= 1"):
-        qd.creep_sequence(p, strides=0)
-
-
 def test_trajectory_points_replay_the_sequence_per_snake():
-    seq, _ = qd.creep_sequence(qd.CreepParams(), strides=2, check=False)
-    home = qd.home_pose()
+    seq, _ = creep.creep_sequence(creep.CreepParams(), strides=2, check=False)
+    home = creep.home_pose()
     for s in qd.SNAKES:
         t, pos = qd.trajectory_points(seq, s, start=home[s])
         assert t == pytest.approx(seq.times())  # linear: one point per keyframe

@@ -18,13 +18,14 @@ from std_msgs.msg import String  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from requbis_ros.core import biped, model  # noqa: E402
+from requbis_ros.core import creep  # noqa: E402
 from requbis_ros.core import quadruped as qd  # noqa: E402
 
 SNAKES = ("snake_a", "snake_b")
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STANCE = np.radians(biped.WALK_STANCE_DEG)
-HOME = qd.home_pose(qd.CreepParams())
+HOME = creep.home_pose(creep.CreepParams())
 
 
 class Robot:

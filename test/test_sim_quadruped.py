@@ -10,6 +10,7 @@ import pytest
 
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
+from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
@@ -72,12 +73,12 @@ def test_join_stand_walk_two_strides_lie_down_split(client):
     assert not r.fell, r.fall_reason
     assert end.feet() == ALL_FEET and end.non_feet() == [], "stands on its four feet only"
     assert math.degrees(end.tilt) < 3.0
-    assert end.body[2, 3] == pytest.approx(qd.CreepParams().height, abs=0.005)
+    assert end.body[2, 3] == pytest.approx(creep.CreepParams().height, abs=0.005)
 
-    params = qd.CreepParams()
-    seq, rep = qd.creep_cycle(params)
+    params = creep.CreepParams()
+    seq, rep = creep.creep_cycle(params)
     assert rep.check.min_margin_three > 0.01
-    cycles = (seq, qd.creep_cycle(qd.mirrored(params), check=False)[0])
+    cycles = (seq, creep.creep_cycle(creep.mirrored(params), check=False)[0])
     heading = end.body[:3, 0] * [1, 1, 0]
     heading /= np.linalg.norm(heading)
     pos = [end.centre()]
@@ -85,7 +86,7 @@ def test_join_stand_walk_two_strides_lie_down_split(client):
         seq = cycles[stride]  # as creep_sequence: the second stride mirrors the order
         stances = seq.stances()
         r = qr.run_sequence(w, seq, settle=0.0, check=False, start_stance="four_feet",
-                            start=qd.home_pose(params))
+                            start=creep.home_pose(params))
         assert not r.fell, f"stride {stride}: {r.fall_reason} at {r.fall_time:.1f} s"
         assert max(math.degrees(o.tilt) for o in r.observations) < 10.0
         assert all(o.non_feet() == [] for o in r.observations), "only feet touch"

@@ -19,13 +19,14 @@ import pybullet as p
 
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
+from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr
 from requbis_sim.world import random_variation
 
 
-def one_run(strides: int, params: qd.CreepParams, rng: np.random.Generator | None,
+def one_run(strides: int, params: creep.CreepParams, rng: np.random.Generator | None,
             measure_margin: bool = True) -> dict:
     c = p.connect(p.DIRECT)
     try:
@@ -41,8 +42,8 @@ def one_run(strides: int, params: qd.CreepParams, rng: np.random.Generator | Non
         if r.fell or r.final.feet() != tuple(sorted(qd.LEGS)) or r.final.non_feet():
             out["why"] = f"stand up: {r.fall_reason or r.final.contacts}"
             return out
-        seq, rep = qd.creep_cycle(params)
-        cycles = (seq, qd.creep_cycle(qd.mirrored(params))[0])  # alternate, as creep_sequence
+        seq, rep = creep.creep_cycle(params)
+        cycles = (seq, creep.creep_cycle(creep.mirrored(params))[0])  # alternate, as creep_sequence
         out["model_stride"] = rep.stride
         out["model_min_margin_mm"] = rep.check.min_margin_three * 1000
         out["stride_s"] = seq.duration
@@ -56,7 +57,7 @@ def one_run(strides: int, params: qd.CreepParams, rng: np.random.Generator | Non
         for k in range(strides):
             r = qr.run_sequence(w, cycles[k % 2], settle=0.0, check=False,
                                 start_stance="four_feet",
-                                start=qd.home_pose(params))
+                                start=creep.home_pose(params))
             if measure_margin:
                 for o in r.observations[::5]:
                     if o.stance in qd.LIFT_STANCES:
@@ -107,8 +108,8 @@ def main() -> None:
     ap.add_argument("--lab", action="store_true", help="one body move a stride (the lab's)")
     ap.add_argument("--nominal", action="store_true", help="first run without randomization")
     args = ap.parse_args()
-    params = qd.CreepParams(body_moves=1 if args.lab else 2,
-                            min_margin=0.0 if args.lab else qd.CreepParams().min_margin)
+    params = creep.CreepParams(body_moves=1 if args.lab else 2,
+                            min_margin=0.0 if args.lab else creep.CreepParams().min_margin)
     rng = np.random.default_rng(args.seed)
     results = []
     t0 = time.time()

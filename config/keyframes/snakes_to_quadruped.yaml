@@ -1,6 +1,6 @@
 # Two snakes lying side by side, joined at their centre links (snake_b parallel at +y of
 # snake_a, see requbis_ros.core.quadruped) -> the quadruped standing on its four feet in
-# the creep gait's start pose (quadruped.home_pose()). Angles in degrees, joint_0..6 per
+# the creep gait's start pose (creep.home_pose()). Angles in degrees, joint_0..6 per
 # snake; snake_b's yaw joints (2, 4) mirror snake_a's, its pitch joints are equal.
 # Signs: a positive knee (1, 5) or ankle (0, 6) turns that leg down.
 # Checked with requbis_ros.core.quadruped.check_sequence (limits, speed, margin on four

@@ -21,7 +21,7 @@ The sequence, with the spines at 80 deg until the last phase (stances ``*_bent``
    along a path found on a (hip, knee, ankle) grid that keeps the foot 10 mm above the
    ground and clear of every other link (:func:`plan_swing`); it comes down onto its post.
    The body does not move meanwhile (three feet stay planted, flat or on their posts).
-2. with the four posts planted where :func:`quadruped.home_pose` wants them, the body
+2. with the four posts planted where :func:`creep.home_pose` wants them, the body
    pitches level, the spines straighten (80 -> 0 deg) and the body comes down from 143 to
    80 mm (inverse kinematics at ``body_steps`` keyframes), ending in ``home_pose()``.
 
@@ -50,6 +50,7 @@ import yaml
 
 from . import keyframes as kf
 from . import model as m
+from . import creep
 from . import quadruped as qd
 
 A, B = qd.SNAKE_A, qd.SNAKE_B
@@ -306,8 +307,8 @@ def build(p: Params = Params()) -> Plan:
 
     add(cur, "four_feet_bent", "the joined bipeds (attached) on four flat feet", p.hold)
     body = qd.base_for_stance(cur[A], cur[B], "four_feet").body
-    home_body = m.trans(p.home_x, 0.0, qd.CreepParams().height)
-    home = qd.home_pose()
+    home_body = m.trans(p.home_x, 0.0, creep.CreepParams().height)
+    home = creep.home_pose()
     spots = {leg: post_contact(home, home_body, leg) for leg in qd.LEGS}
     for leg in p.order:
         lg = qd.LEGS[leg]

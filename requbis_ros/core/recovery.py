@@ -45,6 +45,7 @@ import numpy as np
 
 from . import keyframes as kf
 from . import model as m
+from . import creep
 from . import quadruped as qd
 
 DOUBLE = ("both_feet", "four_feet", "four_feet_bent")  # resting: every foot down
@@ -377,10 +378,10 @@ def quadruped_way_down(load: Callable[[str], kf.KeyframeSequence] = kf.load_sequ
     keys = qd.SNAKES
     up, down, b2q = (load(n) for n in ("snakes_to_quadruped", "quadruped_to_snakes",
                                        "bipeds_to_quadruped"))
-    creep = qd.creep_sequence(qd.CreepParams(), strides=2, check=False)[0]
+    walk = creep.creep_sequence(creep.CreepParams(), strides=2, check=False)[0]
     zeros = {k: np.zeros(m.N_JOINTS) for k in keys}
     paths = [Path("snakes_to_quadruped", up, zeros, "lying"),
              Path("quadruped_to_snakes", down, _first(down, keys), "four_feet"),
              Path("bipeds_to_quadruped", b2q, _first(b2q, keys), "four_feet_bent"),
-             Path("quadruped_creep", creep, _last(creep, keys), "four_feet")]
+             Path("quadruped_creep", walk, _last(walk, keys), "four_feet")]
     return WayDown(paths, down, check_joined(dt))
