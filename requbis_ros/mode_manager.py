@@ -11,8 +11,8 @@ published as one JointTrajectory per snake on ``/<snake>/joint_trajectory``, the
 through ``/<snake>/set_attachment``). Before a keyframe step it checks the sequence from the
 present pose on the model (joint limits, speed, static margin, torques); during it, it
 watches for a fall (the centre link's ground truth, in simulation, against the model's
-stance: past ``fall_tilt_deg``), a driver fault (an ERROR on ``/diagnostics`` from the
-snake's driver) and a driver gone (no ``/<snake>/joint_states`` for
+stance: past ``fall_tilt_deg``; requbis_ros.core.truth_checks), a driver fault (an ERROR
+on ``/diagnostics`` from the snake's driver) and a driver gone (no ``/<snake>/joint_states`` for
 ``joint_state_timeout`` s, of the node clock and of the wall clock both: a slow simulation
 is not a fault); at its end it checks that the joints reached the last keyframe.
 A failure before anything moved (a refused attachment, a sequence that fails its check, a
@@ -83,6 +83,7 @@ from requbis_ros.core import modes as mg
 from requbis_ros.core import quadruped as qd
 from requbis_ros.core import recovery
 from requbis_ros.core import stability as stab
+from requbis_ros.core import truth_checks
 from requbis_ros.core.echo import clip, show, show_list
 from requbis_ros.core.peers import PeerWatch
 from requbis_ros.nodes import as_number
@@ -91,7 +92,6 @@ from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 NODE_NAME = "mode_manager"
 LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)  # keep the newest only
 DIAG_ERROR = 2
-ALIGN_POSITION, ALIGN_ANGLE = 0.005, math.radians(3.0)  # before attaching (the paper: 5 mm)
 STANCE_GAP = 0.005  # m a stance foot may be off the floor by the model (servo sag)
 FALL_PERIOD = 0.2  # s (wall) between two fall checks of a snake: the model costs ~6 ms
 # the stance a snake rests in, per mode: where a sequence starts, what stability evaluates
@@ -442,21 +442,17 @@ class ModeManager(Node):
         """Why the snakes cannot attach, from the centre links' ground truth (sim; '' when
         aligned or unknown: on the real robot the attachment step finds out)."""
         a, b = (self.snakes[n] for n in self.state.snakes)
-        now = self._now()
-        if any(s.truth is None or now - s.truth_time > 1.0 for s in (a, b)):
+        if any(self._truth(s) is None for s in (a, b)):
             return ""
         ta, tb = np.eye(4), np.eye(4)
         ta[:3, :3], ta[:3, 3] = a.truth, a.truth_pos
         tb[:3, :3], tb[:3, 3] = b.truth, b.truth_pos
-        err = np.linalg.inv(ta @ qd.B_IN_A) @ tb  # b's centre link from where joining puts it
-        pos = float(np.linalg.norm(err[:3, 3]))
-        ang = math.acos(min(1.0, max(-1.0, (np.trace(err[:3, :3]) - 1.0) / 2.0)))
-        if pos < ALIGN_POSITION and ang < ALIGN_ANGLE:
-            return ""
-        return (f"the snakes are not aligned for attaching: {b.name}'s centre module is "
-                f"{pos * 1000:.0f} mm and {math.degrees(ang):.0f} deg from its place beside "
-                f"{a.name}'s (need < {ALIGN_POSITION * 1000:.0f} mm, "
-                f"< {math.degrees(ALIGN_ANGLE):.0f} deg; in simulation /sim/align_snakes)")
+        return truth_checks.misalignment(a.name, ta, b.name, tb)
+
+    def _truth(self, s: _Snake) -> np.ndarray | None:
+        """The snake's centre link's ground-truth rotation, None when there is none as new
+        as 1 s (the real robot: never)."""
+        return None if s.truth is None or self._now() - s.truth_time > 1.0 else s.truth
 
     # -- running transitions --
 
@@ -549,9 +545,10 @@ class ModeManager(Node):
     def _check_upright(self, s: _Snake) -> None:
         """A snake that lies rolled onto its side (still rolling, or left so) cannot rise:
         refused before anything moves. Sim only (ground truth); the real robot cannot tell."""
-        if s.truth is None or self._now() - s.truth_time > 1.0:
+        truth = self._truth(s)
+        if truth is None:
             return
-        roll = recovery.roll_from_upright(s.truth)
+        roll = recovery.roll_from_upright(truth)
         limit = math.radians(self.p["upright_tilt_deg"])
         if roll > limit:
             raise StepFailed(
@@ -563,27 +560,9 @@ class ModeManager(Node):
     def _stands(self, snakes, joined: bool) -> bool:
         """Whether the snakes rest standing by the model (joint angles) and, where ground
         truth tells, have not fallen (their body within fall_tilt_deg of that stance)."""
-        qs = [self.snakes[n].q for n in snakes]
-        if any(q is None for q in qs):
-            return False
-        if joined:
-            pose = qd.resolve_stance(*qs)
-            if pose is None:
-                return False
-            s = self.snakes[snakes[0]]
-            if s.truth is None or self._now() - s.truth_time > 1.0:
-                return True
-            tilt = math.acos(min(1.0, max(-1.0, float(pose.body[2, :3] @ s.truth[2, :3]))))
-            return tilt <= self._fall
-        for n, q in zip(snakes, qs):
-            s = self.snakes[n]
-            if kf.resolve_stance(q, kf.STANDING)[0] is None:
-                return False
-            if s.truth is not None and self._now() - s.truth_time <= 1.0:
-                tilt = kf.stance_tilt(q, kf.STANDING, model.CENTRE_LINK, s.truth)
-                if tilt is None or tilt > self._fall:
-                    return False
-        return True
+        return truth_checks.stands([self.snakes[n].q for n in snakes],
+                                   [self._truth(self.snakes[n]) for n in snakes], self._fall,
+                                   joined)
 
     def _key(self, seq: kf.KeyframeSequence, snake: str) -> str:
         """The key of ``snake``'s angles in ``seq`` (its role in a two-snake sequence)."""
@@ -717,37 +696,21 @@ class ModeManager(Node):
         if s.driver_error:
             raise StepFailed(f"driver fault on {s.name}: {s.driver_error}")
         self._fresh_q(s)
-        if s.truth is None or self._now() - s.truth_time > 1.0:
+        if self._truth(s) is None:
             return  # no ground truth (the real robot): no fall check
         now = time.monotonic()
         if now - s.fall_checked < FALL_PERIOD:
             return
         s.fall_checked = now
-        standing = set(kf.STANDING) | set(qd.STANDING)
-        if seq is not None:
-            t = min(max(elapsed, 0.0), seq.duration)
-            i, phase = seq.locate(t)
-            stances = seq.stances()
-            before = stances[i - 1] if i > 0 else None
-            cands = tuple(c for c in {before, stances[i]} if c in standing)
-            if phase < 1.0 and before not in standing:
-                return  # rising from or lying down to the floor: no stance to compare
-        else:
-            mode = self.state.mode(s.name)
-            cands = MODE_STANCES["biped"] if mode == "biped" else (
-                ("four_feet",) if mode == "quadruped" else ())
+        cands = truth_checks.stances_to_check(seq, elapsed, self.state.mode(s.name))
         if not cands:
             return
-        if any(c in qd.STANDING for c in cands):  # joined: the body is snake_a's link_3
-            pose = self._quad_pose() if s.name == self.state.snakes[0] else None
-            if pose is None:
-                return
-            tilt = math.acos(min(1.0, max(-1.0, float(pose.body[2, :3] @ s.truth[2, :3]))))
-        else:
-            tilt = kf.stance_tilt(s.q, cands, model.CENTRE_LINK, s.truth)
-        if tilt is not None and tilt > self._fall:
-            raise StepFailed(f"{s.name} fell: its body is {math.degrees(tilt):.0f} deg off "
-                             f"the model's stance")
+        qs = [self.snakes[n].q for n in self.state.snakes]  # joined: the body is the first's
+        joined_q = qs if s.name == self.state.snakes[0] and all(
+            q is not None for q in qs) else None
+        why = truth_checks.fall(s.name, s.q, s.truth, cands, self._fall, joined_q)
+        if why:
+            raise StepFailed(why)
 
     def _watch(self) -> None:
         """Faults outside transitions: a driver fault, a driver gone, a biped that fell."""
@@ -817,13 +780,6 @@ class ModeManager(Node):
 
     def _joined(self) -> bool:
         return self.state.attached or all(m == "quadruped" for m in self.state.modes.values())
-
-    def _quad_pose(self) -> qd.QuadStance | None:
-        """The joined quadruped's resting stance by the model, from the present joint states."""
-        qs = [self.snakes[n].q for n in self.state.snakes]
-        if any(q is None for q in qs):
-            return None
-        return qd.resolve_stance(*qs)
 
     def _publish_stability(self) -> None:
         """The model's stability of each snake (and of the joined quadruped) for the stance
