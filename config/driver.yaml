@@ -7,4 +7,3 @@
     backend: sim               # the sim node's servos; the robot: config/driver_dynamixel.yaml
     connect_timeout: 30.0      # s to wait for the sim's joint states at start (it may start later)
     state_timeout: 2.0         # s without a state from the sim that is reported as an error
-    attachment_timeout: 10.0   # wall s to wait for the sim's answer to set_attachment

@@ -22,5 +22,4 @@
     reconnect_max_backoff: 2.0  # s, longest wait between reconnect attempts of a lost port
     busy_wait: 0.0              # us of polling the port before a reply is due (0 = select only)
     attachment_port: ""         # the attachment board (Atmega2560), e.g. /dev/ttyACM0; "" = none
-    attachment_timeout: 3.0     # s for a rack motion
     diagnostics_rate: 1.0       # /diagnostics messages per second (wall; and at once on a change)

@@ -67,7 +67,8 @@ differ), ``ping_retries`` (3), ``read_retries`` (1), ``drop_after`` (3 cycles),
 ``reprobe_period`` (1 s), ``reconnect_max_backoff`` (2 s), ``busy_wait`` (0 = wait in
 select only; N = poll the port from N us before a reply is due: a few % more loop rate on
 a machine with a spare core, less on a loaded one), ``attachment_port`` ("" = no board),
-``attachment_timeout`` (10 s; also the sim's: wall s to wait for its answer);
+``attachment_timeout`` (10 s, backends.base.ATTACHMENT_TIMEOUT; also the sim's: wall s to
+wait for its answer);
 ``watchdog_timeout`` (0.2 s: a gap between two ticks this long on the driver's clock and
 the wall clock both drops the running trajectory and holds the measured pose, logged); and
 the standard ``use_sim_time``. Every parameter is read at start and refused at runtime with
@@ -120,6 +121,7 @@ from requbis_ros.backends import (
     DiagStatus,
     ServoBackend,
 )
+from requbis_ros.backends.base import ATTACHMENT_TIMEOUT
 from requbis_ros.backends.factory import make_backend
 from requbis_ros.core import model
 from requbis_ros.core.trajectory import (
@@ -157,7 +159,8 @@ DYNAMIXEL_PARAMETERS = {
     "reconnect_max_backoff": (2.0, "dynamixel: longest wait between reconnects (s)", True),
     "busy_wait": (0.0, "dynamixel: us of polling before a reply is due (0 = off)", True),
     "attachment_port": ("", "dynamixel: attachment board port ('' = none)", False),
-    "attachment_timeout": (10.0, "wall s for a rack motion (sim: for the sim's answer)", True),
+    "attachment_timeout": (ATTACHMENT_TIMEOUT, "wall s for a rack motion (sim: for the sim's "
+                           "answer)", True),
 }
 
 

@@ -16,6 +16,7 @@ import pybullet as p
 import pytest
 
 from requbis_ros.backends import BackendError
+from requbis_ros.backends.base import ATTACHMENT_TIMEOUT
 from requbis_ros.backends.factory import make_backend
 from requbis_ros.backends.sim_bridge import SimBridgeBackend
 from requbis_ros.core import model as m
@@ -246,6 +247,17 @@ def test_make_backend_by_name():
         make_backend("ur5", NAMES, LO, HI)
     with pytest.raises(BackendError, match="needs a port"):
         make_backend("dynamixel", NAMES, LO, HI)
+
+
+def test_one_attachment_timeout_for_the_driver_and_its_backends():
+    from requbis_ros.driver_node import DYNAMIXEL_PARAMETERS
+
+    sim = make_backend("sim", NAMES, LO, HI, snake=SNAKE)
+    bus = make_backend("dynamixel", NAMES, LO, HI, snake=SNAKE, port="/dev/null")  # not opened
+    assert DYNAMIXEL_PARAMETERS["attachment_timeout"][0] == ATTACHMENT_TIMEOUT
+    assert sim.attachment_timeout == bus.attachment_timeout == ATTACHMENT_TIMEOUT
+    assert make_backend("dynamixel", NAMES, LO, HI, port="/dev/null",
+                        attachment_timeout=2.5).attachment_timeout == 2.5
 
 
 def test_the_sim_backend_checks_its_parameters():

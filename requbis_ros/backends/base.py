@@ -71,6 +71,12 @@ class JointReading:
         return np.ones(n, dtype=bool) if self.fresh is None else np.asarray(self.fresh, bool)
 
 
+#: wall s a backend's :meth:`~ServoBackend.set_attachment` waits for the rack motion to end
+#: (the board's; the sim's answer, which the sim gives within its own attachment_timeout
+#: of sim time: at a real-time factor below 1 that is longer in wall time). The driver's
+#: parameter ``attachment_timeout`` defaults to it.
+ATTACHMENT_TIMEOUT = 10.0
+
 # diagnostic_msgs/DiagnosticStatus levels, without importing ROS here
 DIAG_OK, DIAG_WARN, DIAG_ERROR, DIAG_STALE = 0, 1, 2, 3
 

@@ -62,6 +62,7 @@ from typing import Sequence
 import numpy as np
 
 from requbis_ros.backends.base import (
+    ATTACHMENT_TIMEOUT,
     DIAG_ERROR,
     DIAG_OK,
     DIAG_STALE,
@@ -144,7 +145,7 @@ class DynamixelBackend(ServoBackend):
                  read_retries: int = 1, drop_after: int = 3, reprobe_period: float = 1.0,
                  reconnect_max_backoff: float = 2.0, busy_wait: float = 0.0,
                  attachment_port: str = "",
-                 attachment_timeout: float = 3.0, bus: DxlBus | None = None,
+                 attachment_timeout: float = ATTACHMENT_TIMEOUT, bus: DxlBus | None = None,
                  attachment_factory=None) -> None:
         super().__init__(joint_names, lower, upper)
         if table.joints != self.joint_names:
@@ -912,5 +913,5 @@ def from_options(joint_names, lower, upper, **options) -> DynamixelBackend:
         reconnect_max_backoff=num("reconnect_max_backoff", 2.0),
         busy_wait=num("busy_wait", 0.0),
         attachment_port=str(options.get("attachment_port", "") or ""),
-        attachment_timeout=num("attachment_timeout", 3.0),
+        attachment_timeout=num("attachment_timeout", ATTACHMENT_TIMEOUT),
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from .base import BackendError, ServoBackend
+from .base import ATTACHMENT_TIMEOUT, BackendError, ServoBackend
 
 BACKENDS = ("sim", "dynamixel")
 ALIASES = {"pybullet": "sim"}  # the sim backend's name before it became a ROS bridge
@@ -28,7 +28,7 @@ def make_backend(name: str, joint_names: Sequence[str], lower, upper, **options)
             context=options.get("context"),
             connect_timeout=float(options.get("connect_timeout", 10.0)),
             state_timeout=float(options.get("state_timeout", 2.0)),
-            attachment_timeout=float(options.get("attachment_timeout", 10.0)))
+            attachment_timeout=float(options.get("attachment_timeout", ATTACHMENT_TIMEOUT)))
     if name == "dynamixel":
         from .dynamixel import from_options
 

@@ -46,8 +46,16 @@ from std_srvs.srv import SetBool
 
 from ..joint_state_cdr import CdrError, JointStateCodec
 from ..waiting import ManualCallbackGroup, SubscriptionWaiter, spin_in_thread
-from .base import DIAG_ERROR, DIAG_OK, DIAG_WARN, BackendError, DiagStatus, JointReading, \
-    ServoBackend
+from .base import (
+    ATTACHMENT_TIMEOUT,
+    DIAG_ERROR,
+    DIAG_OK,
+    DIAG_WARN,
+    BackendError,
+    DiagStatus,
+    JointReading,
+    ServoBackend,
+)
 
 RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -62,7 +70,8 @@ class SimBridgeBackend(ServoBackend):
 
     def __init__(self, snake: str, joint_names: Sequence[str], lower, upper, *,
                  context=None, connect_timeout: float = 10.0, state_timeout: float = 2.0,
-                 service_timeout: float = 5.0, attachment_timeout: float = 10.0):
+                 service_timeout: float = 5.0,
+                 attachment_timeout: float = ATTACHMENT_TIMEOUT):
         super().__init__(joint_names, lower, upper)
         for name, value in (("connect_timeout", connect_timeout),
                             ("state_timeout", state_timeout),
