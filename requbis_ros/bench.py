@@ -50,8 +50,6 @@ import json
 import math
 import os
 import pathlib
-import random
-import signal
 import subprocess
 import sys
 import tempfile
@@ -60,62 +58,15 @@ from contextlib import contextmanager
 
 import numpy as np
 
+from requbis_ros.bench_stack import Client, Stack, stack_env
 from requbis_ros.core import model as m
 from requbis_ros.core.urdf import SNAKES
 
 BODY_LENGTH = sum(m.link_lengths())
 RESULTS = pathlib.Path("build/bench/results.json")
-REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 # --- process handling ----------------------------------------------------------------
-
-
-def _env(domain: int) -> dict:
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + paths)
-    return env
-
-
-class Stack:
-    """The suite started through bringup on a ROS domain of its own (210..230)."""
-
-    def __init__(self, rtf: float, gait: bool = True, lockstep: bool = True,
-                 sim_params: dict | None = None, args: tuple = ()):
-        self.domain = random.randint(210, 230)
-        self.env = _env(self.domain)
-        cmd = [sys.executable, "-m", "requbis_ros.bringup", *args]
-        if rtf is not None:
-            cmd += ["--real-time-factor", str(rtf)]
-        if not gait:
-            cmd.append("--no-gait")
-        if not lockstep:
-            cmd.append("--no-lockstep")
-        for name, value in (sim_params or {}).items():
-            cmd += ["--sim-param", f"{name}:={value}"]
-        self.proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL,
-                                     env=self.env)
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGINT)
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 @contextmanager
@@ -128,86 +79,6 @@ def busy_processes(n: int):
         for p in procs:
             p.kill()
             p.wait()
-
-
-class Client:
-    """An rclpy context and node on a stack's domain; ground truth and /clock are taken
-    when asked for (requbis_ros.waiting.LatestMessage), so this process costs the stack
-    little CPU."""
-
-    def __init__(self, name: str, stack: Stack):
-        import rclpy
-        from geometry_msgs.msg import PoseStamped
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from requbis_msgs.srv import SetGait
-        from rosgraph_msgs.msg import Clock
-
-        from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
-
-        self.rclpy, self.stack = rclpy, stack
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=stack.domain)
-        self.node = rclpy.create_node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
-        manual = ManualCallbackGroup()
-        self._poses = {s: LatestMessage(self.node.create_subscription(
-            PoseStamped, f"/{s}/ground_truth", _ignore, latest, callback_group=manual))
-            for s in SNAKES}
-        self._clock = LatestMessage(self.node.create_subscription(
-            Clock, "/clock", _ignore, latest, callback_group=manual))
-        self.set_gait = self.node.create_client(SetGait, "/set_gait")
-        self.SetGait = SetGait
-
-    def pose(self, snake: str):
-        msg = self._poses[snake].take()
-        if msg is None:
-            return None
-        p, q = msg.pose.position, msg.pose.orientation
-        return np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
-
-    @property
-    def clock(self) -> float | None:
-        msg = self._clock.take()
-        return None if msg is None else msg.clock.sec + msg.clock.nanosec * 1e-9
-
-    def spin_until(self, cond, timeout: float, what: str, period: float = 0.02):
-        deadline = time.monotonic() + timeout
-        while not cond():
-            if not self.stack.alive():
-                raise RuntimeError(f"the stack died while waiting for {what}")
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"timed out waiting for {what}")
-            self.executor.spin_once(timeout_sec=period)
-
-    def wait_ready(self, timeout: float = 90.0) -> None:
-        self.spin_until(lambda: self.clock is not None and self.set_gait.service_is_ready()
-                        and all(self.pose(s) is not None for s in SNAKES), timeout,
-                        "the stack")
-
-    def gait(self, snake: str, gait: str, speed: float = 1.0) -> None:
-        fut = self.set_gait.call_async(self.SetGait.Request(snake=snake, gait=gait,
-                                                            speed=speed))
-        self.spin_until(fut.done, 30.0, f"set_gait {snake} {gait}")
-        if not fut.result().success:
-            raise RuntimeError(f"set_gait {snake} {gait}: {fut.result().message}")
-
-    def wait_sim(self, seconds: float, rtf: float) -> None:
-        """Until ``seconds`` of sim time have passed (wall deadline from the pacing)."""
-        t0 = self.clock
-        self.spin_until(lambda: self.clock >= t0 + seconds, 60 + 4 * seconds / max(rtf, 0.05),
-                        f"{seconds} s of sim time", period=0.05)
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
-
-
-def _ignore(msg) -> None:
-    """A subscription's callback where LatestMessage takes the messages (rclpy wants one)."""
 
 
 def heading(quat: np.ndarray) -> float:
@@ -511,7 +382,7 @@ def bench_bus_figures(seconds: float) -> dict:
     out = bench_bus(seconds)
     run = subprocess.run([sys.executable, "-m", "requbis_ros.bench_bus", str(seconds),
                           "--fifo", "10", "--no-naive"], capture_output=True, text=True,
-                         env=_env(int(os.environ.get("ROS_DOMAIN_ID", "0"))),
+                         env=stack_env(int(os.environ.get("ROS_DOMAIN_ID", "0"))),
                          timeout=60 + 4 * seconds)
     if run.returncode == 0:
         out.update(json.loads(run.stdout))

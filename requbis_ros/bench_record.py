@@ -87,7 +87,7 @@ def _lost(path: str, single: set[str]) -> tuple[int, int, int]:
 
 def bench_record(seconds: float = 8.0, pairs: int = 6) -> dict:
     """The figures of the module doc, from ``pairs`` x (without, with) segments."""
-    from requbis_ros.bench import Client, Stack
+    from requbis_ros.bench_stack import Client, Stack
 
     load = os.getloadavg()[0]
     work = tempfile.mkdtemp(prefix="requbis-bench-record-")
