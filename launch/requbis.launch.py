@@ -28,8 +28,14 @@ from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from requbis_ros.nodes import PACKAGE, SNAKES, node_specs, parse_bool, parse_optional, \
-    with_observers
+from requbis_ros.nodes import (
+    PACKAGE,
+    SNAKES,
+    node_specs,
+    parse_bool,
+    parse_optional,
+    with_observers,
+)
 
 
 def _nodes(context, *args, **kwargs):

@@ -24,11 +24,11 @@ repository's, when not installed) is the base layer; parameter overrides (params
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 import re
 import signal
 import sys
-import multiprocessing
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,20 +43,23 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
+from requbis_msgs.msg import ModeState
 from requbis_msgs.srv import SetGait
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from requbis_msgs.msg import ModeState
-
-from requbis_ros.core import biped, model
+from requbis_ros.core import biped, creep, model
 from requbis_ros.core import keyframes as kf
-from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
-from requbis_ros.core.gait_motion import (LeggedGait, LeggedMotion, SnakeMotion,
-                                          check_within_limits, max_speed)
 from requbis_ros.core.echo import show
+from requbis_ros.core.gait_motion import (
+    LeggedGait,
+    LeggedMotion,
+    SnakeMotion,
+    check_within_limits,
+    max_speed,
+)
 from requbis_ros.core.gaits import GaitError, SinusoidGait, load_gaits
 from requbis_ros.core.peers import HEARTBEAT
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup

@@ -36,8 +36,15 @@ from requbis_ros import msgdefs
 from requbis_ros.core import tf_frames
 from requbis_ros.core.urdf import SNAKES
 from requbis_ros.nodes import declare_parameter
-from requbis_ros.topic_tap import DESCRIPTION_TOPIC, STRING_TYPE, TF_STATIC_TOPIC, TF_TOPIC, \
-    TfSynth, TopicTap, batch_scheduling
+from requbis_ros.topic_tap import (
+    DESCRIPTION_TOPIC,
+    STRING_TYPE,
+    TF_STATIC_TOPIC,
+    TF_TOPIC,
+    TfSynth,
+    TopicTap,
+    batch_scheduling,
+)
 
 STOP = threading.Event()
 

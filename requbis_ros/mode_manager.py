@@ -78,12 +78,10 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from requbis_ros.core import keyframes as kf
-from requbis_ros.core import model
+from requbis_ros.core import model, recovery, truth_checks
 from requbis_ros.core import modes as mg
 from requbis_ros.core import quadruped as qd
-from requbis_ros.core import recovery
 from requbis_ros.core import stability as stab
-from requbis_ros.core import truth_checks
 from requbis_ros.core.echo import clip, show, show_list
 from requbis_ros.core.peers import PeerWatch
 from requbis_ros.nodes import as_number

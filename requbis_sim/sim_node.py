@@ -94,13 +94,17 @@ from std_srvs.srv import SetBool, Trigger
 from requbis_ros.core import model
 from requbis_ros.joint_state_cdr import CdrError, JointStateCodec
 from requbis_ros.nodes import as_number
-from requbis_ros.waiting import (SWITCH_INTERVAL, LatestMessage, ManualCallbackGroup,
-                                 SubscriptionWaiter, spin_in_thread)
+from requbis_ros.waiting import (
+    SWITCH_INTERVAL,
+    LatestMessage,
+    ManualCallbackGroup,
+    SubscriptionWaiter,
+    spin_in_thread,
+)
 
 from . import attachment_sim
 from .servos import AttachmentRequest, SnakeServos
-from .world import DEFAULT_LATERAL_FRICTION, DEFAULT_SNAKES, ISOTROPIC, Spawn, World, \
-    default_spawn
+from .world import DEFAULT_LATERAL_FRICTION, DEFAULT_SNAKES, ISOTROPIC, Spawn, World, default_spawn
 
 RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,

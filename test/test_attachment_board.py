@@ -26,13 +26,18 @@ from pathlib import Path
 import pytest
 import serial
 
-from requbis_ros.attachment_client import (AttachmentBusy, AttachmentClient, AttachmentError,
-                                           AttachmentJammed, AttachmentNack,
-                                           AttachmentPortError, AttachmentTimeout)
+from requbis_ros.attachment_client import (
+    AttachmentBusy,
+    AttachmentClient,
+    AttachmentError,
+    AttachmentJammed,
+    AttachmentNack,
+    AttachmentPortError,
+    AttachmentTimeout,
+)
 from requbis_ros.core import attachment_protocol as ap
 from requbis_ros.core.attachment_protocol import Cmd, Err, Event, Mode
-from requbis_sim.attachment_board import (AttachmentBoard, BoardConfig, BoardCore, BoardSim,
-                                          Sg90)
+from requbis_sim.attachment_board import AttachmentBoard, BoardConfig, BoardCore, BoardSim, Sg90
 
 REPO = Path(__file__).resolve().parents[1]
 FIRMWARE = REPO / 'firmware'

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 
 from requbis_ros.backends import DIAG_ERROR, DIAG_OK, DIAG_WARN, BackendError
+from requbis_ros.backends import dxl_protocol as ct
 from requbis_ros.backends.dxl_bus import DxlBus, packet
+from requbis_ros.backends.dxl_protocol import status_packet
 from requbis_ros.backends.dynamixel import DynamixelBackend, from_options
 from requbis_ros.backends.servo_table import ServoTable, default_table_path
 from requbis_ros.core import model as m
-from requbis_ros.backends import dxl_protocol as ct
-from requbis_ros.backends.dxl_protocol import status_packet
 from requbis_sim.virtual_bus import VirtualBus, default_servos
 
 NAMES = m.joint_names("snake_a")

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from requbis_ros.core import creep
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
-from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
 
 Z = np.zeros(m.N_JOINTS)

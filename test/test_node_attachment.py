@@ -14,9 +14,9 @@ rclpy = pytest.importorskip("rclpy")
 
 import rosproc  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from requbis_msgs.srv import SetAttachment  # noqa: E402
 from std_msgs.msg import Bool  # noqa: E402
 
-from requbis_msgs.srv import SetAttachment  # noqa: E402
 from requbis_sim.world import attached_spawns  # noqa: E402
 
 START = 60.0  # s for a process to come up on a loaded 2-core machine

@@ -28,11 +28,11 @@ from builtin_interfaces.msg import Duration  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from lifecycle_msgs.msg import State, Transition  # noqa: E402
 from lifecycle_msgs.srv import ChangeState, GetState  # noqa: E402
+from requbis_msgs.srv import SetAttachment  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
-from requbis_msgs.srv import SetAttachment  # noqa: E402
 from requbis_ros.core import model as m  # noqa: E402
 from requbis_sim.virtual_bus import ControlClient  # noqa: E402
 

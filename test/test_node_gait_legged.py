@@ -17,8 +17,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
-from requbis_ros.core import biped, model  # noqa: E402
-from requbis_ros.core import creep  # noqa: E402
+from requbis_ros.core import biped, creep, model  # noqa: E402
 from requbis_ros.core import quadruped as qd  # noqa: E402
 
 SNAKES = ("snake_a", "snake_b")

@@ -12,8 +12,8 @@ import textwrap
 import types
 
 import pytest
-
 import rosproc
+
 from requbis_ros import nodes
 
 REPO = rosproc.REPO

@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from requbis_ros.backends import dxl_protocol as ct
 from requbis_ros.backends.servo_table import (
     ServoConfig,
     ServoTable,
@@ -13,7 +14,6 @@ from requbis_ros.backends.servo_table import (
     default_table_path,
 )
 from requbis_ros.core import model as m
-from requbis_ros.backends import dxl_protocol as ct
 
 NAMES = m.joint_names("snake_a")
 LO, HI = m.joint_limits()

@@ -8,9 +8,9 @@ import numpy as np
 import pybullet as p
 import pytest
 
+from requbis_ros.core import creep
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model as m
-from requbis_ros.core import creep
 from requbis_ros.core import quadruped as qd
 from requbis_sim import keyframe_runner as kr
 from requbis_sim import quadruped_runner as qr

@@ -61,6 +61,7 @@ from typing import Sequence
 
 import numpy as np
 
+from requbis_ros.backends import dxl_protocol as ct
 from requbis_ros.backends.base import (
     ATTACHMENT_TIMEOUT,
     DIAG_ERROR,
@@ -83,7 +84,6 @@ from requbis_ros.backends.dxl_bus import (
 )
 from requbis_ros.backends.dxl_protocol import build_packet
 from requbis_ros.backends.servo_table import ServoConfig, ServoTable, TableError
-from requbis_ros.backends import dxl_protocol as ct
 
 READ_ADDR = ct.ADDR_TORQUE_LIMIT  # 34: torque limit, position, speed, load, voltage, temp
 READ_LEN = ct.ADDR_PRESENT_TEMPERATURE + 1 - READ_ADDR  # 10 bytes

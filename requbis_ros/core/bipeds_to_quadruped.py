@@ -48,9 +48,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import yaml
 
+from . import creep
 from . import keyframes as kf
 from . import model as m
-from . import creep
 from . import quadruped as qd
 
 A, B = qd.SNAKE_A, qd.SNAKE_B

@@ -43,9 +43,9 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from . import creep
 from . import keyframes as kf
 from . import model as m
-from . import creep
 from . import quadruped as qd
 
 DOUBLE = ("both_feet", "four_feet", "four_feet_bent")  # resting: every foot down
