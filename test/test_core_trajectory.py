@@ -302,7 +302,7 @@ def test_a_late_trajectory_skips_its_past_and_moves_from_the_present_setpoint():
     f.sample(10.0)
     tr = parse(j(1), times.tolist(), ramp, start=8.98, now=10.0)
     assert tr.skipped == 20 and tr.late == pytest.approx(1.02)
-    assert tr.start == 10.0 and tr.times[0] == pytest.approx(-0.02)  # the last point past
+    assert tr.start == 8.98 and tr.at == 10.0 and len(tr.times) == 80  # its own times
     with pytest.raises(TrajectoryError, match=r"where it would be now lies 0\.408 rad from the "
                                               r"present setpoint: joining it within 0\.05 s "
                                               r"needs 8\.16 rad/s on snake_a_joint_1, more than "
@@ -350,7 +350,7 @@ def test_a_late_trajectory_far_from_its_curve_is_refused_by_the_hermite_curve():
     f = follower()  # joint 2 held at 0
     # Hermite 0 -> 0.2 over 0.5 s arriving at 6 rad/s: at 0.1 s past point 0 it lies below 0
     tr = parse(j(2), [0.5, 1.0], [[0.0], [0.2]], [[0.0], [6.0]], start=9.4, now=10.0)
-    assert tr.skipped == 1 and tr.times[0] == pytest.approx(-0.1)
+    assert tr.skipped == 1 and tr.times[0] == 0.5 and tr.start == 9.4 and tr.at == 10.0
     assert tr.joined[0] == pytest.approx(0.104 * 0.2 - 0.032 * 0.5 * 6.0)
     f.set(tr)  # 0.075 rad from the setpoint: joined in 0.05 s at 1.5 rad/s
     tr = parse(j(2), [0.5, 1.0], [[1.5], [1.8]], start=9.4, now=10.0)

@@ -13,10 +13,10 @@ Semantics:
 - Positions only: linear interpolation. Positions and velocities on every point: cubic
   Hermite, so the velocities are met at the points.
 - After the last point the last position is held.
-- A new trajectory replaces the running one from its own start time on (and any queued
-  one that would start at or after it); joints it does not name keep the setpoint they
-  had when it took over. Several trajectories may arrive between two samples: each
-  takes over at its own start time, in order.
+- A new trajectory replaces the running one from its own start time on (a late one: from
+  its arrival, below), and any queued one that would take over at or after it; joints it
+  does not name keep the setpoint they had when it took over. Several trajectories may
+  arrive between two samples: each takes over at its own time, in order.
 
 Stamps, judged against the driver's clock ``now`` when the trajectory arrives (as
 joint_trajectory_controller does, with two differences named below):
@@ -25,9 +25,11 @@ joint_trajectory_controller does, with two differences named below):
   (JTC queues it, in silence). A wall-clock stamp sent to a driver on sim time lies about
   1.7e9 s ahead; the reason says so;
 - it started before now and ends after, with points already past: it is sampled on its
-  own curve from ``now`` on, as JTC does (the points before the last one past are
-  dropped), when the setpoint held then lies within what the joints' velocity limits
-  cover in :data:`CATCH_UP` (50 ms) of where that curve is at now; else
+  own curve from ``now`` on, as JTC does (its times kept as sent, on its stamp: the
+  setpoints it gives do not depend on when it arrived, so a stream of messages on one
+  curve plays the same motion however late each comes), when the setpoint held then lies
+  within what the joints' velocity limits cover in :data:`CATCH_UP` (50 ms) of where that
+  curve is at now; else
   :meth:`TrajectoryFollower.set` refuses it (a 4 s trajectory stamped 1 s ago would
   otherwise jump at the servos' full speed). A stream a little late (a gait node's,
   stamped with its own now, its messages on one curve) is taken seamlessly, however soon
@@ -44,7 +46,7 @@ unbounded input (:mod:`requbis_ros.core.echo`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -68,14 +70,20 @@ class Trajectory:
     times: np.ndarray  # (n_points,) time_from_start, s
     positions: np.ndarray  # (n_points, n_joints_named)
     velocities: np.ndarray | None  # same shape, or None
-    start: float  # absolute start time, s (``now`` for one that started before it)
+    start: float  # absolute time of time_from_start 0, s (``now`` for one that started
+    #               before it with no point past: its move into the first point starts then)
     late: float = 0.0  # s its stamp lay before the clock when it arrived (its part skipped)
-    skipped: int = 0  # points of the message before now, dropped
-    joined: np.ndarray | None = None  # where its own curve is at ``start`` (when skipped)
+    skipped: int = 0  # points of the message before now (not replayed)
+    joined: np.ndarray | None = None  # where its own curve is at ``at`` (when skipped)
+    at: float | None = None  # when it takes over, if not at ``start``: the clock on arrival
 
     @property
     def end(self) -> float:
         return self.start + float(self.times[-1])
+
+    @property
+    def takes_over(self) -> float:
+        return self.start if self.at is None else self.at
 
 
 def message_arrays(joint_names: Sequence[str], points, max_points: int = MAX_POINTS):
@@ -176,18 +184,13 @@ def parse_trajectory(
             f"it ends in the past: stamp {start:.3f} s + {t[-1]:.3f} s ends {now - end:.3f} s "
             f"before the driver's clock ({now:.3f} s)"
             + (_clocks_hint(start, now) or "; stamp it now (or 0: start at once)"))
-    # started before now: the points before the last one past are dropped, times re-based
-    # on now (that point's is negative: the trajectory is sampled on its own curve at now)
     first = int(np.searchsorted(start + t, now, side="left"))  # first point at or after now
-    rest = slice(max(first - 1, 0), None)
-    joined = None
-    if first > 0:  # its own curve at now, on the segment from the last point past
-        seg = Trajectory(joints, t[first - 1:first + 1] - t[first - 1], pos[first - 1:first + 1],
-                         None if vel is None else vel[first - 1:first + 1], 0.0)
-        joined = _interpolate(seg, pos[first - 1], now - start - t[first - 1])
-    return Trajectory(joints, (start + t[rest]) - now, pos[rest],
-                      None if vel is None else vel[rest], float(now),
-                      late=float(now - start), skipped=first, joined=joined)
+    if first > 0:  # points past: sampled on its own curve, on its own times, from now on
+        tr = Trajectory(joints, t, pos, vel, float(start), late=float(now - start),
+                        skipped=first, at=float(now))
+        return replace(tr, joined=_interpolate(tr, pos[0], now - start))
+    # no point past: the move into its first point starts now, on the time left
+    return Trajectory(joints, (start + t) - now, pos, vel, float(now), late=float(now - start))
 
 
 def _clocks_hint(stamp: float, now: float) -> str:
@@ -256,16 +259,16 @@ class TrajectoryFollower:
         point would exceed the velocity limits."""
         if traj.late > 0.0 and self._vmax is not None:
             self._check_catch_up(traj)
-        self._queue = [t for t in self._queue if t.start < traj.start] + [traj]
+        self._queue = [t for t in self._queue if t.takes_over < traj.takes_over] + [traj]
 
     def _check_catch_up(self, traj: Trajectory) -> None:
         hold, active, seed = self._hold, self._active, self._seed
-        for q in self._queue:  # the setpoint at traj.start, as sample() will take it over
-            if q.start >= traj.start:  # set() drops these
+        for q in self._queue:  # the setpoint when traj takes over, as sample() takes it
+            if q.takes_over >= traj.takes_over:  # set() drops these
                 break
-            hold = _evaluate(hold, active, seed, q.start)
+            hold = _evaluate(hold, active, seed, q.takes_over)
             active, seed = q, hold[list(q.joints)].copy()
-        p0 = _evaluate(hold, active, seed, traj.start)[list(traj.joints)]
+        p0 = _evaluate(hold, active, seed, traj.takes_over)[list(traj.joints)]
         vmax = self._vmax[list(traj.joints)]
         if traj.joined is not None:
             # a stream's next message: the present setpoint lies on (or near) its curve;
@@ -294,9 +297,9 @@ class TrajectoryFollower:
                 f"more than its limit {vmax[j]:.3g} rad/s; stamp it now (or 0: start at once)")
 
     def sample(self, now: float) -> np.ndarray:
-        while self._queue and now >= self._queue[0].start:
+        while self._queue and now >= self._queue[0].takes_over:
             traj = self._queue.pop(0)
-            current = self._evaluate(traj.start)
+            current = self._evaluate(traj.takes_over)
             self._hold = current.copy()
             self._active = traj
             self._seed = current[list(traj.joints)].copy()
@@ -321,7 +324,7 @@ def _interpolate(tr: Trajectory, seed: np.ndarray, t: float) -> np.ndarray:
     times, pos = tr.times, tr.positions
     if t >= times[-1]:
         return pos[-1].copy()
-    if t <= 0.0 and times[0] >= 0.0:  # (a late one's first point lies before 0: see there)
+    if t <= 0.0:
         return seed.copy()
     i = int(np.searchsorted(times, t, side="right"))  # segment ends at point i
     t0 = 0.0 if i == 0 else times[i - 1]
