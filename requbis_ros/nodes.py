@@ -109,6 +109,8 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
         sim_params["real_time_factor"] = rtf
     if lockstep is not None:
         sim_params["lockstep"] = bool(lockstep)
+    # the first step waits for these drivers: a run does not depend on when they came up
+    sim_params.setdefault("wait_for_drivers", list(snakes))
     specs = [NodeSpec("sim", "sim", "requbis_sim.sim_node", "", "sim.yaml", sim_params)]
     for snake in snakes:
         specs.append(NodeSpec(

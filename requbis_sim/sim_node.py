@@ -49,7 +49,11 @@ whole number of steps), ``clock_rate`` (20 Hz), ``real_time_factor`` (1.0), ``lo
 (true), ``lockstep_timeout`` (1.0 s), ``attachment_timeout`` (3.0 sim s), ``snakes``,
 ``ground_truth_rate`` (50 Hz; 0 = off), ``lateral_friction``, ``anisotropic_friction``,
 ``self_collision``, ``<snake>.spawn`` (see :mod:`requbis_sim.world`), ``record_dir``,
-``record_fps`` (5), ``record_size`` ([360, 240]), ``discovery_wait`` (1 s: at start the sim
+``record_fps`` (5), ``record_size`` ([360, 240]), ``wait_for_drivers`` (none; bringup and
+the launch file name every snake they start a driver for: the clock holds at 0, the states
+of the first instant republished every control period, until each of those drivers takes
+part, so every driver starts from the world's first state and a run does not depend on
+when the processes came up), ``discovery_wait`` (1 s: at start the sim
 looks that long for an older sim on its ROS domain, by their start times on the latched
 ``/sim/started`` (std_msgs/Float64, wall s), and refuses to run beside one, as a second
 suite there would mix both; it also stops when it discovers one later).
@@ -110,6 +114,7 @@ LATCHED_ALL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
 MAX_LAG = 0.1  # wall s behind the pacing schedule after which it stops catching up
 DIAG_PERIOD = 1.0  # wall s between /diagnostics messages
 ATTACHED_PERIOD = 0.1  # sim s between looks at the attachment joints
+WAIT_LOG_PERIOD = 10.0  # wall s between two "waiting for the drivers" lines
 SERVICE_WAIT = 120.0  # wall s a service call waits for the loop before it gives up
 THROTTLE_S = 2.0
 
@@ -168,6 +173,14 @@ class SimNode(Node):
                                           "sim s for the rack's joint to form or go", True)
         clock_rate = declare("clock_rate", 20.0, "/clock messages per sim second", True)
         self.snakes = list(declare("snakes", list(DEFAULT_SNAKES), "URDF prefixes of the snakes"))
+        self.wait_for_drivers = list(self.declare_parameter(
+            "wait_for_drivers", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+                description="snakes whose drivers must take part before the first step "
+                            "(none: step at once)")).value or [])
+        unknown = [s for s in self.wait_for_drivers if s not in self.snakes]
+        if unknown:
+            raise ValueError(f"wait_for_drivers names {unknown}, not among the snakes "
+                             f"{self.snakes}")
         gt_rate = declare("ground_truth_rate", 50.0, "ground-truth poses per sim s; 0=off", True)
         friction = declare("lateral_friction", [DEFAULT_LATERAL_FRICTION] * model.N_LINKS,
                            "friction coefficient per link (8) or for all (1)", True)
@@ -247,6 +260,7 @@ class SimNode(Node):
 
         self._requests: queue.SimpleQueue = queue.SimpleQueue()  # (fn, done, box)
         self._pending: list = []  # (AttachmentRequest, done, box)
+        self._next_wait_log = 0.0  # wall s of the next "waiting for the drivers" line
         self._tick_ns = 0  # stamp of the states last published
         self._tick_wall = 0.0  # when they were published
         self._wall_period = 0.0  # wall s of a control period at the real-time factor
@@ -326,6 +340,12 @@ class SimNode(Node):
                 next_gt = max(next_gt + self._gt_period, now_sim)
             if self.lockstep:
                 self._wait_for_answers(stamp_ns)
+            if world.steps == 0 and self._drivers_missing(now_sim):
+                # time holds at 0: the states again a control period (wall) later
+                period = 1.0 / self.servo_rate
+                self._spin_bus(period, until=time.monotonic() + period)
+                next_step = time.monotonic()
+                continue
             for _ in range(self.steps_per_tick):
                 if step_wall:
                     next_step += step_wall
@@ -344,6 +364,18 @@ class SimNode(Node):
                 self._check_for_an_older_sim()
                 window = self._publish_diagnostics(now, window)
                 next_diag = now + DIAG_PERIOD
+
+    def _drivers_missing(self, now_sim: float) -> bool:
+        """Before the first step: are drivers of ``wait_for_drivers`` not taking part yet?
+        (Logged every WAIT_LOG_PERIOD wall s.) Each driver then starts from the world's
+        first state, so the run does not depend on when the processes came up."""
+        missing = [s for s in self.wait_for_drivers if not self.buses[s].member]
+        if missing and time.monotonic() >= self._next_wait_log:
+            self._next_wait_log = time.monotonic() + WAIT_LOG_PERIOD
+            self.get_logger().info(
+                f"waiting for the drivers of {', '.join(missing)} to take part before the "
+                "first step (wait_for_drivers); the clock holds at 0")
+        return bool(missing)
 
     def _spin_bus(self, timeout: float, until: float | None = None) -> None:
         """Take the drivers' commands: wait up to ``timeout`` s (until ``until``, wall),

@@ -66,7 +66,8 @@ def test_node_specs():
     specs = nodes.node_specs(lockstep=False, real_time_factor=0.0, gui=True)
     assert [s.label for s in specs] == EXPECTED
     by = {s.label: s for s in specs}
-    assert by["sim"].parameters == {"gui": True, "real_time_factor": 0.0, "lockstep": False}
+    assert by["sim"].parameters == {"gui": True, "real_time_factor": 0.0, "lockstep": False,
+                                    "wait_for_drivers": ["snake_a", "snake_b"]}
     for snake in ("snake_a", "snake_b"):
         d = by[f"driver_{snake}"]
         assert d.namespace == snake and d.executable == "driver"
@@ -75,7 +76,10 @@ def test_node_specs():
     assert by["gait"].namespace == ""
     assert by["mode_manager"].parameters == {"use_sim_time": True}
     assert [s.label for s in nodes.node_specs(gait=False)] == EXPECTED[:3] + EXPECTED[4:]
-    assert nodes.node_specs()[0].parameters == {}  # nothing forced over sim.yaml
+    # nothing forced over sim.yaml but the drivers the first step waits for
+    assert nodes.node_specs()[0].parameters == {"wait_for_drivers": ["snake_a", "snake_b"]}
+    assert nodes.node_specs(snakes=("snake_a",))[0].parameters == {
+        "wait_for_drivers": ["snake_a"]}
 
 
 def test_dry_run_commands():

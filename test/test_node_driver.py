@@ -466,6 +466,37 @@ def own_pair(system, request):
             proc.stop()
 
 
+def test_the_first_step_waits_for_the_drivers(system):
+    """wait_for_drivers (as bringup sets it): the clock holds at 0, the world's first state
+    republished, until the driver takes part; the driver starts from that state (the
+    joints' exact zeros), not from wherever the world had got to when it came up."""
+    env = rosproc.other_domain_env(system.env)
+    sim = rosproc.start_node("sim", label="sim_wait", log_dir=system.logs, env=env,
+                             params={"real_time_factor": 1.0, "wait_for_drivers": [SNAKE]})
+    ros = rosproc.RosClient("test_first_step", env=env)
+    driver = None
+    try:
+        raw = ros.subscribe(f"/{SNAKE}/sim/joint_states", JointState, QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+        sim.wait_for_log(f"waiting for the drivers of {SNAKE} to take part", START)
+        ros.spin_until(lambda: raw.count >= 10, START, "the states of the first instant", [sim])
+        first = raw.since(0)
+        assert {stamp_s(msg.header.stamp) for msg in first} == {0.0}
+        assert all(list(msg.position) == [0.0] * m.N_JOINTS for msg in first)
+        driver = rosproc.start_node("driver", label="driver_wait", log_dir=system.logs,
+                                    env=env, params={"snake": SNAKE, "use_sim_time": True,
+                                                     "connect_timeout": START})
+        driver.wait_for_log(r"holding \[0\.0(, 0\.0){6}\]", START)
+        sim.wait_for_log(f"lockstep: {SNAKE}'s driver takes part", START)
+        ros.spin_until(lambda: stamp_s(raw.last.header.stamp) > 0.5, MOVE, "sim time to run",
+                       [sim, driver])
+    finally:
+        ros.close()
+        for proc in (driver, sim):
+            if proc is not None:
+                proc.stop()
+
+
 def test_lockstep_waits_for_the_driver_then_steps_on(own_pair):
     """A driver that stops answering (SIGSTOP) stops sim time until lockstep_timeout (1 s
     wall), which the sim reports; then it steps on; the driver takes part again."""
