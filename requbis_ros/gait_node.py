@@ -61,9 +61,12 @@ from requbis_ros.core.peers import HEARTBEAT
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 NODE_NAME = "gait"
-LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)  # keep the newest only
+# joint states: the newest half second (at 120 Hz), taken when a start needs them (a start
+# time needs the states of its instant, however long this node took to look)
+STATES_QOS = QoSProfile(depth=60, reliability=ReliabilityPolicy.BEST_EFFORT)
 STOP_WORDS = ("", "stop")
 MAX_CYCLE_TIME = 3600.0  # s: a speed at which one cycle takes longer is refused
+MAX_START_AHEAD = 3600.0  # s a start time may lie ahead of the clock
 # legged gaits: the mode their snakes must be in (when a mode manager publishes /mode_state)
 LEGGED = {"biped_walk": "biped", "quadruped_creep": "quadruped"}
 DEFAULTS = {
@@ -152,7 +155,9 @@ class _Snake:
     motion: SnakeMotion | None = None
     legged: LeggedMotion | None = None  # a legged gait (shared by both snakes when joined)
     gait: str = "stop"  # name of the gait of `motion` / `legged`
-    pending: tuple[str, float] | None = None  # accepted start waiting for pose / clock
+    pending: tuple[str, float, int] | None = None  # (gait, speed, start ns or 0) waiting
+    #                                                for the pose / the clock / its start
+    start_state: tuple[int, np.ndarray] | None = None  # (stamp ns, pose) at that start
     measured: np.ndarray | None = None  # last joint_states positions, joint order
     states: LatestMessage | None = None  # joint_states, taken when a start needs the pose
     commanded: np.ndarray | None = None  # last commanded positions
@@ -182,7 +187,7 @@ class GaitNode(Node):
             # taken when a start needs the pose, not each of the driver's ticks (an
             # executor wake-up per joint state would cost this node a core at 120 Hz)
             s.states = LatestMessage(self.create_subscription(
-                JointState, f"/{name}/joint_states", self._joint_states_cb(s), LATEST,
+                JointState, f"/{name}/joint_states", self._joint_states_cb(s), STATES_QOS,
                 callback_group=ManualCallbackGroup()))
             s.gait_pub.publish(String(data="stop"))
             self._snakes[name] = s
@@ -298,8 +303,8 @@ class GaitNode(Node):
         ns = self.get_clock().now().nanoseconds
         if ns <= 0:
             return None
-        if self._epoch_ns is None:
-            self._epoch_ns = ns
+        if self._epoch_ns is None:  # a whole second: the same times in every run
+            self._epoch_ns = ns - ns % 1_000_000_000
         return ns, (ns - self._epoch_ns) * 1e-9
 
     # --- callbacks -----------------------------------------------------------------------
@@ -313,6 +318,10 @@ class GaitNode(Node):
                 q = np.array([pos[j] for j in snake.joints], dtype=float)
                 if np.all(np.isfinite(q)):
                     snake.measured = q
+                    start = snake.pending[2] if snake.pending else 0
+                    stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                    if start and snake.start_state is None and stamp >= start:
+                        snake.start_state = (stamp, q)
 
         return cb
 
@@ -369,8 +378,11 @@ class GaitNode(Node):
         return f"{snake} is in mode {have!r}; {gait} needs mode {need!r} (/set_mode)"
 
     def _on_set_gait(self, req: SetGait.Request, res: SetGait.Response) -> SetGait.Response:
-        res.success, res.message = self._set_gait(req.snake, req.gait, req.speed)
-        text = f"/set_gait {show(req.snake)} {show(req.gait)} {req.speed:g}: {res.message}"
+        start_ns = req.start.sec * 1_000_000_000 + req.start.nanosec
+        res.success, res.message = self._set_gait(req.snake, req.gait, req.speed, start_ns)
+        at = f" at {start_ns * 1e-9:.3f} s" if start_ns else ""
+        text = (f"/set_gait {show(req.snake)} {show(req.gait)} {req.speed:g}{at}: "
+                f"{res.message}")
         # (rclpy refuses one call site logging at two severities)
         if res.success:
             self.get_logger().info(text)
@@ -378,7 +390,8 @@ class GaitNode(Node):
             self.get_logger().warning(text)
         return res
 
-    def _set_gait(self, snake_name: str, gait: str, speed: float) -> tuple[bool, str]:
+    def _set_gait(self, snake_name: str, gait: str, speed: float,
+                  start_ns: int = 0) -> tuple[bool, str]:
         snake = self._snakes.get(snake_name)
         if snake is None:
             return False, f"unknown snake {show(snake_name)}; known: {', '.join(self._snakes)}"
@@ -406,6 +419,8 @@ class GaitNode(Node):
                 return True, f"{snake.name} already plays {gait}"
             return False, (f"{snake.name} plays {snake.gait}: stop it first (it stops at its "
                            f"next double support)")
+        if start_ns and gait in LEGGED:
+            return False, f"a start time is for the snake gaits; {gait} starts at once"
         if gait in LEGGED:
             return self._start_legged(snake, gait, speed)
         limit = self._max_speed[gait]
@@ -415,23 +430,46 @@ class GaitNode(Node):
                            f"(joint {j} would exceed its velocity limit "
                            f"{model.velocity_limits()[j]:.2f} rad/s)")
         now = self._now()
+        if start_ns:
+            why = self._start_refusal(snake, start_ns, now)
+            if why:
+                return False, why
         if snake.motion is not None and now is not None:
             t = now[1]
             if snake.gait == gait:
                 if speed == snake.motion.speed:
                     return True, f"{snake.name} already plays {gait} at speed {speed:g}"
                 snake.motion.set_speed(speed, t)
-                self._publish(snake, *now)
+                self._publish(snake, now[1])
                 return True, f"{snake.name}: {gait} speed {speed:g}"
             p, v = snake.motion.state(t)
             self._begin(snake, gait, speed, t, p, v)
-            self._publish(snake, *now)
+            self._publish(snake, now[1])
             return True, f"{snake.name}: switching to {gait} at speed {speed:g}"
-        snake.pending = (gait, speed)
+        snake.pending, snake.start_state = (gait, speed, start_ns), None
+        if start_ns:
+            return True, (f"{snake.name}: {gait} at speed {speed:g} starts at "
+                          f"{start_ns * 1e-9:.3f} s, from the pose of that instant")
         if self._try_start(snake):
             return True, f"{snake.name}: starting {gait} at speed {speed:g}"
         wait = "/clock" if now is None else f"/{snake.name}/joint_states (start pose)"
         return True, f"{snake.name}: {gait} at speed {speed:g} accepted; starts on {wait}"
+
+    def _start_refusal(self, snake: _Snake, start_ns: int, now) -> str | None:
+        """Why a snake gait may not start at ``start_ns`` (None: it may)."""
+        if snake.motion is not None or snake.legged is not None:
+            return (f"{snake.name} plays {snake.gait}: a start time starts a gait from rest; "
+                    "stop it first")
+        if start_ns < 0:
+            return f"start {start_ns * 1e-9:.3f} s is negative"
+        if now is not None and start_ns <= now[0]:
+            return (f"start {start_ns * 1e-9:.3f} s is not after the gait node's clock "
+                    f"({now[0] * 1e-9:.3f} s)")
+        if now is not None and start_ns - now[0] > MAX_START_AHEAD * 1e9:
+            return (f"start {start_ns * 1e-9:.3f} s lies more than {MAX_START_AHEAD:.0f} s "
+                    f"after the gait node's clock ({now[0] * 1e-9:.3f} s): a time of "
+                    "another clock (sim vs wall)?")
+        return None
 
     def _period(self, gait: str) -> float:
         """One cycle of ``gait`` at speed 1 (s); inf when it is unknown yet (a legged gait
@@ -467,7 +505,7 @@ class GaitNode(Node):
         for s in snakes:
             s.motion, s.pending, s.legged, s.gait = None, None, motion, gait
             s.gait_pub.publish(String(data=gait))
-            self._publish(s, *now)
+            self._publish(s, now[1])
         who = " and ".join(s.name for s in snakes)
         return True, (f"{who}: starting {gait} at speed {speed:g} (period "
                       f"{g.period() / speed:.1f} s)")
@@ -476,7 +514,7 @@ class GaitNode(Node):
         now = self._now()
         if now is None:
             return
-        ns, t = now
+        _, t = now
         if self._last_t is not None and t < self._last_t:
             jump = t - self._last_t
             self.get_logger().warning(f"clock jumped back {-jump:.3f} s; gaits continue")
@@ -491,34 +529,49 @@ class GaitNode(Node):
             if s.pending is not None:
                 self._try_start(s)
             elif s.motion is not None:
-                self._publish(s, ns, t)
+                self._publish(s, t)
             elif s.legged is not None:
                 if s.legged.end is not None and t >= s.legged.end:
-                    self._publish(s, ns, t)  # the rest pose, held from now on
+                    self._publish(s, t)  # the rest pose, held from now on
                     s.legged, s.gait = None, "stop"
                     s.gait_pub.publish(String(data="stop"))
                     self.get_logger().info(f"{s.name}: stopped at a double support")
                 else:
-                    self._publish(s, ns, t)
+                    self._publish(s, t)
 
     # --- motion --------------------------------------------------------------------------
 
     def _try_start(self, snake: _Snake) -> bool:
-        """Start the pending gait from rest if the clock runs and the pose is known."""
+        """Start the pending gait from rest if the clock runs and the pose is known (with a
+        start time: the pose of that instant, once its joint states have come)."""
         now = self._now()
         snake.states.take()
-        pose = snake.measured if snake.measured is not None else snake.commanded
-        if snake.pending is None or now is None or pose is None:
+        if snake.pending is None or now is None:
             return False
-        gait, speed = snake.pending
-        snake.pending = None
+        gait, speed, start_ns = snake.pending
+        if start_ns:
+            if snake.start_state is None:
+                return False
+            stamp_ns, pose = snake.start_state
+            late = (stamp_ns - start_ns) * 1e-9
+            if late > self._point_period:
+                self.get_logger().warning(
+                    f"{snake.name}: the joint states of {start_ns * 1e-9:.3f} s were gone when "
+                    f"this node looked; starting from those {late:.3f} s later")
+            t = (stamp_ns - self._epoch_ns) * 1e-9
+        else:
+            pose = snake.measured if snake.measured is not None else snake.commanded
+            if pose is None:
+                return False
+            t = now[1]
+        snake.pending, snake.start_state = None, None
         pose = np.clip(pose, self._lo, self._hi)
-        # the blend starts ahead by what a message may lag and still join the stream:
-        # the first message is then taken however late it reaches the driver (up to that),
-        # the snake holding its pose until the blend starts
+        # the blend starts ahead by what a message may lag and still reach the driver
+        # before it: the driver holds its setpoint until then, however late that message
+        # came (up to the lead), and every later message lies on the same points
         lead = self._horizon - self._publish_period
-        self._begin(snake, gait, speed, now[1] + lead, pose, np.zeros_like(pose))
-        self._publish(snake, *now)
+        self._begin(snake, gait, speed, t + lead, pose, np.zeros_like(pose))
+        self._publish(snake, now[1])
         return True
 
     def _begin(self, snake: _Snake, gait: str, speed: float, t: float, p, v) -> None:
@@ -536,7 +589,7 @@ class GaitNode(Node):
             mates = [s for s in self._snakes.values() if s.legged is snake.legged]
             if now is not None:  # the plan now ends at the rest pose: replace the one sent
                 for s in mates:
-                    self._publish(s, *now)
+                    self._publish(s, now[1])
             who = " and ".join(s.name for s in mates)
             return f"{who}: {snake.gait} stops at its next double support, in {left:.1f} s"
         if snake.motion is None:
@@ -555,15 +608,21 @@ class GaitNode(Node):
         snake.gait_pub.publish(String(data="stop"))
         return f"{snake.name} stopped; holding its pose"
 
-    def _publish(self, snake: _Snake, ns: int, t: float) -> None:
+    def _publish(self, snake: _Snake, t: float) -> None:
+        """The plan from the last point of its grid at or before ``t`` (its start, if that
+        lies ahead), stamped with that point's time: every message of a stream carries
+        the same points, so what the driver plays does not depend on when they came."""
+        plan = snake.legged if snake.legged is not None else snake.motion
+        g = plan.grid(t, self._point_period)
+        ns = self._epoch_ns + round(g * 1e9)
         if snake.legged is not None:
             # positions only: the driver interpolates linearly, so a keyframe that ends on a
             # joint limit is never overshot between points (a Hermite may by a hair)
-            times, pos, _ = snake.legged.points(snake.name, t, self._horizon,
+            times, pos, _ = snake.legged.points(snake.name, g, self._horizon,
                                                 self._point_period)
             self._send(snake, ns, times, pos, None)
             return
-        times, pos, vel = snake.motion.points(t, self._horizon, self._point_period)
+        times, pos, vel = snake.motion.points(g, self._horizon, self._point_period)
         self._send(snake, ns, times, pos, vel)
 
     def _send(self, snake: _Snake, ns: int, times, pos, vel) -> None:

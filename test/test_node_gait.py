@@ -72,10 +72,12 @@ def check_well_formed(msg: JointTrajectory, snake: str) -> None:
 
 
 def check_continuous(msgs, tol=2e-3) -> None:
-    """Each message starts where the previous one was at its stamp: no jumps."""
+    """Each message starts where the previous one was at its stamp: no jumps. Stamps lie
+    on the plan's grid of points, and a message sent before the plan starts is stamped
+    with its start, as the one before it."""
     for a, b in zip(msgs, msgs[1:]):
         dt = stamp(b) - stamp(a)
-        assert 0.0 < dt < HORIZON, dt
+        assert 0.0 <= dt < HORIZON, dt
         assert np.max(np.abs(evaluate(a, dt) - arrays(b)[1][0])) < tol, dt
 
 
@@ -97,6 +99,7 @@ class Client:
                                           lambda m, s=s: self.gait.__setitem__(s, m.data), latched)
             self.js_pubs[s] = self.node.create_publisher(JointState, f"/{s}/joint_states", 10)
         self.poses = dict(START_POSE)
+        self.published = {s: [] for s in SNAKES}  # (stamp, pose) of each joint state sent
         self.node.create_timer(0.05, self._publish_joint_states)
         self.cli = self.node.create_client(SetGait, "/set_gait")
         self.procs = []
@@ -106,6 +109,7 @@ class Client:
             msg = JointState(name=model.joint_names(s), position=[float(x) for x in q])
             msg.header.stamp = self.node.get_clock().now().to_msg()
             self.js_pubs[s].publish(msg)
+            self.published[s].append((stamp(msg), np.array(q, dtype=float)))
 
     def spin_until(self, cond, timeout=10.0, what="condition"):
         return self.ros.spin_until(cond, timeout, what, procs=self.procs)
@@ -116,8 +120,10 @@ class Client:
         while time.monotonic() < deadline:
             self.ros.spin_once(0.02)
 
-    def call(self, snake, gait, speed=1.0):
-        fut = self.cli.call_async(SetGait.Request(snake=snake, gait=gait, speed=float(speed)))
+    def call(self, snake, gait, speed=1.0, start=0.0):
+        req = SetGait.Request(snake=snake, gait=gait, speed=float(speed))
+        req.start.sec, req.start.nanosec = divmod(round(start * 1e9), 1_000_000_000)
+        fut = self.cli.call_async(req)
         self.spin_until(fut.done, 10.0, f"/set_gait {snake} {gait}")
         return fut.result()
 
@@ -324,6 +330,38 @@ def test_start_waits_for_the_pose(node):
     for m in msgs:
         check_well_formed(m, "snake_c")
     assert client.call("snake_c", "stop").success
+
+
+def test_a_start_time_starts_from_the_pose_of_that_instant(node):
+    """The blend starts the lead (horizon - publish period) after the first joint states
+    stamped at or after the start, from their pose; the first message is stamped then."""
+    client, _ = node
+    now = client.node.get_clock().now().nanoseconds * 1e-9
+    for start, speed, gait, words in (
+            (now - 1.0, 1.0, "rolling", ["is not after the gait node's clock"]),
+            (now + 7200.0, 1.0, "rolling", ["more than 3600 s", "another clock"]),
+            (now + 1.0, 1.0, "biped_walk", ["a start time is for the snake gaits"])):
+        res = client.call("snake_b", gait, speed, start=start)
+        assert not res.success and all(w in res.message for w in words), res.message
+    n = len(client.trajs["snake_b"])
+    start = client.node.get_clock().now().nanoseconds * 1e-9 + 0.5
+    res = client.call("snake_b", "sidewinding", 1.0, start=start)
+    assert res.success and f"starts at {start:.3f} s" in res.message, res.message
+
+    def ramp():  # each joint state another pose: the one taken is known by its stamp
+        client.poses["snake_b"] = np.full(7, 0.2 + 1e-3 * len(client.published["snake_b"]))
+        return len(client.trajs["snake_b"]) > n
+
+    client.spin_until(ramp, 10.0, "the first trajectory after the start")
+    client.poses["snake_b"] = START_POSE["snake_b"]
+    first = client.trajs["snake_b"][n]
+    taken, pose = next((t, q) for t, q in client.published["snake_b"] if t >= start)
+    assert stamp(first) == pytest.approx(taken + HORIZON - PERIOD, abs=1e-6)
+    assert np.allclose(arrays(first)[1][0], pose)
+    check_well_formed(first, "snake_b")
+    res = client.call("snake_b", "rolling", 1.0, start=start + 10.0)
+    assert not res.success and "stop it first" in res.message, res.message
+    assert client.call("snake_b", "stop").success
 
 
 @pytest.mark.parametrize("args, words", [

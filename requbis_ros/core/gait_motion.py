@@ -224,6 +224,7 @@ class SnakeMotion:
         self.blend: Blend | None = Blend(now, duration, p0, v0u, p1, v1u)
         self.t_anchor = now + duration
         self.tau_anchor = tau0
+        self.t_grid = now  # where the points are sampled from (:meth:`grid`)
 
     def tau(self, t: float) -> float:
         return self.tau_anchor + self.speed * (t - self.t_anchor)
@@ -247,16 +248,24 @@ class SnakeMotion:
             self._blend_to(now, p, v, tau0)
             return
         self.tau_anchor = self.tau(now)
-        self.t_anchor = now
+        self.t_anchor = self.t_grid = now
         self.speed = float(speed)
         self.blend = None
 
     def shift(self, dt: float) -> None:
         """Move the plan by dt in time (after a clock jump)."""
         self.t_anchor += dt
+        self.t_grid += dt
         if self.blend is not None:
             b = self.blend
             self.blend = Blend(b.start + dt, b.duration, b.p0, b.v0, b.p1, b.v1)
+
+    def grid(self, now: float, step: float) -> float:
+        """The time of the last point at or before ``now`` on the grid of ``step`` from the
+        plan's last change (its start before that): sampled from there, every message of a
+        stream carries the same points, so the curve the driver plays does not depend on
+        when each message was sent or arrived."""
+        return grid_time(now, self.t_grid, step)
 
     def points(self, now: float, horizon: float, step: float):
         """(times_from_start, positions, velocities) sampled from now to now + horizon."""
@@ -267,6 +276,14 @@ class SnakeMotion:
         for i, dt in enumerate(times):
             pos[i], vel[i] = self.state(now + float(dt))
         return times, pos, vel
+
+
+def grid_time(now: float, anchor: float, step: float) -> float:
+    """``anchor + k * step`` for the largest whole k >= 0 at or before ``now`` (``anchor``
+    itself when now lies before it)."""
+    if now <= anchor:
+        return anchor
+    return anchor + math.floor((now - anchor) / step + 1e-9) * step
 
 
 def check_within_limits(positions) -> None:
@@ -411,6 +428,11 @@ class LeggedMotion:
         tau = self.tau(t)
         vel = self.speed * self.gait.velocities(snake, tau)
         return self.gait.angles(snake, tau), (np.zeros_like(vel) if hold else vel)
+
+    def grid(self, now: float, step: float) -> float:
+        """The last point at or before ``now`` on the grid of ``step`` from its start (as
+        :meth:`SnakeMotion.grid`)."""
+        return grid_time(now, self.t0, step)
 
     def shift(self, dt: float) -> None:
         """Move the plan by dt in time (after a clock jump)."""
