@@ -135,7 +135,7 @@ class Client:
     when asked for (requbis_ros.waiting.LatestMessage), so this process costs the stack
     little CPU."""
 
-    def __init__(self, name: str, stack: Stack):
+    def __init__(self, name: str, stack: Stack, track: str | None = None):
         import rclpy
         from geometry_msgs.msg import PoseStamped
         from rclpy.executors import SingleThreadedExecutor
@@ -160,6 +160,15 @@ class Client:
             Clock, "/clock", _ignore, latest, callback_group=manual))
         self.set_gait = self.node.create_client(SetGait, "/set_gait")
         self.SetGait = SetGait
+        self.track: list[tuple[float, float, float, float]] = []  # (stamp, x, y, heading)
+        if track is not None:  # every ground-truth pose of that snake, by its stamp
+            self.node.create_subscription(PoseStamped, f"/{track}/ground_truth",
+                                          self._on_track, 100)
+
+    def _on_track(self, msg) -> None:
+        p, q = msg.pose.position, msg.pose.orientation
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        self.track.append((stamp, p.x, p.y, heading(np.array([q.x, q.y, q.z, q.w]))))
 
     def pose(self, snake: str):
         msg = self._poses[snake].take()
@@ -187,9 +196,11 @@ class Client:
                         and all(self.pose(s) is not None for s in SNAKES), timeout,
                         "the stack")
 
-    def gait(self, snake: str, gait: str, speed: float = 1.0) -> None:
-        fut = self.set_gait.call_async(self.SetGait.Request(snake=snake, gait=gait,
-                                                            speed=speed))
+    def gait(self, snake: str, gait: str, speed: float = 1.0, start: float = 0.0) -> None:
+        """``start``: sim time to start at (0: at once)."""
+        req = self.SetGait.Request(snake=snake, gait=gait, speed=speed)
+        req.start.sec, req.start.nanosec = divmod(round(start * 1e9), 1_000_000_000)
+        fut = self.set_gait.call_async(req)
         self.spin_until(fut.done, 30.0, f"set_gait {snake} {gait}")
         if not fut.result().success:
             raise RuntimeError(f"set_gait {snake} {gait}: {fut.result().message}")
@@ -366,39 +377,47 @@ def bench_realtime(seconds: float, samples: int) -> dict:
 # --- gaits: displacement per cycle at real time, slowed, and loaded ---------------------
 
 
+GAIT_START = 4.0  # sim s: the gaits start here (the stack is up, the snakes settled)
+GAIT_LEAD = 0.3  # s from a start time to the blend's start (the gait node's lead)
+
+
 def gait_run(name: str, cycles: float, rtf: float, period: float, busy: int = 0
-             ) -> tuple[float, float]:
-    """(body lengths per cycle, |heading change| deg per cycle) of snake_a's gait."""
+             ) -> tuple[float, float, np.ndarray]:
+    """(body lengths per cycle, |heading change| deg per cycle, track) of snake_a's gait,
+    started at sim time GAIT_START (``/set_gait`` with a start time) and measured on the
+    sim's own ground-truth stamps from one cycle after the blend for ``cycles`` cycles;
+    track: (stamp, x, y) of every ground-truth pose of that window."""
     # lateral undulation needs anisotropic friction on flat ground (README, Simulation);
     # snake_b lies 3 m away: rolling and sidewinding move snake_a sideways, into snake_b at
     # its default spawn 0.3 m beside it within a cycle or two (then they measured the crash)
     sim_params = {"snake_b.spawn": "[-0.225,3.0,0.02,0.0]"}
     if name == "lateral_undulation":
         sim_params["anisotropic_friction"] = "[0.1,1.0,1.0]"
+    t0 = GAIT_START + GAIT_LEAD + period
+    t1 = t0 + cycles * period
     with busy_processes(busy), Stack(rtf=rtf, sim_params=sim_params) as stack:
-        c = Client("bench_gait", stack)
+        c = Client("bench_gait", stack, track="snake_a")
         try:
             c.wait_ready()
-            c.gait("snake_a", name)
-            c.wait_sim(period, rtf)  # one cycle to settle into the gait, then whole cycles
-            t0 = c.clock
-            p0, q0 = c.pose("snake_a")
-            h_prev, turned = heading(q0), 0.0
-
-            def done():
-                nonlocal h_prev, turned
-                h = heading(c.pose("snake_a")[1])
-                turned += math.remainder(h - h_prev, 2 * math.pi)
-                h_prev = h
-                return c.clock >= t0 + cycles * period
-
-            c.spin_until(done, 60 + 4 * cycles * period / rtf, f"{name} cycles", period=0.05)
-            p1, _ = c.pose("snake_a")
-            n = (c.clock - t0) / period
-            dist = float(np.hypot(*(p1 - p0)[:2]))
-            return dist / BODY_LENGTH / n, abs(math.degrees(turned)) / n
+            c.gait("snake_a", name, start=GAIT_START)
+            c.spin_until(lambda: c.track and c.track[-1][0] >= t1,
+                         60 + 4 * (t1 - GAIT_START) / rtf, f"{name} cycles", period=0.05)
         finally:
             c.close()
+    track = np.array([(t, x, y, h) for t, x, y, h in c.track if t0 - 0.05 <= t <= t1 + 0.05])
+    at = [np.interp(t, track[:, 0], track[:, k]) for t in (t0, t1) for k in (1, 2)]
+    dist = float(np.hypot(at[2] - at[0], at[3] - at[1]))
+    inside = track[(track[:, 0] >= t0) & (track[:, 0] <= t1)]
+    turned = float(np.sum(np.remainder(np.diff(inside[:, 3]) + math.pi, 2 * math.pi) - math.pi))
+    return dist / BODY_LENGTH / cycles, abs(math.degrees(turned)) / cycles, track[:, :3]
+
+
+def track_spread(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest distance (m) between two runs' tracks at the stamps both have."""
+    common, ia, ib = np.intersect1d(a[:, 0], b[:, 0], return_indices=True)
+    if not len(common):
+        return math.inf
+    return float(np.max(np.hypot(*(a[ia, 1:3] - b[ib, 1:3]).T)))
 
 
 def bench_gaits(cycles: float, slow_rtf: float) -> dict:
@@ -412,18 +431,20 @@ def bench_gaits(cycles: float, slow_rtf: float) -> dict:
     out = {"gait.slow_real_time_factor": slow_rtf}
     for name in SNAKE_GAITS:
         period = gaits[name].period()
-        rt, drift = gait_run(name, cycles, 1.0, period)
-        slow, _ = gait_run(name, cycles, slow_rtf, period)
-        loaded, _ = gait_run(name, cycles, 1.0, period, busy=2)
+        rt, drift, track_rt = gait_run(name, cycles, 1.0, period)
+        slow, _, track_slow = gait_run(name, cycles, slow_rtf, period)
+        loaded, _, track_loaded = gait_run(name, cycles, 1.0, period, busy=2)
+        spread = max(track_spread(track_rt, track_slow), track_spread(track_rt, track_loaded))
         out[f"gait.{name}.body_lengths_per_cycle"] = rt
         out[f"gait.{name}.drift_deg_per_cycle"] = drift
         out[f"gait.{name}.body_lengths_per_cycle_slow"] = slow
         out[f"gait.{name}.body_lengths_per_cycle_loaded"] = loaded
         out[f"gait.{name}.rt_over_slow"] = rt / slow
         out[f"gait.{name}.loaded_over_idle"] = loaded / rt
+        out[f"gait.{name}.track_spread_mm"] = 1e3 * spread
         print(f"  {name}: {rt:.4f} BL/cycle at real time, {slow:.4f} at {slow_rtf:g}, "
-              f"{loaded:.4f} beside two busy processes; drift {drift:.2f} deg/cycle",
-              flush=True)
+              f"{loaded:.4f} beside two busy processes; drift {drift:.2f} deg/cycle; the "
+              f"three tracks at most {1e3 * spread:.3g} mm apart", flush=True)
     return out
 
 
