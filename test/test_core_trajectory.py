@@ -302,7 +302,8 @@ def test_a_late_trajectory_skips_its_past_and_moves_from_the_present_setpoint():
     f.sample(10.0)
     tr = parse(j(1), times.tolist(), ramp, start=8.98, now=10.0)
     assert tr.skipped == 20 and tr.late == pytest.approx(1.02)
-    assert tr.start == 8.98 and tr.at == 10.0 and len(tr.times) == 80  # its own times
+    assert tr.start == 10.0 and len(tr.points_at) == 80  # takes over now, on its own times
+    assert tr.points_at[0] == pytest.approx(9.03) and tr.points_at[-1] == pytest.approx(12.98)
     with pytest.raises(TrajectoryError, match=r"where it would be now lies 0\.408 rad from the "
                                               r"present setpoint: joining it within 0\.05 s "
                                               r"needs 8\.16 rad/s on snake_a_joint_1, more than "
@@ -350,7 +351,7 @@ def test_a_late_trajectory_far_from_its_curve_is_refused_by_the_hermite_curve():
     f = follower()  # joint 2 held at 0
     # Hermite 0 -> 0.2 over 0.5 s arriving at 6 rad/s: at 0.1 s past point 0 it lies below 0
     tr = parse(j(2), [0.5, 1.0], [[0.0], [0.2]], [[0.0], [6.0]], start=9.4, now=10.0)
-    assert tr.skipped == 1 and tr.times[0] == 0.5 and tr.start == 9.4 and tr.at == 10.0
+    assert tr.skipped == 1 and tr.start == 10.0 and tr.points_at.tolist() == [9.9, 10.4]
     assert tr.joined[0] == pytest.approx(0.104 * 0.2 - 0.032 * 0.5 * 6.0)
     f.set(tr)  # 0.075 rad from the setpoint: joined in 0.05 s at 1.5 rad/s
     tr = parse(j(2), [0.5, 1.0], [[1.5], [1.8]], start=9.4, now=10.0)
@@ -409,3 +410,33 @@ def test_message_arrays_refuses_too_many_points_before_reading_them():
     names, times, pos, vel = message_arrays(JOINTS, [P()])
     tr = parse(names, times, pos, vel, start=0.0)
     assert tr.times.tolist() == [1.5] and tr.velocities is None
+
+
+def test_a_stream_plays_the_same_setpoints_whichever_message_plays_them():
+    """Two messages of one stream, stamped at two points of its grid (as the gait node
+    sends them), share their points to the last bit; a driver that took the second (late,
+    at any moment) samples exactly what one that kept the first does. (Summed in seconds,
+    the shared points' times differed in the last bits, and so did the setpoints.)"""
+    step = 50_000_000  # ns
+
+    def message(first_ns, now):
+        offsets = [k * step for k in range(21)]
+        at = [(first_ns + o) * 1e-9 for o in offsets]
+        pos = [[0.8 * math.sin(2.618 * t + 0.3 * j) for j in range(N)] for t in at]
+        vel = [[0.8 * 2.618 * math.cos(2.618 * t + 0.3 * j) for j in range(N)] for t in at]
+        stamp = first_ns // 10**9 + (first_ns % 10**9) * 1e-9  # as the driver reads it
+        return parse(JOINTS, [o * 1e-9 for o in offsets], pos, vel, start=stamp, now=now)
+
+    ticks = [4_350_000_000 + k * 8_333_333 for k in range(60)]  # 120 Hz from 4.35 s
+    one = follower()
+    one.hold(message(4_350_000_000, 4.35).positions[0])
+    one.set(message(4_350_000_000, 4.35))
+    for arrival in (4.41, 4.47, 4.6):  # the second, stamped a grid point later, arrives late
+        two = follower()
+        two.hold(message(4_350_000_000, 4.35).positions[0])
+        two.set(message(4_350_000_000, 4.35))
+        for ns in ticks:
+            t = ns * 1e-9
+            if two.active is not None and t >= arrival and two.active.start < arrival:
+                two.set(message(4_400_000_000, t))
+            assert np.array_equal(one.sample(t), two.sample(t)), (arrival, t)

@@ -57,6 +57,7 @@ from .gait_motion import hermite_peak_velocity
 MAX_AHEAD = 10.0  # s a stamp may lie ahead of the driver's clock
 MAX_POINTS = 10_000  # points in one trajectory (100 s at 100 Hz)
 CATCH_UP = 0.05  # s a late trajectory may take to join its own curve, at the velocity limits
+MAX_NS_STAMP = 9.0e9  # s: a stamp this large is summed in seconds (int64 nanoseconds end)
 CLOCKS_APART = 1.0e6  # s: a stamp this far from the clock is of another clock (sim vs wall)
 
 
@@ -67,23 +68,34 @@ class TrajectoryError(ValueError):
 @dataclass(frozen=True)
 class Trajectory:
     joints: tuple[int, ...]  # indices into the driver's joint list
-    times: np.ndarray  # (n_points,) time_from_start, s
+    points_at: np.ndarray  # (n_points,) absolute time of each point, s (see point_times)
     positions: np.ndarray  # (n_points, n_joints_named)
     velocities: np.ndarray | None  # same shape, or None
-    start: float  # absolute time of time_from_start 0, s (``now`` for one that started
-    #               before it with no point past: its move into the first point starts then)
+    start: float  # when it takes over, s: its stamp, or the clock on arrival for a late one
+    #               (the move from the setpoint held then into its first point starts here)
     late: float = 0.0  # s its stamp lay before the clock when it arrived (its part skipped)
     skipped: int = 0  # points of the message before now (not replayed)
-    joined: np.ndarray | None = None  # where its own curve is at ``at`` (when skipped)
-    at: float | None = None  # when it takes over, if not at ``start``: the clock on arrival
+    joined: np.ndarray | None = None  # where its own curve is at ``start`` (when skipped)
 
     @property
     def end(self) -> float:
-        return self.start + float(self.times[-1])
+        return float(self.points_at[-1])
 
     @property
-    def takes_over(self) -> float:
-        return self.start if self.at is None else self.at
+    def times(self) -> np.ndarray:
+        """Each point's time after ``start``."""
+        return self.points_at - self.start
+
+
+def point_times(stamp: float, times) -> np.ndarray:
+    """Absolute times of points ``times`` after ``stamp``, summed in whole nanoseconds (as
+    the message carries them): two messages of one stream, stamped at two points of its
+    grid, give their shared points the same times to the last bit, so the setpoints
+    sampled between them do not depend on which message is playing."""
+    times = np.asarray(times, dtype=float)
+    if not abs(stamp) < MAX_NS_STAMP:  # (no clock to judge it against: kept as it is)
+        return stamp + times
+    return (round(stamp * 1e9) + np.round(times * 1e9).astype(np.int64)) * 1e-9
 
 
 def message_arrays(joint_names: Sequence[str], points, max_points: int = MAX_POINTS):
@@ -171,26 +183,25 @@ def parse_trajectory(
         )
     if not math.isfinite(start):
         raise TrajectoryError("non-finite start time")
+    at = point_times(start, t)
     if now is None or start >= now:
         if now is not None and start - now > max_ahead:
             raise TrajectoryError(
                 f"its stamp {start:.3f} s lies {start - now:.3f} s ahead of the driver's clock "
                 f"({now:.3f} s), more than the {max_ahead:g} s allowed"
                 + (_clocks_hint(start, now) or "; stamp it nearer (or 0: start at once)"))
-        return Trajectory(joints, t, pos, vel, float(start))
-    end = start + float(t[-1])
+        return Trajectory(joints, at, pos, vel, float(start))
+    end = float(at[-1])
     if end < now:
         raise TrajectoryError(
             f"it ends in the past: stamp {start:.3f} s + {t[-1]:.3f} s ends {now - end:.3f} s "
             f"before the driver's clock ({now:.3f} s)"
             + (_clocks_hint(start, now) or "; stamp it now (or 0: start at once)"))
-    first = int(np.searchsorted(start + t, now, side="left"))  # first point at or after now
+    first = int(np.searchsorted(at, now, side="left"))  # first point at or after now
+    tr = Trajectory(joints, at, pos, vel, float(now), late=float(now - start), skipped=first)
     if first > 0:  # points past: sampled on its own curve, on its own times, from now on
-        tr = Trajectory(joints, t, pos, vel, float(start), late=float(now - start),
-                        skipped=first, at=float(now))
-        return replace(tr, joined=_interpolate(tr, pos[0], now - start))
-    # no point past: the move into its first point starts now, on the time left
-    return Trajectory(joints, (start + t) - now, pos, vel, float(now), late=float(now - start))
+        return replace(tr, joined=_interpolate(tr, pos[0], now))
+    return tr  # no point past: the move into its first point starts now, on the time left
 
 
 def _clocks_hint(stamp: float, now: float) -> str:
@@ -259,16 +270,16 @@ class TrajectoryFollower:
         point would exceed the velocity limits."""
         if traj.late > 0.0 and self._vmax is not None:
             self._check_catch_up(traj)
-        self._queue = [t for t in self._queue if t.takes_over < traj.takes_over] + [traj]
+        self._queue = [t for t in self._queue if t.start < traj.start] + [traj]
 
     def _check_catch_up(self, traj: Trajectory) -> None:
         hold, active, seed = self._hold, self._active, self._seed
         for q in self._queue:  # the setpoint when traj takes over, as sample() takes it
-            if q.takes_over >= traj.takes_over:  # set() drops these
+            if q.start >= traj.start:  # set() drops these
                 break
-            hold = _evaluate(hold, active, seed, q.takes_over)
+            hold = _evaluate(hold, active, seed, q.start)
             active, seed = q, hold[list(q.joints)].copy()
-        p0 = _evaluate(hold, active, seed, traj.takes_over)[list(traj.joints)]
+        p0 = _evaluate(hold, active, seed, traj.start)[list(traj.joints)]
         vmax = self._vmax[list(traj.joints)]
         if traj.joined is not None:
             # a stream's next message: the present setpoint lies on (or near) its curve;
@@ -278,7 +289,7 @@ class TrajectoryFollower:
             what = (f"where it would be now lies {{gap:.3g}} rad from the present setpoint: "
                     f"joining it within {CATCH_UP:g} s")
         else:  # no point past: the move into its first point, on what is left of its time
-            p1, t1 = traj.positions[0], float(traj.times[0])
+            p1, t1 = traj.positions[0], float(traj.points_at[0] - traj.start)
             if traj.velocities is None:
                 need = np.abs(p1 - p0) / t1 if t1 > 0 else np.where(p1 == p0, 0.0, math.inf)
             else:
@@ -297,9 +308,9 @@ class TrajectoryFollower:
                 f"more than its limit {vmax[j]:.3g} rad/s; stamp it now (or 0: start at once)")
 
     def sample(self, now: float) -> np.ndarray:
-        while self._queue and now >= self._queue[0].takes_over:
+        while self._queue and now >= self._queue[0].start:
             traj = self._queue.pop(0)
-            current = self._evaluate(traj.takes_over)
+            current = self._evaluate(traj.start)
             self._hold = current.copy()
             self._active = traj
             self._seed = current[list(traj.joints)].copy()
@@ -316,18 +327,19 @@ def _evaluate(hold: np.ndarray, tr: Trajectory | None, seed, now: float) -> np.n
     out = hold.copy()
     if tr is None:
         return out
-    out[list(tr.joints)] = _interpolate(tr, seed, now - tr.start)
+    out[list(tr.joints)] = _interpolate(tr, seed, now)
     return out
 
 
 def _interpolate(tr: Trajectory, seed: np.ndarray, t: float) -> np.ndarray:
-    times, pos = tr.times, tr.positions
+    """The setpoints of ``tr`` at absolute time ``t`` (``seed``: those it took over from)."""
+    times, pos = tr.points_at, tr.positions
     if t >= times[-1]:
         return pos[-1].copy()
-    if t <= 0.0:
-        return seed.copy()
     i = int(np.searchsorted(times, t, side="right"))  # segment ends at point i
-    t0 = 0.0 if i == 0 else times[i - 1]
+    if i == 0 and t <= tr.start:
+        return seed.copy()
+    t0 = tr.start if i == 0 else times[i - 1]
     p0 = seed if i == 0 else pos[i - 1]
     p1 = pos[i]
     h = times[i] - t0
