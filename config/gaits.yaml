@@ -8,8 +8,10 @@ gait:
   ros__parameters:
     snakes: [snake_a, snake_b]
     publish_period: 0.1        # s between trajectory messages
-    horizon: 0.4               # s of motion in each message (must exceed publish_period)
+    horizon: 1.0               # s of motion in each message (must exceed publish_period):
+                               # the driver plays on that long if this node falls behind
     point_period: 0.05         # s between the points of a message
+    start_lead: 0.3            # s from the start pose to the blend (the first message's lag)
     max_speed: 0.0             # speed cap; 0: per gait, the speed at which the fastest
                                # joint reaches its velocity limit (model.velocity_limits)
     gaits:

@@ -5,16 +5,25 @@
 Service ``/set_gait`` (requbis_msgs/srv/SetGait) starts, changes or stops the gait of one
 snake (``gait`` empty or ``stop`` stops it). For each snake that plays a gait, every
 ``publish_period`` (node clock: sim time under ``use_sim_time``) the node publishes a
-trajectory_msgs/JointTrajectory on ``/<snake>/joint_trajectory``, stamped now, with points
-every ``point_period`` over ``horizon`` seconds (positions and velocities, for the driver's
-Hermite interpolation). Nothing is published to a snake before a gait is asked for, and
+trajectory_msgs/JointTrajectory on ``/<snake>/joint_trajectory`` with points every
+``point_period`` over ``horizon`` seconds (positions and velocities, for the driver's
+Hermite interpolation), sampled on the plan's own grid of points and stamped with the
+first (the last at or before now; the start, before the plan starts): each message of a
+stream carries the same points, so what the driver plays does not depend on how late the
+node or its messages were. A message that comes after the last one's points have run out
+(this node starved for more than the horizon less a period) is warned about: the driver
+held the last point meanwhile. Nothing is published to a snake before a gait is asked for, and
 nothing after it was stopped (a stop publishes one trajectory that holds the current pose).
 The active gait of each snake is latched on ``/<snake>/gait`` (std_msgs/String, ``stop``
 when none). Starting from rest or switching gait blends into the gait within the joint
 velocity limits (requbis_ros.core.gait_motion); from rest the start pose is the last
-``/<snake>/joint_states``, so a start waits for the first one (and, in sim, for /clock).
+``/<snake>/joint_states``, so a start waits for the first one (and, in sim, for /clock),
+and the blend starts ``start_lead`` after it. With a start time (SetGait ``start``) the
+pose is that of the first joint states stamped at or after it: two runs, or two snakes,
+given one start time start alike.
 
 Parameters (read at start): ``snakes``, ``publish_period``, ``horizon``, ``point_period``,
+``start_lead`` (s from the start pose to the blend: what the first message may lag),
 ``max_speed`` (0: derived per gait from the velocity limits; > 0: also at most this) and
 ``gaits.<gait>.<key>`` as in config/gaits.yaml. The installed config/gaits.yaml (or the
 repository's, when not installed) is the base layer; parameter overrides (params files,
@@ -72,8 +81,9 @@ LEGGED = {"biped_walk": "biped", "quadruped_creep": "quadruped"}
 DEFAULTS = {
     "snakes": ["snake_a", "snake_b"],
     "publish_period": 0.1,
-    "horizon": 0.4,
+    "horizon": 1.0,
     "point_period": 0.05,
+    "start_lead": 0.3,
     "max_speed": 0.0,
 }
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
@@ -158,6 +168,7 @@ class _Snake:
     pending: tuple[str, float, int] | None = None  # (gait, speed, start ns or 0) waiting
     #                                                for the pose / the clock / its start
     start_state: tuple[int, np.ndarray] | None = None  # (stamp ns, pose) at that start
+    sent_until: float | None = None  # node s where the points of the last message end
     measured: np.ndarray | None = None  # last joint_states positions, joint order
     states: LatestMessage | None = None  # joint_states, taken when a start needs the pose
     commanded: np.ndarray | None = None  # last commanded positions
@@ -254,6 +265,7 @@ class GaitNode(Node):
                 f"({self._publish_period} s), or the driver runs out of trajectory")
         if self._point_period > self._horizon:
             raise ConfigError(f"point_period ({self._point_period} s) exceeds horizon")
+        self._start_lead = positive("start_lead")
         cap = get("max_speed")
         if isinstance(cap, bool) or not isinstance(cap, (int, float)) or not math.isfinite(cap) \
                 or cap < 0:
@@ -504,6 +516,7 @@ class GaitNode(Node):
             return False, str(e)
         for s in snakes:
             s.motion, s.pending, s.legged, s.gait = None, None, motion, gait
+            s.sent_until = None
             s.gait_pub.publish(String(data=gait))
             self._publish(s, now[1])
         who = " and ".join(s.name for s in snakes)
@@ -569,13 +582,13 @@ class GaitNode(Node):
         # the blend starts ahead by what a message may lag and still reach the driver
         # before it: the driver holds its setpoint until then, however late that message
         # came (up to the lead), and every later message lies on the same points
-        lead = self._horizon - self._publish_period
-        self._begin(snake, gait, speed, t + lead, pose, np.zeros_like(pose))
+        self._begin(snake, gait, speed, t + self._start_lead, pose, np.zeros_like(pose))
         self._publish(snake, now[1])
         return True
 
     def _begin(self, snake: _Snake, gait: str, speed: float, t: float, p, v) -> None:
         snake.motion = SnakeMotion(snake.name, self._gaits[gait], speed, t, p, v)
+        snake.sent_until = None
         snake.gait = gait
         snake.gait_pub.publish(String(data=gait))
         self.get_logger().info(
@@ -602,7 +615,7 @@ class GaitNode(Node):
             pose, _ = snake.motion.state(now[1])
             # stamp 0: the driver holds it from its own now (a stamp of the gait's now,
             # a point at 0 s, would end in the past on the driver's clock: refused)
-            self._send(snake, 0, np.array([0.0]), pose[None, :], np.zeros((1, len(pose))))
+            self._send(snake, 0, [0], pose[None, :], np.zeros((1, len(pose))))
         snake.motion = None
         snake.gait = "stop"
         snake.gait_pub.publish(String(data="stop"))
@@ -612,20 +625,23 @@ class GaitNode(Node):
         """The plan from the last point of its grid at or before ``t`` (its start, if that
         lies ahead), stamped with that point's time: every message of a stream carries
         the same points, so what the driver plays does not depend on when they came."""
-        plan = snake.legged if snake.legged is not None else snake.motion
-        g = plan.grid(t, self._point_period)
-        ns = self._epoch_ns + round(g * 1e9)
         if snake.legged is not None:
-            # positions only: the driver interpolates linearly, so a keyframe that ends on a
-            # joint limit is never overshot between points (a Hermite may by a hair)
-            times, pos, _ = snake.legged.points(snake.name, g, self._horizon,
-                                                self._point_period)
-            self._send(snake, ns, times, pos, None)
-            return
-        times, pos, vel = snake.motion.points(g, self._horizon, self._point_period)
-        self._send(snake, ns, times, pos, vel)
+            first, offsets, pos, _ = snake.legged.points(snake.name, t, self._horizon,
+                                                         self._point_period)
+            vel = None  # positions only: the driver interpolates linearly, so a keyframe
+            # that ends on a joint limit is never overshot between points (a Hermite may)
+        else:
+            first, offsets, pos, vel = snake.motion.points(t, self._horizon, self._point_period)
+        if snake.sent_until is not None and t > snake.sent_until + self._point_period:
+            self.get_logger().warning(
+                f"{snake.name}: the last trajectory ran out {t - snake.sent_until:.2f} s ago "
+                "(this node fell behind by more than the horizon): the driver held its last "
+                "point meanwhile", throttle_duration_sec=5.0)
+        snake.sent_until = (first + offsets[-1]) * 1e-9
+        self._send(snake, self._epoch_ns + first, offsets, pos, vel)
 
-    def _send(self, snake: _Snake, ns: int, times, pos, vel) -> None:
+    def _send(self, snake: _Snake, ns: int, times_ns, pos, vel) -> None:
+        """Publish the points at ``times_ns`` (ns after stamp ``ns``; 0: the driver's now)."""
         try:
             check_within_limits(pos)  # true by construction; never publish outside
         except ValueError as e:
@@ -636,8 +652,8 @@ class GaitNode(Node):
         msg = JointTrajectory()
         msg.header.stamp = Time(nanoseconds=ns).to_msg()
         msg.joint_names = list(snake.joints)
-        for i, (dt, p) in enumerate(zip(times, pos)):
-            sec, nanosec = divmod(int(round(float(dt) * 1e9)), 10**9)
+        for i, (dt_ns, p) in enumerate(zip(times_ns, pos)):
+            sec, nanosec = divmod(int(dt_ns), 10**9)
             msg.points.append(JointTrajectoryPoint(
                 positions=[float(x) for x in p],
                 velocities=[] if vel is None else [float(x) for x in vel[i]],

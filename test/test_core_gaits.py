@@ -300,12 +300,18 @@ def test_speed_change_during_blend_keeps_positions(gaits):
 def test_points(gaits):
     g = gaits["lateral_undulation"]
     m = SnakeMotion("snake_b", g, 1.0, 5.0, np.zeros(7), np.zeros(7))
-    times, pos, vel = m.points(5.3, 0.4, 0.05)
-    assert np.allclose(times, np.arange(9) * 0.05)
+    first, offsets, pos, vel = m.points(5.33, 0.4, 0.05)
+    assert first == 5_300_000_000  # its grid's point at or before now (from its start, 5 s)
+    assert offsets.tolist() == [k * 50_000_000 for k in range(9)]
     assert pos.shape == vel.shape == (9, model.N_JOINTS)
-    for dt, p, v in zip(times, pos, vel):
-        ep, ev = m.state(5.3 + dt)
-        assert np.allclose(p, ep) and np.allclose(v, ev)
+    for dt, p, v in zip(offsets, pos, vel):
+        ep, ev = m.state((first + dt) * 1e-9)
+        assert np.array_equal(p, ep) and np.array_equal(v, ev)
+    # the next message, a point later, carries the points both share to the last bit
+    first2, offsets2, pos2, vel2 = m.points(5.36, 0.4, 0.05)
+    assert first2 == first + 50_000_000
+    assert np.array_equal(pos2[:-1], pos[1:]) and np.array_equal(vel2[:-1], vel[1:])
+    assert m.points(4.0, 0.4, 0.05)[0] == 5_000_000_000  # before its start: the start
 
 
 def test_nearest_phase_picks_the_closest_pose(gaits):

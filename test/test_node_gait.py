@@ -29,6 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 SNAKES = ("snake_a", "snake_b", "snake_c")
 PERIOD = 0.1
 HORIZON = 0.4
+LEAD = 0.2  # start_lead
 LO, HI = model.joint_limits()
 VLIM = model.velocity_limits()
 START_POSE = {"snake_a": np.zeros(7), "snake_b": np.full(7, 0.3)}
@@ -145,7 +146,8 @@ def gaits():
 def node(tmp_path_factory):
     rosproc.test_env()
     proc = rosproc.start_node(
-        "gait", params={"snakes": list(SNAKES), "publish_period": PERIOD, "horizon": HORIZON},
+        "gait", params={"snakes": list(SNAKES), "publish_period": PERIOD, "horizon": HORIZON,
+                        "start_lead": LEAD},
         log_dir=tmp_path_factory.mktemp("gait"))
     client = Client()
     client.procs = [proc]
@@ -333,7 +335,7 @@ def test_start_waits_for_the_pose(node):
 
 
 def test_a_start_time_starts_from_the_pose_of_that_instant(node):
-    """The blend starts the lead (horizon - publish period) after the first joint states
+    """The blend starts start_lead after the first joint states
     stamped at or after the start, from their pose; the first message is stamped then."""
     client, _ = node
     now = client.node.get_clock().now().nanoseconds * 1e-9
@@ -356,7 +358,7 @@ def test_a_start_time_starts_from_the_pose_of_that_instant(node):
     client.poses["snake_b"] = START_POSE["snake_b"]
     first = client.trajs["snake_b"][n]
     taken, pose = next((t, q) for t, q in client.published["snake_b"] if t >= start)
-    assert stamp(first) == pytest.approx(taken + HORIZON - PERIOD, abs=1e-6)
+    assert stamp(first) == pytest.approx(taken + LEAD, abs=1e-6)
     assert np.allclose(arrays(first)[1][0], pose)
     check_well_formed(first, "snake_b")
     res = client.call("snake_b", "rolling", 1.0, start=start + 10.0)

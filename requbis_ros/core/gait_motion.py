@@ -224,7 +224,7 @@ class SnakeMotion:
         self.blend: Blend | None = Blend(now, duration, p0, v0u, p1, v1u)
         self.t_anchor = now + duration
         self.tau_anchor = tau0
-        self.t_grid = now  # where the points are sampled from (:meth:`grid`)
+        self.t_grid = now  # where the points are sampled from (:func:`grid_ns`)
 
     def tau(self, t: float) -> float:
         return self.tau_anchor + self.speed * (t - self.t_anchor)
@@ -260,30 +260,29 @@ class SnakeMotion:
             b = self.blend
             self.blend = Blend(b.start + dt, b.duration, b.p0, b.v0, b.p1, b.v1)
 
-    def grid(self, now: float, step: float) -> float:
-        """The time of the last point at or before ``now`` on the grid of ``step`` from the
-        plan's last change (its start before that): sampled from there, every message of a
-        stream carries the same points, so the curve the driver plays does not depend on
-        when each message was sent or arrived."""
-        return grid_time(now, self.t_grid, step)
-
     def points(self, now: float, horizon: float, step: float):
-        """(times_from_start, positions, velocities) sampled from now to now + horizon."""
-        n = max(1, int(math.floor(horizon / step + 1e-9)))
-        times = np.arange(n + 1) * step
-        pos = np.empty((len(times), N_JOINTS))
-        vel = np.empty_like(pos)
-        for i, dt in enumerate(times):
-            pos[i], vel[i] = self.state(now + float(dt))
-        return times, pos, vel
+        """(first, offsets, positions, velocities) over ``horizon`` s on the plan's grid
+        (:func:`grid_points`): ``first`` its point at or before ``now`` (ns of this clock),
+        ``offsets`` the points' ns after it."""
+        first, offsets, at = grid_points(now, self.t_grid, horizon, step)
+        states = [self.state(t) for t in at]
+        return first, offsets, np.array([p for p, _ in states]), np.array([v for _, v in states])
 
 
-def grid_time(now: float, anchor: float, step: float) -> float:
-    """``anchor + k * step`` for the largest whole k >= 0 at or before ``now`` (``anchor``
-    itself when now lies before it)."""
-    if now <= anchor:
-        return anchor
-    return anchor + math.floor((now - anchor) / step + 1e-9) * step
+def grid_points(now: float, anchor: float, horizon: float, step: float):
+    """Sampling times of a stream's message at ``now``: (first, offsets, times). ``first``:
+    the point of the grid ``anchor + k * step`` (k >= 0) last at or before now (the anchor
+    when now lies before it) in whole nanoseconds of the clock; ``offsets``: ns after it,
+    every ``step`` over ``horizon``; ``times``: first + offsets in s. Sums of whole
+    nanoseconds give the points two messages share the same times (and so the same values)
+    to the last bit, and the driver sums a stamp and its points the same way
+    (:func:`requbis_ros.core.trajectory.point_times`): what it plays does not depend on
+    when each message was sent or arrived."""
+    k = max(0, math.floor((now - anchor) / step + 1e-9))
+    step_ns = round(step * 1e9)
+    first = round(anchor * 1e9) + k * step_ns
+    offsets = step_ns * np.arange(max(1, int(math.floor(horizon / step + 1e-9))) + 1)
+    return first, offsets, (first + offsets) * 1e-9
 
 
 def check_within_limits(positions) -> None:
@@ -429,11 +428,6 @@ class LeggedMotion:
         vel = self.speed * self.gait.velocities(snake, tau)
         return self.gait.angles(snake, tau), (np.zeros_like(vel) if hold else vel)
 
-    def grid(self, now: float, step: float) -> float:
-        """The last point at or before ``now`` on the grid of ``step`` from its start (as
-        :meth:`SnakeMotion.grid`)."""
-        return grid_time(now, self.t0, step)
-
     def shift(self, dt: float) -> None:
         """Move the plan by dt in time (after a clock jump)."""
         self.t0 += dt
@@ -455,11 +449,8 @@ class LeggedMotion:
         return self.end
 
     def points(self, snake: str, now: float, horizon: float, step: float):
-        """(times_from_start, positions, velocities) sampled from now to now + horizon."""
-        n = max(1, int(math.floor(horizon / step + 1e-9)))
-        times = np.arange(n + 1) * step
-        pos = np.empty((len(times), N_JOINTS))
-        vel = np.empty_like(pos)
-        for i, dt in enumerate(times):
-            pos[i], vel[i] = self.state(snake, now + float(dt))
-        return times, pos, vel
+        """(first, offsets, positions, velocities) of ``snake`` on the plan's grid, as
+        :meth:`SnakeMotion.points`."""
+        first, offsets, at = grid_points(now, self.t0, horizon, step)
+        states = [self.state(snake, t) for t in at]
+        return first, offsets, np.array([p for p, _ in states]), np.array([v for _, v in states])
