@@ -546,7 +546,10 @@ class DriverNode(LifecycleNode):
             except BackendError as e:
                 self._log_events()
                 self.get_logger().error(f"read failed: {e}", throttle_duration_sec=THROTTLE_S)
+        repeated = False  # the sim's states of one instant again (its clock holds at 0
+        #                   until the drivers take part): answered, not republished
         if reading is not None and reading.clock_ns is not None:
+            repeated = reading.clock_ns == self._tick_ns
             now_ns = self._tick_ns = reading.clock_ns
         self._watchdog(now_ns, reading)
         resync = backend.take_resync() if reading is not None else None
@@ -562,7 +565,7 @@ class DriverNode(LifecycleNode):
             self.get_logger().warn(f"servos of {names} are back: trajectory cancelled, "
                                    "holding the present positions")
         self._write_setpoint(backend, now_ns)
-        if reading is not None:
+        if reading is not None and not repeated:
             self._publish_joint_states(reading, now_ns)
             self._log_events()
 
