@@ -81,14 +81,6 @@ def busy_processes(n: int):
             p.wait()
 
 
-def heading(quat: np.ndarray) -> float:
-    x, y, z, w = quat
-    # world direction of the link's x axis, projected on the ground
-    ax = 1 - 2 * (y * y + z * z)
-    ay = 2 * (x * y + w * z)
-    return math.atan2(ay, ax)
-
-
 def load_avg() -> float:
     return os.getloadavg()[0]
 
@@ -237,39 +229,47 @@ def bench_realtime(seconds: float, samples: int) -> dict:
 # --- gaits: displacement per cycle at real time, slowed, and loaded ---------------------
 
 
+GAIT_START = 4.0  # sim s: the gaits start here (the stack is up, the snakes settled)
+GAIT_LEAD = 0.3  # s from a start time to the blend's start (the gait node's lead)
+
+
 def gait_run(name: str, cycles: float, rtf: float, period: float, busy: int = 0
-             ) -> tuple[float, float]:
-    """(body lengths per cycle, |heading change| deg per cycle) of snake_a's gait."""
+             ) -> tuple[float, float, np.ndarray]:
+    """(body lengths per cycle, |heading change| deg per cycle, track) of snake_a's gait,
+    started at sim time GAIT_START (``/set_gait`` with a start time) and measured on the
+    sim's own ground-truth stamps from one cycle after the blend for ``cycles`` cycles;
+    track: (stamp, x, y) of every ground-truth pose of that window."""
     # lateral undulation needs anisotropic friction on flat ground (README, Simulation);
     # snake_b lies 3 m away: rolling and sidewinding move snake_a sideways, into snake_b at
     # its default spawn 0.3 m beside it within a cycle or two (then they measured the crash)
     sim_params = {"snake_b.spawn": "[-0.225,3.0,0.02,0.0]"}
     if name == "lateral_undulation":
         sim_params["anisotropic_friction"] = "[0.1,1.0,1.0]"
+    t0 = GAIT_START + GAIT_LEAD + period
+    t1 = t0 + cycles * period
     with busy_processes(busy), Stack(rtf=rtf, sim_params=sim_params) as stack:
-        c = Client("bench_gait", stack)
+        c = Client("bench_gait", stack, track="snake_a")
         try:
             c.wait_ready()
-            c.gait("snake_a", name)
-            c.wait_sim(period, rtf)  # one cycle to settle into the gait, then whole cycles
-            t0 = c.clock
-            p0, q0 = c.pose("snake_a")
-            h_prev, turned = heading(q0), 0.0
-
-            def done():
-                nonlocal h_prev, turned
-                h = heading(c.pose("snake_a")[1])
-                turned += math.remainder(h - h_prev, 2 * math.pi)
-                h_prev = h
-                return c.clock >= t0 + cycles * period
-
-            c.spin_until(done, 60 + 4 * cycles * period / rtf, f"{name} cycles", period=0.05)
-            p1, _ = c.pose("snake_a")
-            n = (c.clock - t0) / period
-            dist = float(np.hypot(*(p1 - p0)[:2]))
-            return dist / BODY_LENGTH / n, abs(math.degrees(turned)) / n
+            c.gait("snake_a", name, start=GAIT_START)
+            c.spin_until(lambda: c.track and c.track[-1][0] >= t1,
+                         60 + 4 * (t1 - GAIT_START) / rtf, f"{name} cycles", period=0.05)
         finally:
             c.close()
+    track = np.array([(t, x, y, h) for t, x, y, h in c.track if t0 - 0.05 <= t <= t1 + 0.05])
+    at = [np.interp(t, track[:, 0], track[:, k]) for t in (t0, t1) for k in (1, 2)]
+    dist = float(np.hypot(at[2] - at[0], at[3] - at[1]))
+    inside = track[(track[:, 0] >= t0) & (track[:, 0] <= t1)]
+    turned = float(np.sum(np.remainder(np.diff(inside[:, 3]) + math.pi, 2 * math.pi) - math.pi))
+    return dist / BODY_LENGTH / cycles, abs(math.degrees(turned)) / cycles, track[:, :3]
+
+
+def track_spread(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest distance (m) between two runs' tracks at the stamps both have."""
+    common, ia, ib = np.intersect1d(a[:, 0], b[:, 0], return_indices=True)
+    if not len(common):
+        return math.inf
+    return float(np.max(np.hypot(*(a[ia, 1:3] - b[ib, 1:3]).T)))
 
 
 def bench_gaits(cycles: float, slow_rtf: float) -> dict:
@@ -283,18 +283,20 @@ def bench_gaits(cycles: float, slow_rtf: float) -> dict:
     out = {"gait.slow_real_time_factor": slow_rtf}
     for name in SNAKE_GAITS:
         period = gaits[name].period()
-        rt, drift = gait_run(name, cycles, 1.0, period)
-        slow, _ = gait_run(name, cycles, slow_rtf, period)
-        loaded, _ = gait_run(name, cycles, 1.0, period, busy=2)
+        rt, drift, track_rt = gait_run(name, cycles, 1.0, period)
+        slow, _, track_slow = gait_run(name, cycles, slow_rtf, period)
+        loaded, _, track_loaded = gait_run(name, cycles, 1.0, period, busy=2)
+        spread = max(track_spread(track_rt, track_slow), track_spread(track_rt, track_loaded))
         out[f"gait.{name}.body_lengths_per_cycle"] = rt
         out[f"gait.{name}.drift_deg_per_cycle"] = drift
         out[f"gait.{name}.body_lengths_per_cycle_slow"] = slow
         out[f"gait.{name}.body_lengths_per_cycle_loaded"] = loaded
         out[f"gait.{name}.rt_over_slow"] = rt / slow
         out[f"gait.{name}.loaded_over_idle"] = loaded / rt
+        out[f"gait.{name}.track_spread_mm"] = 1e3 * spread
         print(f"  {name}: {rt:.4f} BL/cycle at real time, {slow:.4f} at {slow_rtf:g}, "
-              f"{loaded:.4f} beside two busy processes; drift {drift:.2f} deg/cycle",
-              flush=True)
+              f"{loaded:.4f} beside two busy processes; drift {drift:.2f} deg/cycle; the "
+              f"three tracks at most {1e3 * spread:.3g} mm apart", flush=True)
     return out
 
 

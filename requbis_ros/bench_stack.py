@@ -5,6 +5,7 @@ domain of its own) and :class:`Client` (an rclpy context and node on that domain
 
 from __future__ import annotations
 
+import math
 import os
 import pathlib
 import random
@@ -29,6 +30,15 @@ def stack_env(domain: int) -> dict:
     paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + paths)
     return env
+
+
+
+def heading(quat: np.ndarray) -> float:
+    x, y, z, w = quat
+    # world direction of the link's x axis, projected on the ground
+    ax = 1 - 2 * (y * y + z * z)
+    ay = 2 * (x * y + w * z)
+    return math.atan2(ay, ax)
 
 
 class Stack:
@@ -74,7 +84,7 @@ class Client:
     when asked for (requbis_ros.waiting.LatestMessage), so this process costs the stack
     little CPU."""
 
-    def __init__(self, name: str, stack: Stack):
+    def __init__(self, name: str, stack: Stack, track: str | None = None):
         import rclpy
         from geometry_msgs.msg import PoseStamped
         from rclpy.executors import SingleThreadedExecutor
@@ -99,6 +109,15 @@ class Client:
             Clock, "/clock", _ignore, latest, callback_group=manual))
         self.set_gait = self.node.create_client(SetGait, "/set_gait")
         self.SetGait = SetGait
+        self.track: list[tuple[float, float, float, float]] = []  # (stamp, x, y, heading)
+        if track is not None:  # every ground-truth pose of that snake, by its stamp
+            self.node.create_subscription(PoseStamped, f"/{track}/ground_truth",
+                                          self._on_track, 100)
+
+    def _on_track(self, msg) -> None:
+        p, q = msg.pose.position, msg.pose.orientation
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        self.track.append((stamp, p.x, p.y, heading(np.array([q.x, q.y, q.z, q.w]))))
 
     def pose(self, snake: str):
         msg = self._poses[snake].take()
@@ -126,9 +145,11 @@ class Client:
                         and all(self.pose(s) is not None for s in SNAKES), timeout,
                         "the stack")
 
-    def gait(self, snake: str, gait: str, speed: float = 1.0) -> None:
-        fut = self.set_gait.call_async(self.SetGait.Request(snake=snake, gait=gait,
-                                                            speed=speed))
+    def gait(self, snake: str, gait: str, speed: float = 1.0, start: float = 0.0) -> None:
+        """``start``: sim time to start at (0: at once)."""
+        req = self.SetGait.Request(snake=snake, gait=gait, speed=speed)
+        req.start.sec, req.start.nanosec = divmod(round(start * 1e9), 1_000_000_000)
+        fut = self.set_gait.call_async(req)
         self.spin_until(fut.done, 30.0, f"set_gait {snake} {gait}")
         if not fut.result().success:
             raise RuntimeError(f"set_gait {snake} {gait}: {fut.result().message}")

@@ -13,10 +13,10 @@ Semantics:
 - Positions only: linear interpolation. Positions and velocities on every point: cubic
   Hermite, so the velocities are met at the points.
 - After the last point the last position is held.
-- A new trajectory replaces the running one from its own start time on (and any queued
-  one that would start at or after it); joints it does not name keep the setpoint they
-  had when it took over. Several trajectories may arrive between two samples: each
-  takes over at its own start time, in order.
+- A new trajectory replaces the running one from its own start time on (a late one: from
+  its arrival, below), and any queued one that would take over at or after it; joints it
+  does not name keep the setpoint they had when it took over. Several trajectories may
+  arrive between two samples: each takes over at its own time, in order.
 
 Stamps, judged against the driver's clock ``now`` when the trajectory arrives (as
 joint_trajectory_controller does, with two differences named below):
@@ -25,9 +25,11 @@ joint_trajectory_controller does, with two differences named below):
   (JTC queues it, in silence). A wall-clock stamp sent to a driver on sim time lies about
   1.7e9 s ahead; the reason says so;
 - it started before now and ends after, with points already past: it is sampled on its
-  own curve from ``now`` on, as JTC does (the points before the last one past are
-  dropped), when the setpoint held then lies within what the joints' velocity limits
-  cover in :data:`CATCH_UP` (50 ms) of where that curve is at now; else
+  own curve from ``now`` on, as JTC does (its times kept as sent, on its stamp: the
+  setpoints it gives do not depend on when it arrived, so a stream of messages on one
+  curve plays the same motion however late each comes), when the setpoint held then lies
+  within what the joints' velocity limits cover in :data:`CATCH_UP` (50 ms) of where that
+  curve is at now; else
   :meth:`TrajectoryFollower.set` refuses it (a 4 s trajectory stamped 1 s ago would
   otherwise jump at the servos' full speed). A stream a little late (a gait node's,
   stamped with its own now, its messages on one curve) is taken seamlessly, however soon
@@ -44,7 +46,7 @@ unbounded input (:mod:`requbis_ros.core.echo`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -55,6 +57,7 @@ from .gait_motion import hermite_peak_velocity
 MAX_AHEAD = 10.0  # s a stamp may lie ahead of the driver's clock
 MAX_POINTS = 10_000  # points in one trajectory (100 s at 100 Hz)
 CATCH_UP = 0.05  # s a late trajectory may take to join its own curve, at the velocity limits
+MAX_NS_STAMP = 9.0e9  # s: a stamp this large is summed in seconds (int64 nanoseconds end)
 CLOCKS_APART = 1.0e6  # s: a stamp this far from the clock is of another clock (sim vs wall)
 
 
@@ -65,17 +68,34 @@ class TrajectoryError(ValueError):
 @dataclass(frozen=True)
 class Trajectory:
     joints: tuple[int, ...]  # indices into the driver's joint list
-    times: np.ndarray  # (n_points,) time_from_start, s
+    points_at: np.ndarray  # (n_points,) absolute time of each point, s (see point_times)
     positions: np.ndarray  # (n_points, n_joints_named)
     velocities: np.ndarray | None  # same shape, or None
-    start: float  # absolute start time, s (``now`` for one that started before it)
+    start: float  # when it takes over, s: its stamp, or the clock on arrival for a late one
+    #               (the move from the setpoint held then into its first point starts here)
     late: float = 0.0  # s its stamp lay before the clock when it arrived (its part skipped)
-    skipped: int = 0  # points of the message before now, dropped
+    skipped: int = 0  # points of the message before now (not replayed)
     joined: np.ndarray | None = None  # where its own curve is at ``start`` (when skipped)
 
     @property
     def end(self) -> float:
-        return self.start + float(self.times[-1])
+        return float(self.points_at[-1])
+
+    @property
+    def times(self) -> np.ndarray:
+        """Each point's time after ``start``."""
+        return self.points_at - self.start
+
+
+def point_times(stamp: float, times) -> np.ndarray:
+    """Absolute times of points ``times`` after ``stamp``, summed in whole nanoseconds (as
+    the message carries them): two messages of one stream, stamped at two points of its
+    grid, give their shared points the same times to the last bit, so the setpoints
+    sampled between them do not depend on which message is playing."""
+    times = np.asarray(times, dtype=float)
+    if not abs(stamp) < MAX_NS_STAMP:  # (no clock to judge it against: kept as it is)
+        return stamp + times
+    return (round(stamp * 1e9) + np.round(times * 1e9).astype(np.int64)) * 1e-9
 
 
 def message_arrays(joint_names: Sequence[str], points, max_points: int = MAX_POINTS):
@@ -163,31 +183,25 @@ def parse_trajectory(
         )
     if not math.isfinite(start):
         raise TrajectoryError("non-finite start time")
+    at = point_times(start, t)
     if now is None or start >= now:
         if now is not None and start - now > max_ahead:
             raise TrajectoryError(
                 f"its stamp {start:.3f} s lies {start - now:.3f} s ahead of the driver's clock "
                 f"({now:.3f} s), more than the {max_ahead:g} s allowed"
                 + (_clocks_hint(start, now) or "; stamp it nearer (or 0: start at once)"))
-        return Trajectory(joints, t, pos, vel, float(start))
-    end = start + float(t[-1])
+        return Trajectory(joints, at, pos, vel, float(start))
+    end = float(at[-1])
     if end < now:
         raise TrajectoryError(
             f"it ends in the past: stamp {start:.3f} s + {t[-1]:.3f} s ends {now - end:.3f} s "
             f"before the driver's clock ({now:.3f} s)"
             + (_clocks_hint(start, now) or "; stamp it now (or 0: start at once)"))
-    # started before now: the points before the last one past are dropped, times re-based
-    # on now (that point's is negative: the trajectory is sampled on its own curve at now)
-    first = int(np.searchsorted(start + t, now, side="left"))  # first point at or after now
-    rest = slice(max(first - 1, 0), None)
-    joined = None
-    if first > 0:  # its own curve at now, on the segment from the last point past
-        seg = Trajectory(joints, t[first - 1:first + 1] - t[first - 1], pos[first - 1:first + 1],
-                         None if vel is None else vel[first - 1:first + 1], 0.0)
-        joined = _interpolate(seg, pos[first - 1], now - start - t[first - 1])
-    return Trajectory(joints, (start + t[rest]) - now, pos[rest],
-                      None if vel is None else vel[rest], float(now),
-                      late=float(now - start), skipped=first, joined=joined)
+    first = int(np.searchsorted(at, now, side="left"))  # first point at or after now
+    tr = Trajectory(joints, at, pos, vel, float(now), late=float(now - start), skipped=first)
+    if first > 0:  # points past: sampled on its own curve, on its own times, from now on
+        return replace(tr, joined=_interpolate(tr, pos[0], now))
+    return tr  # no point past: the move into its first point starts now, on the time left
 
 
 def _clocks_hint(stamp: float, now: float) -> str:
@@ -260,7 +274,7 @@ class TrajectoryFollower:
 
     def _check_catch_up(self, traj: Trajectory) -> None:
         hold, active, seed = self._hold, self._active, self._seed
-        for q in self._queue:  # the setpoint at traj.start, as sample() will take it over
+        for q in self._queue:  # the setpoint when traj takes over, as sample() takes it
             if q.start >= traj.start:  # set() drops these
                 break
             hold = _evaluate(hold, active, seed, q.start)
@@ -275,7 +289,7 @@ class TrajectoryFollower:
             what = (f"where it would be now lies {{gap:.3g}} rad from the present setpoint: "
                     f"joining it within {CATCH_UP:g} s")
         else:  # no point past: the move into its first point, on what is left of its time
-            p1, t1 = traj.positions[0], float(traj.times[0])
+            p1, t1 = traj.positions[0], float(traj.points_at[0] - traj.start)
             if traj.velocities is None:
                 need = np.abs(p1 - p0) / t1 if t1 > 0 else np.where(p1 == p0, 0.0, math.inf)
             else:
@@ -313,18 +327,19 @@ def _evaluate(hold: np.ndarray, tr: Trajectory | None, seed, now: float) -> np.n
     out = hold.copy()
     if tr is None:
         return out
-    out[list(tr.joints)] = _interpolate(tr, seed, now - tr.start)
+    out[list(tr.joints)] = _interpolate(tr, seed, now)
     return out
 
 
 def _interpolate(tr: Trajectory, seed: np.ndarray, t: float) -> np.ndarray:
-    times, pos = tr.times, tr.positions
+    """The setpoints of ``tr`` at absolute time ``t`` (``seed``: those it took over from)."""
+    times, pos = tr.points_at, tr.positions
     if t >= times[-1]:
         return pos[-1].copy()
-    if t <= 0.0 and times[0] >= 0.0:  # (a late one's first point lies before 0: see there)
-        return seed.copy()
     i = int(np.searchsorted(times, t, side="right"))  # segment ends at point i
-    t0 = 0.0 if i == 0 else times[i - 1]
+    if i == 0 and t <= tr.start:
+        return seed.copy()
+    t0 = tr.start if i == 0 else times[i - 1]
     p0 = seed if i == 0 else pos[i - 1]
     p1 = pos[i]
     h = times[i] - t0
