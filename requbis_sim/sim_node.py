@@ -331,21 +331,24 @@ class SimNode(Node):
             self._serve_requests(now_sim)
             stamp_ns = round(world.steps * ns_per_step)
             stamp = time_msg(stamp_ns)
-            self._publish_states(stamp, stamp_ns)
+            # before the first step, until the drivers of wait_for_drivers take part, the
+            # clock holds at 0 and the first states go out again each control period (wall),
+            # not counted as ticks
+            holding = world.steps == 0 and self._drivers_missing(now_sim)
+            self._publish_states(stamp, stamp_ns, count=not holding)
             if now_sim >= next_attached:
                 self._publish_attached()
                 next_attached = now_sim + ATTACHED_PERIOD
             if self._gt_period and now_sim >= next_gt:
                 self._publish_ground_truth(stamp)
                 next_gt = max(next_gt + self._gt_period, now_sim)
-            if self.lockstep:
-                self._wait_for_answers(stamp_ns)
-            if world.steps == 0 and self._drivers_missing(now_sim):
-                # time holds at 0: the states again a control period (wall) later
+            if holding:
                 period = 1.0 / self.servo_rate
                 self._spin_bus(period, until=time.monotonic() + period)
                 next_step = time.monotonic()
                 continue
+            if self.lockstep:
+                self._wait_for_answers(stamp_ns)
             for _ in range(self.steps_per_tick):
                 if step_wall:
                     next_step += step_wall
@@ -451,9 +454,9 @@ class SimNode(Node):
 
         return cb
 
-    def _publish_states(self, stamp, stamp_ns: int) -> None:
+    def _publish_states(self, stamp, stamp_ns: int, count: bool = True) -> None:
         for bus in self.buses.values():
-            if bus.member:
+            if bus.member and count:
                 bus.ticks += 1
                 if not self.lockstep and self._tick_ns and bus.answered_ns < self._tick_ns:
                     bus.missed += 1
