@@ -59,7 +59,6 @@ import math
 import os
 import pathlib
 import random
-import signal
 import subprocess
 import sys
 import tempfile
@@ -68,62 +67,15 @@ from contextlib import contextmanager
 
 import numpy as np
 
+from requbis_ros.bench_stack import Client, Stack, stack_env
 from requbis_ros.core import model as m
 from requbis_ros.core.urdf import SNAKES
 
 BODY_LENGTH = sum(m.link_lengths())
 RESULTS = pathlib.Path("build/bench/results.json")
-REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 # --- process handling ----------------------------------------------------------------
-
-
-def _env(domain: int) -> dict:
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + paths)
-    return env
-
-
-class Stack:
-    """The suite started through bringup on a ROS domain of its own (210..230)."""
-
-    def __init__(self, rtf: float, gait: bool = True, lockstep: bool = True,
-                 sim_params: dict | None = None, args: tuple = ()):
-        self.domain = random.randint(210, 230)
-        self.env = _env(self.domain)
-        cmd = [sys.executable, "-m", "requbis_ros.bringup", *args]
-        if rtf is not None:
-            cmd += ["--real-time-factor", str(rtf)]
-        if not gait:
-            cmd.append("--no-gait")
-        if not lockstep:
-            cmd.append("--no-lockstep")
-        for name, value in (sim_params or {}).items():
-            cmd += ["--sim-param", f"{name}:={value}"]
-        self.proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL,
-                                     env=self.env)
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGINT)
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 @contextmanager
@@ -136,94 +88,6 @@ def busy_processes(n: int):
         for p in procs:
             p.kill()
             p.wait()
-
-
-class Client:
-    """An rclpy context and node on a stack's domain; ground truth and /clock are taken
-    when asked for (requbis_ros.waiting.LatestMessage), so this process costs the stack
-    little CPU."""
-
-    def __init__(self, name: str, stack: Stack):
-        import rclpy
-        from geometry_msgs.msg import PoseStamped
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-        from requbis_msgs.srv import SetGait
-        from rosgraph_msgs.msg import Clock
-
-        from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
-
-        self.rclpy, self.stack = rclpy, stack
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=stack.domain)
-        self.node = rclpy.create_node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
-        manual = ManualCallbackGroup()
-        self._poses = {s: LatestMessage(self.node.create_subscription(
-            PoseStamped, f"/{s}/ground_truth", _ignore, latest, callback_group=manual))
-            for s in SNAKES}
-        self._clock = LatestMessage(self.node.create_subscription(
-            Clock, "/clock", _ignore, latest, callback_group=manual))
-        self.set_gait = self.node.create_client(SetGait, "/set_gait")
-        self.SetGait = SetGait
-
-    def pose(self, snake: str):
-        msg = self._poses[snake].take()
-        if msg is None:
-            return None
-        p, q = msg.pose.position, msg.pose.orientation
-        return np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
-
-    @property
-    def clock(self) -> float | None:
-        msg = self._clock.take()
-        return None if msg is None else msg.clock.sec + msg.clock.nanosec * 1e-9
-
-    def spin_until(self, cond, timeout: float, what: str, period: float = 0.02):
-        deadline = time.monotonic() + timeout
-        while not cond():
-            if not self.stack.alive():
-                raise RuntimeError(f"the stack died while waiting for {what}")
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"timed out waiting for {what}")
-            self.executor.spin_once(timeout_sec=period)
-
-    def wait_ready(self, timeout: float = 90.0) -> None:
-        self.spin_until(lambda: self.clock is not None and self.set_gait.service_is_ready()
-                        and all(self.pose(s) is not None for s in SNAKES), timeout,
-                        "the stack")
-
-    def gait(self, snake: str, gait: str, speed: float = 1.0) -> None:
-        fut = self.set_gait.call_async(self.SetGait.Request(snake=snake, gait=gait,
-                                                            speed=speed))
-        self.spin_until(fut.done, 30.0, f"set_gait {snake} {gait}")
-        if not fut.result().success:
-            raise RuntimeError(f"set_gait {snake} {gait}: {fut.result().message}")
-
-    def wait_sim(self, seconds: float, rtf: float) -> None:
-        """Until ``seconds`` of sim time have passed (wall deadline from the pacing)."""
-        t0 = self.clock
-        self.spin_until(lambda: self.clock >= t0 + seconds, 60 + 4 * seconds / max(rtf, 0.05),
-                        f"{seconds} s of sim time", period=0.05)
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
-
-
-def _ignore(msg) -> None:
-    """A subscription's callback where LatestMessage takes the messages (rclpy wants one)."""
-
-
-def heading(quat: np.ndarray) -> float:
-    x, y, z, w = quat
-    # world direction of the link's x axis, projected on the ground
-    ax = 1 - 2 * (y * y + z * z)
-    ay = 2 * (x * y + w * z)
-    return math.atan2(ay, ax)
 
 
 def load_avg() -> float:
@@ -374,39 +238,47 @@ def bench_realtime(seconds: float, samples: int) -> dict:
 # --- gaits: displacement per cycle at real time, slowed, and loaded ---------------------
 
 
+GAIT_START = 4.0  # sim s: the gaits start here (the stack is up, the snakes settled)
+GAIT_LEAD = 0.3  # s from a start time to the blend's start (the gait node's lead)
+
+
 def gait_run(name: str, cycles: float, rtf: float, period: float, busy: int = 0
-             ) -> tuple[float, float]:
-    """(body lengths per cycle, |heading change| deg per cycle) of snake_a's gait."""
+             ) -> tuple[float, float, np.ndarray]:
+    """(body lengths per cycle, |heading change| deg per cycle, track) of snake_a's gait,
+    started at sim time GAIT_START (``/set_gait`` with a start time) and measured on the
+    sim's own ground-truth stamps from one cycle after the blend for ``cycles`` cycles;
+    track: (stamp, x, y) of every ground-truth pose of that window."""
     # lateral undulation needs anisotropic friction on flat ground (README, Simulation);
     # snake_b lies 3 m away: rolling and sidewinding move snake_a sideways, into snake_b at
     # its default spawn 0.3 m beside it within a cycle or two (then they measured the crash)
     sim_params = {"snake_b.spawn": "[-0.225,3.0,0.02,0.0]"}
     if name == "lateral_undulation":
         sim_params["anisotropic_friction"] = "[0.1,1.0,1.0]"
+    t0 = GAIT_START + GAIT_LEAD + period
+    t1 = t0 + cycles * period
     with busy_processes(busy), Stack(rtf=rtf, sim_params=sim_params) as stack:
-        c = Client("bench_gait", stack)
+        c = Client("bench_gait", stack, track="snake_a")
         try:
             c.wait_ready()
-            c.gait("snake_a", name)
-            c.wait_sim(period, rtf)  # one cycle to settle into the gait, then whole cycles
-            t0 = c.clock
-            p0, q0 = c.pose("snake_a")
-            h_prev, turned = heading(q0), 0.0
-
-            def done():
-                nonlocal h_prev, turned
-                h = heading(c.pose("snake_a")[1])
-                turned += math.remainder(h - h_prev, 2 * math.pi)
-                h_prev = h
-                return c.clock >= t0 + cycles * period
-
-            c.spin_until(done, 60 + 4 * cycles * period / rtf, f"{name} cycles", period=0.05)
-            p1, _ = c.pose("snake_a")
-            n = (c.clock - t0) / period
-            dist = float(np.hypot(*(p1 - p0)[:2]))
-            return dist / BODY_LENGTH / n, abs(math.degrees(turned)) / n
+            c.gait("snake_a", name, start=GAIT_START)
+            c.spin_until(lambda: c.track and c.track[-1][0] >= t1,
+                         60 + 4 * (t1 - GAIT_START) / rtf, f"{name} cycles", period=0.05)
         finally:
             c.close()
+    track = np.array([(t, x, y, h) for t, x, y, h in c.track if t0 - 0.05 <= t <= t1 + 0.05])
+    at = [np.interp(t, track[:, 0], track[:, k]) for t in (t0, t1) for k in (1, 2)]
+    dist = float(np.hypot(at[2] - at[0], at[3] - at[1]))
+    inside = track[(track[:, 0] >= t0) & (track[:, 0] <= t1)]
+    turned = float(np.sum(np.remainder(np.diff(inside[:, 3]) + math.pi, 2 * math.pi) - math.pi))
+    return dist / BODY_LENGTH / cycles, abs(math.degrees(turned)) / cycles, track[:, :3]
+
+
+def track_spread(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest distance (m) between two runs' tracks at the stamps both have."""
+    common, ia, ib = np.intersect1d(a[:, 0], b[:, 0], return_indices=True)
+    if not len(common):
+        return math.inf
+    return float(np.max(np.hypot(*(a[ia, 1:3] - b[ib, 1:3]).T)))
 
 
 def bench_gaits(cycles: float, slow_rtf: float) -> dict:
@@ -420,18 +292,20 @@ def bench_gaits(cycles: float, slow_rtf: float) -> dict:
     out = {"gait.slow_real_time_factor": slow_rtf}
     for name in SNAKE_GAITS:
         period = gaits[name].period()
-        rt, drift = gait_run(name, cycles, 1.0, period)
-        slow, _ = gait_run(name, cycles, slow_rtf, period)
-        loaded, _ = gait_run(name, cycles, 1.0, period, busy=2)
+        rt, drift, track_rt = gait_run(name, cycles, 1.0, period)
+        slow, _, track_slow = gait_run(name, cycles, slow_rtf, period)
+        loaded, _, track_loaded = gait_run(name, cycles, 1.0, period, busy=2)
+        spread = max(track_spread(track_rt, track_slow), track_spread(track_rt, track_loaded))
         out[f"gait.{name}.body_lengths_per_cycle"] = rt
         out[f"gait.{name}.drift_deg_per_cycle"] = drift
         out[f"gait.{name}.body_lengths_per_cycle_slow"] = slow
         out[f"gait.{name}.body_lengths_per_cycle_loaded"] = loaded
         out[f"gait.{name}.rt_over_slow"] = rt / slow
         out[f"gait.{name}.loaded_over_idle"] = loaded / rt
+        out[f"gait.{name}.track_spread_mm"] = 1e3 * spread
         print(f"  {name}: {rt:.4f} BL/cycle at real time, {slow:.4f} at {slow_rtf:g}, "
-              f"{loaded:.4f} beside two busy processes; drift {drift:.2f} deg/cycle",
-              flush=True)
+              f"{loaded:.4f} beside two busy processes; drift {drift:.2f} deg/cycle; the "
+              f"three tracks at most {1e3 * spread:.3g} mm apart", flush=True)
     return out
 
 
@@ -519,7 +393,7 @@ def bench_bus_figures(seconds: float) -> dict:
     out = bench_bus(seconds)
     run = subprocess.run([sys.executable, "-m", "requbis_ros.bench_bus", str(seconds),
                           "--fifo", "10", "--no-naive"], capture_output=True, text=True,
-                         env=_env(int(os.environ.get("ROS_DOMAIN_ID", "0"))),
+                         env=stack_env(int(os.environ.get("ROS_DOMAIN_ID", "0"))),
                          timeout=60 + 4 * seconds)
     if run.returncode == 0:
         out.update(json.loads(run.stdout))
@@ -555,7 +429,7 @@ def bench_drive_stack_figures() -> dict:
     minutes): ``odom.<mode>.stack_error_pct`` and the path driven."""
     from requbis_ros import demo_drive
 
-    os.environ.update(_env(random.randint(210, 230)))  # a domain of its own, as every stack
+    os.environ.update(stack_env(random.randint(210, 230)))  # a domain of its own
     s = demo_drive.run(pathlib.Path("build/bench/drive"), None)
     out = {}
     for mode, fig in s["modes"].items():

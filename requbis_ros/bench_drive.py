@@ -332,6 +332,7 @@ def _quad_world(rng):
 
 
 def quad_measure(world, drive, twist, strides: int = 1):
+    from requbis_ros.core import creep
     from requbis_ros.core import quad_turn as qt
     from requbis_ros.core import quadruped as qd
     from requbis_sim import drive_world as dw
@@ -340,7 +341,7 @@ def quad_measure(world, drive, twist, strides: int = 1):
     seqs = [qt.turn_cycle(plan.motion, check=False, order=plan.order)[0]]
     if strides > 1:
         try:
-            alt = qd.mirrored(qd.CreepParams(order=plan.order)).order
+            alt = creep.mirrored(creep.CreepParams(order=plan.order)).order
             seqs.append(qt.turn_cycle(plan.motion, check=False, order=alt)[0])
         except qd.QuadrupedError:
             seqs.append(seqs[0])
@@ -383,13 +384,13 @@ def bench_quadruped(runs: int, log=print) -> dict:
         try:
             fwd = d.plan(dv.Twist(1.0, 0.0, 0.0))
             turn = d.plan(dv.Twist(0.0, 0.0, 1.0))
+            from requbis_ros.core import creep
             from requbis_ros.core import quad_turn as qt
-            from requbis_ros.core import quadruped as qd
             from requbis_sim import drive_world as dw
 
             f1 = qt.turn_cycle(fwd.motion, check=False, order=fwd.order)[0]
-            f2 = qt.turn_cycle(fwd.motion, check=False, order=qd.mirrored(
-                qd.CreepParams(order=fwd.order)).order)[0]
+            f2 = qt.turn_cycle(fwd.motion, check=False, order=creep.mirrored(
+                creep.CreepParams(order=fwd.order)).order)[0]
             t1 = qt.turn_cycle(turn.motion, check=False, order=turn.order)[0]
             n_turn = int(round(math.pi / 2 / turn.motion[2]))
             r = dw.play_quad(w, [f1, f2, f1, f2] + [t1] * n_turn)

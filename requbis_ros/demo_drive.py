@@ -45,9 +45,8 @@ from std_srvs.srv import Trigger
 
 from requbis_ros.core import biped_drive as bdv
 from requbis_ros.core import drive as dv
-from requbis_ros.core import model
+from requbis_ros.core import model, tf_frames
 from requbis_ros.core import odometry as odo
-from requbis_ros.core import tf_frames
 from requbis_ros.core.urdf import SNAKES
 from requbis_ros.demo import LATCHED, LATEST, stop_bringup
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup

@@ -67,7 +67,8 @@ differ), ``ping_retries`` (3), ``read_retries`` (1), ``drop_after`` (3 cycles),
 ``reprobe_period`` (1 s), ``reconnect_max_backoff`` (2 s), ``busy_wait`` (0 = wait in
 select only; N = poll the port from N us before a reply is due: a few % more loop rate on
 a machine with a spare core, less on a loaded one), ``attachment_port`` ("" = no board),
-``attachment_timeout`` (10 s; also the sim's: wall s to wait for its answer);
+``attachment_timeout`` (10 s, backends.base.ATTACHMENT_TIMEOUT; also the sim's: wall s to
+wait for its answer);
 ``watchdog_timeout`` (0.2 s: a gap between two ticks this long on the driver's clock and
 the wall clock both drops the running trajectory and holds the measured pose, logged); and
 the standard ``use_sim_time``. Every parameter is read at start and refused at runtime with
@@ -106,12 +107,12 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.logging import get_logger
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from requbis_msgs.srv import SetAttachment
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from requbis_msgs.srv import SetAttachment
 from requbis_ros.backends import (
     DIAG_ERROR,
     DIAG_OK,
@@ -120,6 +121,7 @@ from requbis_ros.backends import (
     DiagStatus,
     ServoBackend,
 )
+from requbis_ros.backends.base import ATTACHMENT_TIMEOUT
 from requbis_ros.backends.factory import make_backend
 from requbis_ros.core import model
 from requbis_ros.core.trajectory import (
@@ -157,7 +159,8 @@ DYNAMIXEL_PARAMETERS = {
     "reconnect_max_backoff": (2.0, "dynamixel: longest wait between reconnects (s)", True),
     "busy_wait": (0.0, "dynamixel: us of polling before a reply is due (0 = off)", True),
     "attachment_port": ("", "dynamixel: attachment board port ('' = none)", False),
-    "attachment_timeout": (10.0, "wall s for a rack motion (sim: for the sim's answer)", True),
+    "attachment_timeout": (ATTACHMENT_TIMEOUT, "wall s for a rack motion (sim: for the sim's "
+                           "answer)", True),
 }
 
 
@@ -546,7 +549,10 @@ class DriverNode(LifecycleNode):
             except BackendError as e:
                 self._log_events()
                 self.get_logger().error(f"read failed: {e}", throttle_duration_sec=THROTTLE_S)
+        repeated = False  # the sim's states of one instant again (its clock holds at 0
+        #                   until the drivers take part): answered, not republished
         if reading is not None and reading.clock_ns is not None:
+            repeated = reading.clock_ns == self._tick_ns
             now_ns = self._tick_ns = reading.clock_ns
         self._watchdog(now_ns, reading)
         resync = backend.take_resync() if reading is not None else None
@@ -562,7 +568,7 @@ class DriverNode(LifecycleNode):
             self.get_logger().warn(f"servos of {names} are back: trajectory cancelled, "
                                    "holding the present positions")
         self._write_setpoint(backend, now_ns)
-        if reading is not None:
+        if reading is not None and not repeated:
             self._publish_joint_states(reading, now_ns)
             self._log_events()
 

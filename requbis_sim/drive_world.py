@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from requbis_ros.core import creep
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import odometry as odo
 from requbis_ros.core import quadruped as qd
@@ -80,7 +81,7 @@ def play_quad(world, sequences, speed: float = 1.0, control_rate: float = 100.0,
         run.truth.append(quad_base(world))
         run.odom.append(odometry.pose.copy())
     t_off = run.times[-1]
-    home = qd.home_pose()
+    home = creep.home_pose()
     for seq in sequences:
         n = int(math.ceil(seq.duration / speed * world.physics_rate))
         for k in range(n + 1):

@@ -49,7 +49,11 @@ whole number of steps), ``clock_rate`` (20 Hz), ``real_time_factor`` (1.0), ``lo
 (true), ``lockstep_timeout`` (1.0 s), ``attachment_timeout`` (3.0 sim s), ``snakes``,
 ``ground_truth_rate`` (50 Hz; 0 = off), ``lateral_friction``, ``anisotropic_friction``,
 ``self_collision``, ``<snake>.spawn`` (see :mod:`requbis_sim.world`), ``record_dir``,
-``record_fps`` (5), ``record_size`` ([360, 240]), ``discovery_wait`` (1 s: at start the sim
+``record_fps`` (5), ``record_size`` ([360, 240]), ``wait_for_drivers`` (none; bringup and
+the launch file name every snake they start a driver for: the clock holds at 0, the states
+of the first instant republished every control period, until each of those drivers takes
+part, so every driver starts from the world's first state and a run does not depend on
+when the processes came up), ``discovery_wait`` (1 s: at start the sim
 looks that long for an older sim on its ROS domain, by their start times on the latched
 ``/sim/started`` (std_msgs/Float64, wall s), and refuses to run beside one, as a second
 suite there would mix both; it also stops when it discovers one later).
@@ -94,13 +98,17 @@ from std_srvs.srv import SetBool, Trigger
 from requbis_ros.core import model
 from requbis_ros.joint_state_cdr import CdrError, JointStateCodec
 from requbis_ros.nodes import as_number
-from requbis_ros.waiting import (SWITCH_INTERVAL, LatestMessage, ManualCallbackGroup,
-                                 SubscriptionWaiter, spin_in_thread)
+from requbis_ros.waiting import (
+    SWITCH_INTERVAL,
+    LatestMessage,
+    ManualCallbackGroup,
+    SubscriptionWaiter,
+    spin_in_thread,
+)
 
 from . import attachment_sim
 from .servos import AttachmentRequest, SnakeServos
-from .world import DEFAULT_LATERAL_FRICTION, DEFAULT_SNAKES, ISOTROPIC, Spawn, World, \
-    default_spawn
+from .world import DEFAULT_LATERAL_FRICTION, DEFAULT_SNAKES, ISOTROPIC, Spawn, World, default_spawn
 
 RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -110,6 +118,7 @@ LATCHED_ALL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
 MAX_LAG = 0.1  # wall s behind the pacing schedule after which it stops catching up
 DIAG_PERIOD = 1.0  # wall s between /diagnostics messages
 ATTACHED_PERIOD = 0.1  # sim s between looks at the attachment joints
+WAIT_LOG_PERIOD = 10.0  # wall s between two "waiting for the drivers" lines
 SERVICE_WAIT = 120.0  # wall s a service call waits for the loop before it gives up
 THROTTLE_S = 2.0
 
@@ -168,6 +177,14 @@ class SimNode(Node):
                                           "sim s for the rack's joint to form or go", True)
         clock_rate = declare("clock_rate", 20.0, "/clock messages per sim second", True)
         self.snakes = list(declare("snakes", list(DEFAULT_SNAKES), "URDF prefixes of the snakes"))
+        self.wait_for_drivers = list(self.declare_parameter(
+            "wait_for_drivers", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+                description="snakes whose drivers must take part before the first step "
+                            "(none: step at once)")).value or [])
+        unknown = [s for s in self.wait_for_drivers if s not in self.snakes]
+        if unknown:
+            raise ValueError(f"wait_for_drivers names {unknown}, not among the snakes "
+                             f"{self.snakes}")
         gt_rate = declare("ground_truth_rate", 50.0, "ground-truth poses per sim s; 0=off", True)
         friction = declare("lateral_friction", [DEFAULT_LATERAL_FRICTION] * model.N_LINKS,
                            "friction coefficient per link (8) or for all (1)", True)
@@ -247,6 +264,7 @@ class SimNode(Node):
 
         self._requests: queue.SimpleQueue = queue.SimpleQueue()  # (fn, done, box)
         self._pending: list = []  # (AttachmentRequest, done, box)
+        self._next_wait_log = 0.0  # wall s of the next "waiting for the drivers" line
         self._tick_ns = 0  # stamp of the states last published
         self._tick_wall = 0.0  # when they were published
         self._wall_period = 0.0  # wall s of a control period at the real-time factor
@@ -317,13 +335,22 @@ class SimNode(Node):
             self._serve_requests(now_sim)
             stamp_ns = round(world.steps * ns_per_step)
             stamp = time_msg(stamp_ns)
-            self._publish_states(stamp, stamp_ns)
+            # before the first step, until the drivers of wait_for_drivers take part, the
+            # clock holds at 0 and the first states go out again each control period (wall),
+            # not counted as ticks
+            holding = world.steps == 0 and self._drivers_missing(now_sim)
+            self._publish_states(stamp, stamp_ns, count=not holding)
             if now_sim >= next_attached:
                 self._publish_attached()
                 next_attached = now_sim + ATTACHED_PERIOD
             if self._gt_period and now_sim >= next_gt:
                 self._publish_ground_truth(stamp)
                 next_gt = max(next_gt + self._gt_period, now_sim)
+            if holding:
+                period = 1.0 / self.servo_rate
+                self._spin_bus(period, until=time.monotonic() + period)
+                next_step = time.monotonic()
+                continue
             if self.lockstep:
                 self._wait_for_answers(stamp_ns)
             for _ in range(self.steps_per_tick):
@@ -344,6 +371,18 @@ class SimNode(Node):
                 self._check_for_an_older_sim()
                 window = self._publish_diagnostics(now, window)
                 next_diag = now + DIAG_PERIOD
+
+    def _drivers_missing(self, now_sim: float) -> bool:
+        """Before the first step: are drivers of ``wait_for_drivers`` not taking part yet?
+        (Logged every WAIT_LOG_PERIOD wall s.) Each driver then starts from the world's
+        first state, so the run does not depend on when the processes came up."""
+        missing = [s for s in self.wait_for_drivers if not self.buses[s].member]
+        if missing and time.monotonic() >= self._next_wait_log:
+            self._next_wait_log = time.monotonic() + WAIT_LOG_PERIOD
+            self.get_logger().info(
+                f"waiting for the drivers of {', '.join(missing)} to take part before the "
+                "first step (wait_for_drivers); the clock holds at 0")
+        return bool(missing)
 
     def _spin_bus(self, timeout: float, until: float | None = None) -> None:
         """Take the drivers' commands: wait up to ``timeout`` s (until ``until``, wall),
@@ -419,9 +458,9 @@ class SimNode(Node):
 
         return cb
 
-    def _publish_states(self, stamp, stamp_ns: int) -> None:
+    def _publish_states(self, stamp, stamp_ns: int, count: bool = True) -> None:
         for bus in self.buses.values():
-            if bus.member:
+            if bus.member and count:
                 bus.ticks += 1
                 if not self.lockstep and self._tick_ns and bus.answered_ns < self._tick_ns:
                     bus.missed += 1

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+from requbis_ros.core import creep
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import odometry as odo
 from requbis_ros.core import quad_drive as qdr
@@ -14,11 +15,11 @@ from requbis_ros.core import quadruped as qd
 from requbis_ros.core.drive import Twist
 
 D = math.radians
-P = qd.CreepParams()
+P = creep.CreepParams()
 
 
 def test_straight_stride_is_the_creep_keyframe_for_keyframe():
-    a, _ = qd.creep_cycle(P, check=False)
+    a, _ = creep.creep_cycle(P, check=False)
     b, rep = qt.turn_cycle((P.stride, 0.0, 0.0), P, check=False, order=P.order)
     assert len(a.keyframes) == len(b.keyframes) and rep.sways == 0
     for x, y in zip(a.keyframes, b.keyframes):
@@ -39,7 +40,7 @@ def _model_odometry(seq) -> np.ndarray:
     each standing post's lowest point where it is (the post turns in place), so the
     odometry that models the posts rolling (the world's) is not the plan's."""
     o = odo.QuadOdometry(rolling=False)
-    home = qd.home_pose(P)
+    home = creep.home_pose(P)
     for t in np.arange(0.0, seq.duration + 1e-9, 0.05):
         q = {s: seq.sample(float(t), home[s], s) for s in qd.SNAKES}
         o.update(q, odo.quad_planted(*odo.seq_stance(seq, float(t), "four_feet")))
@@ -56,7 +57,7 @@ def test_stride_moves_the_base_as_asked_on_the_model(motion):
     pose = _model_odometry(seq)
     assert pose[:2] == pytest.approx(motion[:2], abs=1e-3)
     assert pose[2] == pytest.approx(motion[2], abs=D(0.1))
-    assert seq.keyframes[-1].q(qd.SNAKE_A) == pytest.approx(qd.home_pose(P)[qd.SNAKE_A])
+    assert seq.keyframes[-1].q(qd.SNAKE_A) == pytest.approx(creep.home_pose(P)[qd.SNAKE_A])
 
 
 def test_turn_in_place_sways_and_passes_the_full_check():
@@ -133,7 +134,7 @@ def test_leg_odometry_by_hand():
 def test_rolling_posts_by_hand():
     # leg fr in the home pose; turning its ankle by +0.1 rad changes the post's roll angle
     # by 0.1 rad about its axis, so a rolling post's contact moves 0.1 x 20 mm
-    q = qd.home_pose(P)
+    q = creep.home_pose(P)
     a = odo.quad_rolling(q)["fr"]
     q2 = {s: v.copy() for s, v in q.items()}
     q2[qd.SNAKE_A][qd.LEGS["fr"].ankle] += 0.1
@@ -161,7 +162,7 @@ def test_legged_driver_takes_a_new_stride_at_the_cycle_end_and_stops_there():
     at the stride's end; the leg odometry moves forward with the planned stride."""
     from requbis_ros.core.drive_agent import LeggedDriver
 
-    home = qd.home_pose(qd.CreepParams())
+    home = creep.home_pose(creep.CreepParams())
     roles = {"left": qd.SNAKE_A, "right": qd.SNAKE_B}
     start = {s: home[r] for s, r in roles.items()}
     fwd, _ = qt.turn_cycle((0.12, 0.0, 0.0), check=False)

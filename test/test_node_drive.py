@@ -22,8 +22,8 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
+from requbis_ros.core import creep, model  # noqa: E402
 from requbis_ros.core import drive as dv  # noqa: E402
-from requbis_ros.core import model  # noqa: E402
 from requbis_ros.core import quadruped as qd  # noqa: E402
 
 SNAKES = ("snake_a", "snake_b")
@@ -291,7 +291,7 @@ def test_quadruped_drive_needs_the_joined_mode_and_plans_a_checked_stride(robot)
     robot.spin_until(lambda: robot.gait["snake_a"] == robot.gait["snake_b"] == "stop", 10,
                      "the snakes stopped")
     robot.spin_for(3 * PERIOD)  # (a last hold on its way)
-    home = qd.home_pose(qd.CreepParams())
+    home = creep.home_pose(creep.CreepParams())
     robot.q = {s: home[r].copy() for s, r in zip(SNAKES, qd.SNAKES)}
     robot.modes("quadruped", "quadruped")
     robot.spin_until(lambda: robot.odom["quadruped"].count > 0, 10, "/quadruped/odom")

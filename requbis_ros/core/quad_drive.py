@@ -27,6 +27,7 @@ import functools
 import math
 from dataclasses import dataclass
 
+from . import creep
 from . import quad_turn as qt
 from . import quadruped as qd
 from .drive import Limit, Twist
@@ -60,7 +61,7 @@ def _round(m) -> tuple:
 
 
 @functools.lru_cache(maxsize=512)
-def _feasible(m: tuple, params: qd.CreepParams):
+def _feasible(m: tuple, params: creep.CreepParams):
     try:
         return qt.turn_cycle(m, params, check=False)[1]
     except qd.QuadrupedError:
@@ -70,7 +71,7 @@ def _feasible(m: tuple, params: qd.CreepParams):
 class QuadDrive:
     """Twist -> :class:`QuadPlan` for the joined quadruped (module doc)."""
 
-    def __init__(self, params: qd.CreepParams = qd.CreepParams(), iterations: int = 7):
+    def __init__(self, params: creep.CreepParams = creep.CreepParams(), iterations: int = 7):
         self.params = params
         self.iterations = iterations
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import creep
 from . import keyframes as kf
 from . import quadruped as qd
 
@@ -97,10 +98,10 @@ def _incentre(pts: np.ndarray) -> np.ndarray:
     return (la * a + lb * b + lc * c) / (la + lb + lc)
 
 
-def _cycle(p: qd.CreepParams, motion, order, sway_below: float = SWAY_BELOW,
+def _cycle(p: creep.CreepParams, motion, order, sway_below: float = SWAY_BELOW,
            sway_max: float = SWAY_MAX) -> tuple[kf.KeyframeSequence, TurnReport]:
     dx, dy, dyaw = body_motion(motion)
-    home_feet = qd._foot_starts(p)  # body frame at the stride's start = its "world"
+    home_feet = creep._foot_starts(p)  # body frame at the stride's start = its "world"
     world = {leg: f.copy() for leg, f in home_feet.items()}
     body = (0.0, 0.0, 0.0)
     q = qd.pose_from_feet(home_feet)
@@ -194,7 +195,7 @@ def orders_for(dx: float) -> tuple[tuple, tuple]:
     return (FORWARD_ORDER, BACKWARD_ORDER) if dx >= 0 else (BACKWARD_ORDER, FORWARD_ORDER)
 
 
-def turn_cycle(motion, p: qd.CreepParams = qd.CreepParams(), check: bool = True,
+def turn_cycle(motion, p: creep.CreepParams = creep.CreepParams(), check: bool = True,
                order=None) -> tuple[kf.KeyframeSequence, TurnReport]:
     """One stride moving the body by ``motion`` = (dx, dy, dyaw) (module doc), from
     :func:`quadruped.home_pose` back to it; ``order`` forces the legs' order, else the
@@ -210,7 +211,7 @@ def turn_cycle(motion, p: qd.CreepParams = qd.CreepParams(), check: bool = True,
     else:
         cands = []
         for o in orders_for(motion[0]):
-            cands += [o, qd.mirrored(replace(p, order=o)).order]
+            cands += [o, creep.mirrored(replace(p, order=o)).order]
     best, why = None, ""
     for o in cands:
         try:
@@ -226,13 +227,13 @@ def turn_cycle(motion, p: qd.CreepParams = qd.CreepParams(), check: bool = True,
             f"{motion[1] * 1000:.0f} mm, dyaw {math.degrees(motion[2]):.1f} deg): {why}")
     seq, rep = best
     if check:
-        rep.check = qd.check_sequence(seq, start=qd.home_pose(p), start_stance="four_feet",
+        rep.check = qd.check_sequence(seq, start=creep.home_pose(p), start_stance="four_feet",
                                       min_margin=min(p.min_margin, 0.0) + 1e-9)
     return seq, rep
 
 
 @functools.lru_cache(maxsize=64)
-def checked_cycle(motion: tuple, p: qd.CreepParams = qd.CreepParams()
+def checked_cycle(motion: tuple, p: creep.CreepParams = creep.CreepParams()
                   ) -> tuple[kf.KeyframeSequence, TurnReport]:
     """:func:`turn_cycle` with the full check, cached by (motion, params): what a gait
     node plays (the quadruped drive quantizes its strides so that the cache is hit)."""
