@@ -168,3 +168,15 @@ class Client:
 
 def _ignore(msg) -> None:
     """A subscription's callback where LatestMessage takes the messages (rclpy wants one)."""
+
+
+def stop_bringup(proc: subprocess.Popen) -> int:
+    """SIGINT to a bringup's process group (SIGKILL after 20 s); its exit status."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            return proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            return proc.wait()
+    return proc.returncode

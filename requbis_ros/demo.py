@@ -30,10 +30,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import pathlib
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -44,23 +42,18 @@ import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_msgs.msg import ModeState, Stability
 from requbis_msgs.srv import SetGait, SetMode
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
+from requbis_ros.bench_stack import stop_bringup
 from requbis_ros.core import model
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
+from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
 
 STALL = 30.0  # wall s without sim time moving: the sim is gone
 WALL_PER_SIM = 20.0  # wall s per sim s a step may take at most (a real-time factor of 0.05)
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
-LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
-
-
 @dataclass(frozen=True)
 class Step:
     name: str  # progress label
@@ -175,17 +168,6 @@ def start_bringup(rtf: float | None, frames: pathlib.Path, fps: float,
     if bag_dir is not None:
         cmd += ["--record", str(bag_dir)]
     return subprocess.Popen(cmd, start_new_session=True)
-
-
-def stop_bringup(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            return proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            return proc.wait()
-    return proc.returncode
 
 
 def play(node: MissionClient, step: Step, proc) -> dict:

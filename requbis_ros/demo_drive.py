@@ -43,13 +43,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from requbis_ros.bench_stack import stop_bringup
 from requbis_ros.core import biped_drive as bdv
 from requbis_ros.core import drive as dv
 from requbis_ros.core import model, tf_frames
 from requbis_ros.core import odometry as odo
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.demo import LATCHED, LATEST, stop_bringup
-from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
+from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
 
 STALL = 60.0  # wall s without sim time moving: the sim is gone
 A, B = SNAKES
