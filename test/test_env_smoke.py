@@ -40,7 +40,8 @@ def test_child_process_imports_rclpy():
 
 
 @pytest.mark.parametrize('srv, request_fields, response_fields', [
-    ('SetGait', {'snake': 'string', 'gait': 'string', 'speed': 'double'},
+    ('SetGait', {'snake': 'string', 'gait': 'string', 'speed': 'double',
+                 'start': 'builtin_interfaces/Time'},
      {'success': 'boolean', 'message': 'string'}),
     ('SetMode', {'mode': 'string', 'snakes': 'sequence<string>'},
      {'accepted': 'boolean', 'message': 'string'}),

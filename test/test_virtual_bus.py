@@ -4,10 +4,11 @@ The client is dynamixel-sdk 4.1.0 itself (PortHandler on the pty slave, Protocol
 PacketHandler), so these tests also pin down the SDK behaviour the real driver relies on:
 
 * ``LATENCY_TIMER`` is a module global of ``dynamixel_sdk.port_handler`` read by
-  ``PortHandler.setPacketTimeout``. The tests set it to 25 (52 ms timeouts instead of
+  ``PortHandler.setPacketTimeout``. The tests set it to 100 (202 ms timeouts instead of
   34 ms): a timed-out transaction leaves its late reply to be taken as the answer to the next
-  one (a real SDK hazard), so on a loaded 2-core machine a margin matters more than speed;
-  only the ~12 deliberate timeouts pay for it.
+  one (a real SDK hazard), so on a loaded 2-core machine a margin matters more than speed
+  (at 25, 52 ms, eight tests in a row timed out in a fresh-clone run while a colcon build
+  and a quadruped's model checks shared the cores); only the ~12 deliberate timeouts pay.
 * ``GroupBulkRead`` raises TypeError with Protocol 1.0 (it passes one argument too many to
   ``bulkReadTx``): the tests use a direct ``bulkReadTx`` + ``readRx`` helper and a
   two-line subclass, ``GroupBulkReadP1``, that the driver can copy.
@@ -63,7 +64,7 @@ PORT_ERRORS = (OSError, termios.error, serial.SerialException)
 
 @pytest.fixture(autouse=True)
 def fast_sdk(monkeypatch):
-    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 25)
+    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 100)
     old = sys.getswitchinterval()
     sys.setswitchinterval(1e-4)
     yield
