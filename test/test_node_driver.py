@@ -32,6 +32,10 @@ SNAKE = "snake_a"
 NAMES = m.joint_names(SNAKE)
 LO, HI = m.joint_limits()
 START = 60.0  # s for a process to come up on a loaded 2-core machine
+# as bringup starts it: the clock holds at 0 until the driver takes part (a restarted sim's
+# clock then surely goes back, which is how the driver knows; a sim left to run free before
+# the driver's first read of it can pass the old one's time: the restart went unseen once)
+SIM_WAITS = {"wait_for_drivers": [SNAKE]}
 MOVE = 30.0  # s (wall) for a motion of about 1 s of sim time to finish
 TOL = 0.03  # rad: reached the goal
 STILL = 0.01  # rad: did not move
@@ -128,7 +132,8 @@ class System:
 
 def start_pair(logs, env, suffix: str, sim_params=None, driver_params=None):
     sim = rosproc.start_node("sim", label=f"sim{suffix}", log_dir=logs, env=env,
-                             params={"real_time_factor": 1.0, **(sim_params or {})})
+                             params={"real_time_factor": 1.0, **SIM_WAITS,
+                                     **(sim_params or {})})
     driver = rosproc.start_node(
         "driver", label=f"driver_snake_a{suffix}", log_dir=logs, env=env,
         params={"snake": SNAKE, "use_sim_time": True, "connect_timeout": START,
@@ -596,7 +601,7 @@ def test_stale_states_are_not_published_and_a_restarted_sim_is_survived(own_pair
     assert pair.driver.alive()
     since = pair.driver.log_offset()
     pair.sim = rosproc.start_node("sim", label="sim_restarted", log_dir=pair.logs,
-                                  env=pair.env, params={"real_time_factor": 1.0})
+                                  env=pair.env, params={"real_time_factor": 1.0, **SIM_WAITS})
     pair.procs = [pair.sim, pair.driver]
     pair.driver.wait_for_log("the sim restarted", START, since=since)
     pair.driver.wait_for_log("trajectory cancelled, holding the present positions", MOVE,
