@@ -238,8 +238,9 @@ def test_saturation_is_published_and_the_timeout_stops(robot):
     t_stop = robot.gait_log["snake_b"][-1][0]
     # the stop's hold: one point (it may come after /snake_b/gait: two topics, no order)
     robot.spin_until(lambda: len(robot.trajs["snake_b"].last.points) == 1, 10, "the hold")
-    status = robot.status["snake_b"].last.data
-    assert "no cmd_vel for 0.5 s" in status, status
+    # and the status saying why (a third topic: it may come after both)
+    robot.spin_until(lambda: "no cmd_vel for 0.5 s" in robot.status["snake_b"].last.data, 10,
+                     "the status: no cmd_vel for 0.5 s")
     assert t_stop - t_pub >= TIMEOUT  # not before the timeout (the node's clock: wall)
 
 
