@@ -463,7 +463,10 @@ def own_pair(system, request):
     try:
         driver.wait_for_log("holding", START)
         ros.wait_for_subscribers(pair.pub, 1, START, pair.procs)
-        pair.spin_until(lambda: pair.states.count >= 5, START, "joint states")
+        # /clock too: its subscription matches on its own (seen not to, within a motion,
+        # on a loaded machine; sim_now() needs it)
+        pair.spin_until(lambda: pair.states.count >= 5 and pair.clock.count >= 1, START,
+                        "joint states and /clock")
         yield pair
     finally:
         ros.close()
