@@ -29,6 +29,10 @@ from requbis_ros.core import quadruped as qd  # noqa: E402
 SNAKES = ("snake_a", "snake_b")
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# the node latches its status with depth 1; the test reads every one of them (a reader of
+# depth 1 keeps only the newest of two that arrive between two spins)
+STATUS_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
 TIMEOUT = 0.5
 PERIOD = 0.1
 
@@ -62,7 +66,7 @@ class Robot:
         self.gait = {s: None for s in SNAKES}
         self.status, self.limited, self.odom, self.cmd = {}, {}, {}, {}
         for a in SNAKES + ("quadruped",):
-            self.status[a] = self.ros.subscribe(f"/{a}/drive_status", String, LATCHED)
+            self.status[a] = self.ros.subscribe(f"/{a}/drive_status", String, STATUS_QOS)
             self.limited[a] = self.ros.subscribe(f"/{a}/cmd_vel_limited", Twist, LATCHED)
             self.odom[a] = self.ros.subscribe(f"/{a}/odom", Odometry)
             self.cmd[a] = n.create_publisher(Twist, f"/{a}/cmd_vel", 10)
@@ -107,6 +111,23 @@ class Robot:
 
     def send(self, agent, msg):
         self.cmd[agent].publish(msg)
+
+    def drain(self, agent) -> int:
+        """Wait until every command sent to ``agent`` so far has been handled; the status
+        count after it. A non-finite Twist is the marker: the node drops it and says so,
+        and one topic's messages are handled in order (/mode_state, another topic, is not
+        ordered with them: a command sent before a mode change may be handled after it)."""
+        n = self.status[agent].count
+        self.send(agent, twist(vx=math.nan))
+        self.status_after(agent, n, ["dropped", "linear.x = nan"])
+        return self.status[agent].count
+
+    def handled(self, agent, msg) -> list[str]:
+        """Send ``msg`` and return every status it caused (up to the drain marker)."""
+        n = self.drain(agent)
+        self.send(agent, msg)
+        m = self.drain(agent)
+        return [x.data for x in self.status[agent].since(n)][:m - n - 1]
 
     def status_after(self, agent, n, words, timeout=15.0):
         """The first drive_status after the n-th that has every one of ``words``."""
@@ -204,9 +225,8 @@ def test_refusals_say_why_once_and_change_nothing(robot):
                         ("quadruped", ["joined as a quadruped", "/quadruped/cmd_vel"])):
         robot.modes(mode, "snake")
         probe(words)
-        n = robot.status["snake_a"].count
-        robot.send("snake_a", twist(vx=0.02))  # what it would do in snake mode
-        robot.status_after("snake_a", n, words)
+        said = robot.handled("snake_a", twist(vx=0.02))  # what it would do in snake mode
+        assert len(said) == 1 and all(w in said[0] for w in words), said
     robot.modes("snake", "snake")
     probe(["cannot turn in place"])
     robot.spin_for(5 * PERIOD)  # the refused command does not start when the mode allows
