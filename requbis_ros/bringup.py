@@ -84,13 +84,16 @@ def child_env() -> dict:
     return env
 
 
-def command(spec: NodeSpec, lib: str | None, config: str | None) -> list[str]:
-    exe = os.path.join(lib, spec.executable) if lib else None
+def executable(name: str, module: str, lib: str | None) -> list[str]:
+    """The installed executable ``name`` in ``lib``, else ``python -m module``."""
+    exe = os.path.join(lib, name) if lib else None
     if exe and os.path.isfile(exe) and os.access(exe, os.X_OK):
-        cmd = [exe]
-    else:
-        cmd = [sys.executable, "-m", spec.module]
-    cmd.append("--ros-args")
+        return [exe]
+    return [sys.executable, "-m", module]
+
+
+def command(spec: NodeSpec, lib: str | None, config: str | None) -> list[str]:
+    cmd = executable(spec.executable, spec.module, lib) + ["--ros-args"]
     if spec.namespace:
         cmd += ["-r", f"__ns:=/{spec.namespace}"]
     if config and spec.params_file:

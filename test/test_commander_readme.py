@@ -1,0 +1,111 @@
+"""The commander (requbis_ros/commander.py) against a real bringup in sim, on this test
+run's ROS domain: the README's example, run as written; refusals as Result(False, the
+node's reason); a transition waited for; a stack that is gone as StackError, at once."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import re
+import signal
+from pathlib import Path
+
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+import rosproc  # noqa: E402  (test/rosproc.py)
+
+from requbis_ros import commander  # noqa: E402
+from requbis_ros.commander import Commander, Result, StackError  # noqa: E402
+from requbis_ros.core import modes as mg  # noqa: E402
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+HEADING = "## Scripting it: the commander API"
+
+
+def readme_example() -> str:
+    """The one python block of the README's commander section."""
+    text = README.read_text()
+    assert HEADING in text, f"README.md has no section {HEADING!r}"
+    section = text.split(HEADING, 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+    assert len(blocks) == 1, f"{len(blocks)} python blocks in the commander section"
+    return blocks[0]
+
+
+def domain() -> int:
+    rosproc.isolated_env()
+    return int(os.environ["ROS_DOMAIN_ID"])
+
+
+@pytest.mark.timeout(240)
+def test_the_readme_example_runs(monkeypatch):
+    code = readme_example()
+    assert 6 <= len(code.strip().splitlines()) <= 14, code
+    monkeypatch.setattr(commander, "OWN_DOMAINS", [domain()])  # this run's private domain
+    out = io.StringIO()
+    ns: dict = {}
+    with contextlib.redirect_stdout(out):
+        exec(compile(code, str(README), "exec"), ns)
+    printed = out.getvalue()
+    assert "Result(success=True" in printed, printed
+    moved = float(re.search(r"crawled (\S+) m", printed).group(1))
+    assert moved > 0.02, printed  # linear progression moves it forward
+    assert ns["robot"].suite.returncode == 0  # the with block stopped bringup cleanly
+
+
+@pytest.fixture(scope="module")
+def robot():
+    with Commander.start(real_time_factor=0, domain=domain(), name="test_commander") as r:
+        yield r
+
+
+def test_an_unknown_mode_is_refused_with_the_nodes_reason(robot):
+    r = robot.set_mode("dance")
+    with pytest.raises(mg.ModeRefused) as e:  # the core's words, which the node answers
+        mg.plan(mg.RobotState.initial(list(robot.modes())), "dance")
+    assert r == Result(False, f"refused: {e.value}")
+    assert robot.set_mode("snake") == Result(True, "already snake")
+    with pytest.raises(commander.Refused, match="dance refused: refused: unknown mode"):
+        r.check("dance")
+
+
+def test_an_unknown_gait_is_refused(robot):
+    r = robot.set_gait("snake_a", "moonwalk")
+    assert not r.success and "moonwalk" in r.reason, r
+    assert not robot.set_gait("snake_c", "linear_progression").success
+
+
+def test_a_transition_is_waited_for(robot):
+    r = robot.set_mode("biped", ["snake_a"])
+    assert r.success, r
+    assert robot.modes() == {"snake_a": "biped", "snake_b": "snake"}
+    robot.spin_until(lambda: (s := robot.stability("snake_a")) and s.stance == "both_feet",
+                     30, "snake_a's stability on both feet")
+    assert robot.set_mode("snake", ["snake_a"]).success
+    assert robot.modes()["snake_a"] == "snake"
+
+
+def test_no_stack_is_a_clear_error_not_a_hang():
+    alone = Commander(domain=int(rosproc.other_domain_env(os.environ)["ROS_DOMAIN_ID"]))
+    try:
+        alone.call_timeout = 1.0
+        with pytest.raises(StackError, match="no /set_mode server"):
+            alone.set_mode("biped")
+        with pytest.raises(TimeoutError, match="/clock"):
+            alone.wait_sim(1.0)
+    finally:
+        alone.close()
+
+
+def test_a_dead_stack_is_a_clear_error_not_a_hang(robot):
+    """(last: it ends the module's suite) a node killed: bringup exits 1, the next request
+    says so at once."""
+    pid = robot.suite.proc.pid
+    children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    assert children
+    os.kill(int(children[0]), signal.SIGKILL)
+    robot.suite.proc.wait(30)
+    with pytest.raises(StackError, match=r"the stack exited \(exit code 1\)"):
+        robot.set_mode("biped")
