@@ -67,7 +67,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from requbis_ros.bench_stack import Client, Stack, stack_env
+from requbis_ros.commander import OWN_DOMAINS, Commander, Pose, suite_env
 from requbis_ros.core import model as m
 from requbis_ros.core.urdf import SNAKES
 
@@ -105,19 +105,19 @@ def raw_rtf(seconds: float) -> float:
 
 def stack_rtf(seconds: float, lockstep: bool) -> float:
     """Sim seconds per wall second of the free-running stack, both snakes crawling."""
-    with Stack(rtf=0.0, lockstep=lockstep) as stack:
-        c = Client("bench_rtf", stack)
-        try:
-            c.wait_ready()
-            for s in SNAKES:
-                c.gait(s, "linear_progression")
-            c.wait_sim(1.0, 0.05)  # into the gait
-            sim0, wall0 = c.clock, time.monotonic()
-            c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 60, "rtf",
-                         period=0.1)
-            return (c.clock - sim0) / (time.monotonic() - wall0)
-        finally:
-            c.close()
+    with Commander.start(real_time_factor=0.0, lockstep=lockstep, quiet=True,
+                         name="bench_rtf") as c:
+        crawl(c, SNAKES)
+        c.wait_sim(1.0)  # into the gait
+        sim0, wall0 = c.sim_time(), time.monotonic()
+        c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 60, "rtf",
+                     period=0.1)
+        return (c.sim_time() - sim0) / (time.monotonic() - wall0)
+
+
+def crawl(c: Commander, snakes, gait: str = "linear_progression") -> None:
+    for s in snakes:
+        c.set_gait(s, gait).check(f"/set_gait {s} {gait}")
 
 
 def bench_rtf(seconds: float) -> dict:
@@ -141,7 +141,7 @@ def bench_rtf(seconds: float) -> dict:
 class SimCounters:
     """The sim's per-snake counters from /diagnostics ("sim: <snake> servos")."""
 
-    def __init__(self, client: Client):
+    def __init__(self, client: Commander):
         from diagnostic_msgs.msg import DiagnosticArray
 
         self.values: dict[str, dict] = {}
@@ -166,72 +166,66 @@ def bench_realtime(seconds: float, samples: int) -> dict:
     from requbis_ros.waiting import ManualCallbackGroup, SubscriptionWaiter
 
     out = {}
-    with Stack(rtf=1.0) as stack:
-        c = Client("bench_realtime", stack)
-        try:
-            counters = SimCounters(c)
-            c.wait_ready()
-            for s in SNAKES:
-                c.gait(s, "linear_progression")
-            c.wait_sim(2.0, 1.0)
-            c.spin_until(lambda: all(counters.ints(s).get("ticks") for s in SNAKES), 10.0,
-                         "the sim's counters")
-            first = {s: counters.ints(s) for s in SNAKES}
-            sim0, wall0 = c.clock, time.monotonic()
-            c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 60,
-                         "the real-time window", period=0.1)
-            sim1, wall1 = c.clock, time.monotonic()
-            t_end = time.monotonic()
-            c.spin_until(lambda: time.monotonic() - t_end > 1.5, 5.0, "the last counters",
-                         period=0.1)  # the sim publishes them every second
-            out["sim.achieved_real_time_factor"] = (sim1 - sim0) / (wall1 - wall0)
-            for s in SNAKES:
-                a, b = first[s], counters.ints(s)
-                ticks = b["ticks"] - a["ticks"]
-                bad = (b["late"] - a["late"]) + (b["missed"] - a["missed"])
-                out[f"driver.{s}.missed_tick_fraction"] = bad / ticks if ticks else math.nan
-                out[f"driver.{s}.lockstep_timeouts"] = b["timeouts"] - a["timeouts"]
-            # latency on snake_a, stopped; snake_b crawls on
-            c.gait("snake_a", "stop")
-            c.wait_sim(1.0, 1.0)
-            joint = 3
-            name = m.joint_names("snake_a")[joint]
-            pub = c.node.create_publisher(JointTrajectory, "/snake_a/joint_trajectory", 10)
-            waiter = SubscriptionWaiter(c.context)
-            got: list = []
-            waiter.add(c.node.create_subscription(
-                JointState, "/snake_a/sim/joint_command", lambda msg: got.append(
-                    (time.perf_counter(), msg.position[joint])),
-                QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
-                callback_group=ManualCallbackGroup()))
-            c.spin_until(lambda: pub.get_subscription_count() > 0, 30.0, "the driver")
-            c.spin_until(lambda: waiter.spin_once(0.05) or len(got) > 10, 30.0, "commands")
-            lat, target = [], 0.3
-            for k in range(samples + 5):
-                target = -target
-                msg = JointTrajectory(joint_names=[name])
-                msg.points = [JointTrajectoryPoint(positions=[target],
-                                                   time_from_start=Duration())]
-                got.clear()
-                t_pub = time.perf_counter()
-                pub.publish(msg)
-                deadline = t_pub + 2.0
-                while not any(abs(q - target) < 1e-9 for _, q in got):
-                    if time.perf_counter() > deadline:
-                        raise TimeoutError("no goal for the trajectory within 2 s")
-                    waiter.spin_once(0.05)
-                t_goal = next(t for t, q in got if abs(q - target) < 1e-9)
-                if k >= 5:  # the first few warm up discovery and caches
-                    lat.append((t_goal - t_pub) * 1e3)
-                t_wait = time.perf_counter() + 0.05  # the joint moves a little
-                while time.perf_counter() < t_wait:
-                    waiter.spin_once(0.01)
-            waiter.destroy()
-            out["latency.trajectory_to_motor_p50_ms"] = float(np.percentile(lat, 50))
-            out["latency.trajectory_to_motor_p99_ms"] = float(np.percentile(lat, 99))
-            out["latency.control_period_ms"] = 1e3 / 120.0
-        finally:
-            c.close()
+    with Commander.start(real_time_factor=1.0, quiet=True, name="bench_realtime") as c:
+        counters = SimCounters(c)
+        crawl(c, SNAKES)
+        c.wait_sim(2.0)
+        c.spin_until(lambda: all(counters.ints(s).get("ticks") for s in SNAKES), 10.0,
+                     "the sim's counters")
+        first = {s: counters.ints(s) for s in SNAKES}
+        sim0, wall0 = c.sim_time(), time.monotonic()
+        c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 60,
+                     "the real-time window", period=0.1)
+        sim1, wall1 = c.sim_time(), time.monotonic()
+        t_end = time.monotonic()
+        c.spin_until(lambda: time.monotonic() - t_end > 1.5, 5.0, "the last counters",
+                     period=0.1)  # the sim publishes them every second
+        out["sim.achieved_real_time_factor"] = (sim1 - sim0) / (wall1 - wall0)
+        for s in SNAKES:
+            a, b = first[s], counters.ints(s)
+            ticks = b["ticks"] - a["ticks"]
+            bad = (b["late"] - a["late"]) + (b["missed"] - a["missed"])
+            out[f"driver.{s}.missed_tick_fraction"] = bad / ticks if ticks else math.nan
+            out[f"driver.{s}.lockstep_timeouts"] = b["timeouts"] - a["timeouts"]
+        # latency on snake_a, stopped; snake_b crawls on
+        c.stop_gait("snake_a").check("/set_gait snake_a stop")
+        c.wait_sim(1.0)
+        joint = 3
+        name = m.joint_names("snake_a")[joint]
+        pub = c.node.create_publisher(JointTrajectory, "/snake_a/joint_trajectory", 10)
+        waiter = SubscriptionWaiter(c.context)
+        got: list = []
+        waiter.add(c.node.create_subscription(
+            JointState, "/snake_a/sim/joint_command", lambda msg: got.append(
+                (time.perf_counter(), msg.position[joint])),
+            QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+            callback_group=ManualCallbackGroup()))
+        c.spin_until(lambda: pub.get_subscription_count() > 0, 30.0, "the driver")
+        c.spin_until(lambda: waiter.spin_once(0.05) or len(got) > 10, 30.0, "commands")
+        lat, target = [], 0.3
+        for k in range(samples + 5):
+            target = -target
+            msg = JointTrajectory(joint_names=[name])
+            msg.points = [JointTrajectoryPoint(positions=[target],
+                                               time_from_start=Duration())]
+            got.clear()
+            t_pub = time.perf_counter()
+            pub.publish(msg)
+            deadline = t_pub + 2.0
+            while not any(abs(q - target) < 1e-9 for _, q in got):
+                if time.perf_counter() > deadline:
+                    raise TimeoutError("no goal for the trajectory within 2 s")
+                waiter.spin_once(0.05)
+            t_goal = next(t for t, q in got if abs(q - target) < 1e-9)
+            if k >= 5:  # the first few warm up discovery and caches
+                lat.append((t_goal - t_pub) * 1e3)
+            t_wait = time.perf_counter() + 0.05  # the joint moves a little
+            while time.perf_counter() < t_wait:
+                waiter.spin_once(0.01)
+        waiter.destroy()
+        out["latency.trajectory_to_motor_p50_ms"] = float(np.percentile(lat, 50))
+        out["latency.trajectory_to_motor_p99_ms"] = float(np.percentile(lat, 99))
+        out["latency.control_period_ms"] = 1e3 / 120.0
     return out
 
 
@@ -248,6 +242,8 @@ def gait_run(name: str, cycles: float, rtf: float, period: float, busy: int = 0
     started at sim time GAIT_START (``/set_gait`` with a start time) and measured on the
     sim's own ground-truth stamps from one cycle after the blend for ``cycles`` cycles;
     track: (stamp, x, y) of every ground-truth pose of that window."""
+    from geometry_msgs.msg import PoseStamped
+
     # lateral undulation needs anisotropic friction on flat ground (README, Simulation);
     # snake_b lies 3 m away: rolling and sidewinding move snake_a sideways, into snake_b at
     # its default spawn 0.3 m beside it within a cycle or two (then they measured the crash)
@@ -256,16 +252,16 @@ def gait_run(name: str, cycles: float, rtf: float, period: float, busy: int = 0
         sim_params["anisotropic_friction"] = "[0.1,1.0,1.0]"
     t0 = GAIT_START + GAIT_LEAD + period
     t1 = t0 + cycles * period
-    with busy_processes(busy), Stack(rtf=rtf, sim_params=sim_params) as stack:
-        c = Client("bench_gait", stack, track="snake_a")
-        try:
-            c.wait_ready()
-            c.gait("snake_a", name, start=GAIT_START)
-            c.spin_until(lambda: c.track and c.track[-1][0] >= t1,
-                         60 + 4 * (t1 - GAIT_START) / rtf, f"{name} cycles", period=0.05)
-        finally:
-            c.close()
-    track = np.array([(t, x, y, h) for t, x, y, h in c.track if t0 - 0.05 <= t <= t1 + 0.05])
+    poses: list[Pose] = []  # every ground-truth pose of snake_a, by its stamp
+    with busy_processes(busy), Commander.start(real_time_factor=rtf, sim_params=sim_params,
+                                               quiet=True, name="bench_gait") as c:
+        c.node.create_subscription(PoseStamped, "/snake_a/ground_truth",
+                                   lambda msg: poses.append(Pose.of(msg)), 100)
+        c.set_gait("snake_a", name, start=GAIT_START).check(f"/set_gait snake_a {name}")
+        c.spin_until(lambda: poses and poses[-1].stamp >= t1,
+                     60 + 4 * (t1 - GAIT_START) / rtf, f"{name} cycles", period=0.05)
+    track = np.array([(p.stamp, *p.position[:2], p.yaw) for p in poses
+                      if t0 - 0.05 <= p.stamp <= t1 + 0.05])
     at = [np.interp(t, track[:, 0], track[:, k]) for t in (t0, t1) for k in (1, 2)]
     dist = float(np.hypot(at[2] - at[0], at[3] - at[1]))
     inside = track[(track[:, 0] >= t0) & (track[:, 0] <= t1)]
@@ -327,38 +323,31 @@ def bus_stream_run(seconds: float, tmp: str) -> dict[str, list[int]]:
             buses.append(proc)
         args = ("--real", *[a for s in SNAKES for a in ("--port", f"{s}:={links[s]}")],
                 "--driver-param", "latency_timer:=1.0")
-        with Stack(rtf=None, args=args) as stack:
-            c = Client("bench_busstream", stack)
-            try:
-                c.spin_until(lambda: c.set_gait.service_is_ready(), 90.0, "the gait node")
-                counts = {s: [] for s in SNAKES}
-                waiter = SubscriptionWaiter(c.context)
-                for s in SNAKES:
-                    waiter.add(c.node.create_subscription(
-                        JointState, f"/{s}/joint_states",
-                        lambda msg, s=s: counts[s].append(time.monotonic()), 10,
-                        callback_group=ManualCallbackGroup()))
-                t_ready = time.monotonic()
-                while time.monotonic() - t_ready < 30 and not all(counts.values()):
-                    waiter.spin_once(0.1)
-                for s in SNAKES:
-                    c.gait(s, "linear_progression")
-                t0 = time.monotonic() + 1.0  # from a second after the start
-                for s in SNAKES:
-                    counts[s].clear()
-                while time.monotonic() < t0 + seconds:
-                    if not stack.alive():
-                        raise RuntimeError("the real-robot stack died")
-                    waiter.spin_once(0.1)
-                waiter.destroy()
-                per_s = {}
-                for s in SNAKES:
-                    t = np.array(counts[s])
-                    per_s[s] = [int(np.sum((t >= t0 + k) & (t < t0 + k + 1)))
-                                for k in range(int(seconds))]
-                return per_s
-            finally:
-                c.close()
+        with Commander.start(args=args, quiet=True, name="bench_busstream") as c:
+            counts = {s: [] for s in SNAKES}
+            waiter = SubscriptionWaiter(c.context)
+            for s in SNAKES:
+                waiter.add(c.node.create_subscription(
+                    JointState, f"/{s}/joint_states",
+                    lambda msg, s=s: counts[s].append(time.monotonic()), 10,
+                    callback_group=ManualCallbackGroup()))
+            t_ready = time.monotonic()
+            while time.monotonic() - t_ready < 30 and not all(counts.values()):
+                waiter.spin_once(0.1)
+            crawl(c, SNAKES)
+            t0 = time.monotonic() + 1.0  # from a second after the start
+            for s in SNAKES:
+                counts[s].clear()
+            while time.monotonic() < t0 + seconds:
+                c.check_alive("the joint states")
+                waiter.spin_once(0.1)
+            waiter.destroy()
+            per_s = {}
+            for s in SNAKES:
+                t = np.array(counts[s])
+                per_s[s] = [int(np.sum((t >= t0 + k) & (t < t0 + k + 1)))
+                            for k in range(int(seconds))]
+            return per_s
     finally:
         for bus in buses:
             stop_bus(bus)
@@ -393,7 +382,7 @@ def bench_bus_figures(seconds: float) -> dict:
     out = bench_bus(seconds)
     run = subprocess.run([sys.executable, "-m", "requbis_ros.bench_bus", str(seconds),
                           "--fifo", "10", "--no-naive"], capture_output=True, text=True,
-                         env=stack_env(int(os.environ.get("ROS_DOMAIN_ID", "0"))),
+                         env=suite_env(int(os.environ.get("ROS_DOMAIN_ID", "0"))),
                          timeout=60 + 4 * seconds)
     if run.returncode == 0:
         out.update(json.loads(run.stdout))
@@ -429,8 +418,8 @@ def bench_drive_stack_figures() -> dict:
     minutes): ``odom.<mode>.stack_error_pct`` and the path driven."""
     from requbis_ros import demo_drive
 
-    os.environ.update(stack_env(random.randint(210, 230)))  # a domain of its own
-    s = demo_drive.run(pathlib.Path("build/bench/drive"), None)
+    s = demo_drive.run(pathlib.Path("build/bench/drive"), None,
+                       domain=random.choice(OWN_DOMAINS))  # a domain of its own
     out = {}
     for mode, fig in s["modes"].items():
         if fig.get("error_pct") is not None:

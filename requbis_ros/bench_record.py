@@ -27,13 +27,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 
+from requbis_ros.commander import Commander, stop_group
 from requbis_ros.core.urdf import SNAKES
 
 GAIT = "linear_progression"
@@ -43,17 +43,6 @@ def _cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _stop(proc: subprocess.Popen, timeout: float = 30.0) -> int:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            return proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            return proc.wait()
-    return proc.returncode
 
 
 def _recorder_command(directory: str) -> list[str]:
@@ -87,63 +76,56 @@ def _lost(path: str, single: set[str]) -> tuple[int, int, int]:
 
 def bench_record(seconds: float = 8.0, pairs: int = 6) -> dict:
     """The figures of the module doc, from ``pairs`` x (without, with) segments."""
-    from requbis_ros.bench_stack import Client, Stack
-
     load = os.getloadavg()[0]
     work = tempfile.mkdtemp(prefix="requbis-bench-record-")
-    stack = Stack(rtf=0.0)  # on a ROS domain of its own
-    c = None
     rtf = {"off": [0.0, 0.0], "on": [0.0, 0.0]}  # sim s, wall s
     segments = []  # real-time factor of each segment, in order
     sent = kept = checked = total = 0
     bag_bytes, rec_wall, rec_sim, cpu = 0, 0.0, 0.0, 0.0
     try:
-        c = Client("bench_record", stack)
-        c.wait_ready(120.0)
-        for s in SNAKES:
-            c.gait(s, GAIT)
-        t_gait = c.clock
-        c.spin_until(lambda: c.clock >= t_gait + 3.0, 120, "the gaits to run")
-        for k in range(2 * pairs + 1):
-            side = "on" if k % 2 else "off"
-            rec = None
-            if side == "on":
-                directory = os.path.join(work, f"bag{k}")
-                rec = subprocess.Popen(_recorder_command(directory), start_new_session=True,
-                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                       env=stack.env)
-                # measured once it has subscribed to the stack's topics
-                want = {f"/{s}/{t}" for s in SNAKES
-                        for t in ("joint_states", "sim/joint_states", "sim/joint_command",
-                                  "ground_truth")}
-                c.spin_until(lambda: want <= _subscribed(c.node), 60,
-                             "the recorder's subscriptions")
-                cpu0 = _cpu_seconds(rec.pid)
-            sim0, wall0 = c.clock, time.monotonic()
-            c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 60, side)
-            d_sim, d_wall = c.clock - sim0, time.monotonic() - wall0
-            rtf[side][0] += d_sim
-            rtf[side][1] += d_wall
-            segments.append(d_sim / d_wall)
-            print(f"  {side:>3}: real-time factor {d_sim / d_wall:.3f} "
-                  f"(load {os.getloadavg()[0]:.1f})", flush=True)
-            if rec is not None:
-                cpu += _cpu_seconds(rec.pid) - cpu0
-                single = {name for name, _ in c.node.get_topic_names_and_types()
-                          if c.node.count_publishers(name) == 1}
-                if _stop(rec) != 0:
-                    raise RuntimeError("the recorder did not stop cleanly")
-                path = os.path.join(directory, "run.mcap")
-                bag_bytes += os.path.getsize(path)
-                rec_wall += d_wall
-                rec_sim += d_sim
-                s_, k_, t_ = _lost(path, single)
-                sent, kept, total = sent + s_, kept + k_, total + t_
-                checked += k_
+        with Commander.start(real_time_factor=0.0, quiet=True,  # on a ROS domain of its own
+                             name="bench_record") as c:
+            for s in SNAKES:
+                c.set_gait(s, GAIT).check(f"/set_gait {s} {GAIT}")
+            t_gait = c.sim_time()
+            c.spin_until(lambda: c.sim_time() >= t_gait + 3.0, 120, "the gaits to run")
+            for k in range(2 * pairs + 1):
+                side = "on" if k % 2 else "off"
+                rec = None
+                if side == "on":
+                    directory = os.path.join(work, f"bag{k}")
+                    rec = subprocess.Popen(_recorder_command(directory), start_new_session=True,
+                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                           env=c.suite.env)
+                    # measured once it has subscribed to the stack's topics
+                    want = {f"/{s}/{t}" for s in SNAKES
+                            for t in ("joint_states", "sim/joint_states", "sim/joint_command",
+                                      "ground_truth")}
+                    c.spin_until(lambda: want <= _subscribed(c.node), 60,
+                                 "the recorder's subscriptions")
+                    cpu0 = _cpu_seconds(rec.pid)
+                sim0, wall0 = c.sim_time(), time.monotonic()
+                c.spin_until(lambda: time.monotonic() - wall0 >= seconds, seconds + 60, side)
+                d_sim, d_wall = c.sim_time() - sim0, time.monotonic() - wall0
+                rtf[side][0] += d_sim
+                rtf[side][1] += d_wall
+                segments.append(d_sim / d_wall)
+                print(f"  {side:>3}: real-time factor {d_sim / d_wall:.3f} "
+                      f"(load {os.getloadavg()[0]:.1f})", flush=True)
+                if rec is not None:
+                    cpu += _cpu_seconds(rec.pid) - cpu0
+                    single = {name for name, _ in c.node.get_topic_names_and_types()
+                              if c.node.count_publishers(name) == 1}
+                    if stop_group(rec) != 0:
+                        raise RuntimeError("the recorder did not stop cleanly")
+                    path = os.path.join(directory, "run.mcap")
+                    bag_bytes += os.path.getsize(path)
+                    rec_wall += d_wall
+                    rec_sim += d_sim
+                    s_, k_, t_ = _lost(path, single)
+                    sent, kept, total = sent + s_, kept + k_, total + t_
+                    checked += k_
     finally:
-        if c is not None:
-            c.close()
-        stack.close()
         shutil.rmtree(work, ignore_errors=True)
     on = rtf["on"][0] / rtf["on"][1]
     ratios = [segments[k] / (0.5 * (segments[k - 1] + segments[k + 1]))

@@ -30,30 +30,23 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import pathlib
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
-import rclpy
-from geometry_msgs.msg import PoseStamped
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from requbis_msgs.msg import ModeState, Stability
-from requbis_msgs.srv import SetGait, SetMode
-from sensor_msgs.msg import JointState
-from std_srvs.srv import Trigger
+from requbis_msgs.msg import Stability
 
-from requbis_ros.bench_stack import stop_bringup
+from requbis_ros.commander import WALL_PER_SIM, Commander
 from requbis_ros.core import model
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
 
 STALL = 30.0  # wall s without sim time moving: the sim is gone
-WALL_PER_SIM = 20.0  # wall s per sim s a step may take at most (a real-time factor of 0.05)
+
+
 @dataclass(frozen=True)
 class Step:
     name: str  # progress label
@@ -75,143 +68,76 @@ MISSION = (
 )
 
 
-class MissionClient(Node):
-    """Commands the mission and records everything it needs; all time is sim time."""
+class Records:
+    """What the mission records, all on sim time: each snake's joint states (taken at each
+    turn of the commander's waits, 50 Hz, not at each message: an executor wake-up per
+    joint state, 240 a sim second, would cost this client a core) and every stability
+    margin."""
 
     def __init__(self):
-        super().__init__("demo", parameter_overrides=[Parameter("use_sim_time", value=True)])
-        self.poses: dict[str, np.ndarray] = {}
+        self.robot: Commander | None = None
         self.joints: dict[str, list] = {s: [] for s in SNAKES}  # (t, q)
         self.margins: dict[str, list] = {s: [] for s in (*SNAKES, "quadruped")}  # (t, m)
-        self.mode: ModeState | None = None
-        # taken at each turn of spin_until (50 Hz), not at each message: an executor
-        # wake-up per joint state (240 a sim second) would cost this client a core
-        manual = ManualCallbackGroup()
-        self._latest = [LatestMessage(self.create_subscription(
-            t, f"/{s}/{topic}", cb(s), LATEST, callback_group=manual))
-            for s in SNAKES for t, topic, cb in ((PoseStamped, "ground_truth", self._pose_cb),
-                                                  (JointState, "joint_states", self._joints_cb))]
-        for s in self.margins:
-            self.create_subscription(Stability, f"/{s}/stability", self._margin_cb(s), 10)
-        self.create_subscription(ModeState, "/mode_state", self._mode_cb, LATCHED)
-        self.set_gait = self.create_client(SetGait, "/set_gait")
-        self.set_mode = self.create_client(SetMode, "/set_mode")
-        self.align = self.create_client(Trigger, "/sim/align_snakes")
 
-    def now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
-
-    def _pose_cb(self, snake):
-        def cb(msg: PoseStamped):
-            p = msg.pose.position
-            self.poses[snake] = np.array([p.x, p.y, p.z])
-        return cb
-
-    def _joints_cb(self, snake):
-        names = model.joint_names(snake)
-
-        def cb(msg: JointState):
-            pos = dict(zip(msg.name, msg.position))
-            t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-            history = self.joints[snake]
-            if all(n in pos for n in names) and (not history or t > history[-1][0]):
-                history.append((t, [pos[n] for n in names]))
-        return cb
+    def attach(self, robot: Commander) -> None:
+        self.robot = robot
+        for key in self.margins:
+            robot.node.create_subscription(Stability, f"/{key}/stability",
+                                           self._margin_cb(key), 10)
 
     def _margin_cb(self, key):
         def cb(msg: Stability):
             if math.isfinite(msg.margin):
-                self.margins[key].append((self.now(), msg.margin, msg.stance))
+                self.margins[key].append((self.robot.sim_time(), msg.margin, msg.stance))
         return cb
 
-    def _mode_cb(self, msg: ModeState):
-        self.mode = msg
+    def take(self) -> None:
+        for s in SNAKES:
+            j = self.robot.joint_states(s)
+            names = model.joint_names(s)
+            history = self.joints[s]
+            if j is not None and all(n in j.positions for n in names) and (
+                    not history or j.stamp > history[-1][0]):
+                history.append((j.stamp, [j.positions[n] for n in names]))
 
-    def _take(self) -> bool:
-        """Take the newest ground truth and joint states (their callbacks record them)."""
-        for latest in self._latest:
-            latest.take()
-        return False
-
-    def modes(self) -> dict:
-        return dict(zip(self.mode.snakes, self.mode.modes)) if self.mode else {}
-
-    def spin_until(self, cond, timeout: float, what: str, proc=None) -> None:
-        """Spin until ``cond()``; fail after ``timeout`` wall s, or sooner if sim time
-        stands still for STALL s (a slow machine only makes it take longer)."""
-        deadline = time.monotonic() + timeout
-        last_sim, last_move = self.now(), time.monotonic()
-        while not self._take() and not cond():
-            if proc is not None and proc.poll() is not None:
-                raise RuntimeError(f"bringup exited with code {proc.returncode}")
-            now = time.monotonic()
-            if self.now() != last_sim:
-                last_sim, last_move = self.now(), now
-            elif now - last_move > STALL:
-                raise TimeoutError(f"sim time stood still for {STALL:.0f} s waiting for {what}")
-            if now > deadline:
-                raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
-            rclpy.spin_once(self, timeout_sec=0.02)
-
-    def call(self, client, req, what: str):
-        fut = client.call_async(req)
-        self.spin_until(fut.done, 30.0, what)
-        return fut.result()
+    def wait(self, cond, timeout: float, what: str) -> None:
+        """Wait for ``cond()``, recording; fails after ``timeout`` wall s, or sooner if sim
+        time stands still for STALL s (a slow machine only makes it take longer)."""
+        self.robot.spin_until(cond, timeout, what, every=self.take, stall=STALL)
 
 
-def start_bringup(rtf: float | None, frames: pathlib.Path, fps: float,
-                  bag_dir: pathlib.Path | None = None) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "requbis_ros.bringup", "--sim-param", f"record_dir:={frames}",
-           "--sim-param", f"record_fps:={fps}"]
-    if rtf is not None:
-        cmd += ["--real-time-factor", str(rtf)]
-    if bag_dir is not None:
-        cmd += ["--record", str(bag_dir)]
-    return subprocess.Popen(cmd, start_new_session=True)
-
-
-def play(node: MissionClient, step: Step, proc) -> dict:
+def play(rec: Records, step: Step) -> dict:
     """Run one step; return its metrics (raises RuntimeError / TimeoutError on failure)."""
-    t0 = node.now()
-    start = {s: node.poses[s].copy() for s in SNAKES}
+    robot = rec.robot
+    t0 = robot.sim_time()
+    start = {s: robot.ground_truth(s).position for s in SNAKES}
     out: dict = {"step": step.name, "start_s": round(t0, 2)}
+
+    def faulted() -> bool:
+        return any(m == "fault" for m in robot.modes().values())
+
     if step.kind == "gait":
         for s in step.snakes:
-            r = node.call(node.set_gait, SetGait.Request(snake=s, gait=step.arg, speed=1.0),
-                          f"/set_gait {s} {step.arg}")
-            if not r.success:
-                raise RuntimeError(f"/set_gait {s} {step.arg} refused: {r.message}")
-        node.spin_until(lambda: node.now() - t0 >= step.seconds or any(
-            m == "fault" for m in node.modes().values()),
-            step.seconds * WALL_PER_SIM + 60, f"{step.arg} for {step.seconds:.0f} s", proc)
+            robot.set_gait(s, step.arg).check(f"/set_gait {s} {step.arg}")
+        rec.wait(lambda: robot.sim_time() - t0 >= step.seconds or faulted(),
+                 step.seconds * WALL_PER_SIM + 60, f"{step.arg} for {step.seconds:.0f} s")
         for s in step.snakes:
-            node.call(node.set_gait, SetGait.Request(snake=s, gait="stop", speed=1.0),
-                      f"/set_gait {s} stop")
-        if any(m == "fault" for m in node.modes().values()):
-            raise RuntimeError(f"fault during {step.arg}: {node.mode.last_result}")
+            robot.stop_gait(s)
+        if faulted():
+            raise RuntimeError(f"fault during {step.arg}: {robot.mode_state().last_result}")
     elif step.kind == "mode":
-        before = node.mode.last_result if node.mode else ""
-        r = node.call(node.set_mode, SetMode.Request(mode=step.arg, snakes=[]),
-                      f"/set_mode {step.arg}")
-        if not r.accepted:
-            raise RuntimeError(f"/set_mode {step.arg} refused: {r.message}")
-        if not r.message.startswith("already"):  # a transition runs: wait for its result
-            node.spin_until(lambda: node.mode is not None and not node.mode.transition
-                            and node.mode.last_result != before,
-                            60 * WALL_PER_SIM + 60, f"mode {step.arg}", proc)
-        if set(node.modes().values()) != {step.arg}:
-            raise RuntimeError(f"/set_mode {step.arg}: {node.mode.last_result}")
-        out["result"] = node.mode.last_result
-    elif step.kind == "align":
-        r = node.call(node.align, Trigger.Request(), "/sim/align_snakes")
+        r = robot.set_mode(step.arg)
         if not r.success:
-            raise RuntimeError(f"/sim/align_snakes: {r.message}")
-        node.spin_until(lambda: node.now() - t0 > 1.0, 60, "the snakes to settle", proc)
-    out["sim_s"] = round(node.now() - t0, 2)
+            raise RuntimeError(f"/set_mode {step.arg}: {r.reason}")
+        out["result"] = robot.mode_state().last_result
+    elif step.kind == "align":
+        robot.align_snakes().check("/sim/align_snakes")
+        rec.wait(lambda: robot.sim_time() - t0 > 1.0, 60, "the snakes to settle")
+    out["sim_s"] = round(robot.sim_time() - t0, 2)
     for s in SNAKES:
-        d = node.poses[s] - start[s]
+        d = robot.ground_truth(s).position - start[s]
         out[f"{s}_moved_m"] = round(float(math.hypot(d[0], d[1])), 3)
-    lows = [m for key in node.margins for (t, m, _) in node.margins[key] if t >= t0]
+    lows = [m for key in rec.margins for (t, m, _) in rec.margins[key] if t >= t0]
     if lows:
         out["min_margin_mm"] = round(1000 * min(lows), 1)
     return out
@@ -224,19 +150,20 @@ def run(out: pathlib.Path, fps: float, rtf: float, mission=MISSION) -> dict:
     for old in ("run.mcap", "metadata.yaml"):  # the bag of the last run
         (out / old).unlink(missing_ok=True)
     wall0 = time.monotonic()
-    proc = start_bringup(rtf, frames.resolve(), fps, bag_dir=out.resolve())
-    rclpy.init()
-    node = MissionClient()
+    rec = Records()
     summary: dict = {"real_time_factor": 1.0 if rtf is None else rtf, "steps": [], "ok": False}
-    try:
-        node.spin_until(lambda: all(s in node.poses for s in SNAKES) and node.mode is not None
-                        and node.set_gait.service_is_ready()
-                        and node.set_mode.service_is_ready(), 90.0, "the suite", proc)
+    robot = None
+    try:  # on this shell's ROS domain, to be watched from another
+        robot = Commander.start(
+            domain=int(os.environ.get("ROS_DOMAIN_ID", "0")), name="demo",
+            real_time_factor=rtf, record=out.resolve(),
+            sim_params={"record_dir": frames.resolve(), "record_fps": fps})
+        rec.attach(robot)
         for i, step in enumerate(mission, 1):
             print(f"[demo] step {i}/{len(mission)}: {step.name} ...", flush=True)
             wall = time.monotonic()
             try:
-                m = play(node, step, proc)
+                m = play(rec, step)
             except (RuntimeError, TimeoutError) as e:
                 summary["steps"].append({"step": step.name, "failed": str(e)})
                 summary["failure"] = f"step {i} ({step.name}): {e}"
@@ -249,13 +176,13 @@ def run(out: pathlib.Path, fps: float, rtf: float, mission=MISSION) -> dict:
         summary["ok"] = True
         # the whole run: from starting bringup to the end of the mission, on both clocks
         summary["wall_s"] = round(time.monotonic() - wall0, 1)
-        summary["sim_s"] = round(node.now(), 1)
+        summary["sim_s"] = round(robot.sim_time(), 1)
         summary["wall_per_sim"] = round(summary["wall_s"] / summary["sim_s"], 3)
     finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-        code = stop_bringup(proc)
-        write_outputs(out, frames, fps, node, summary, mission)
+        if robot is not None:
+            robot.close()
+        write_outputs(out, frames, fps, rec, summary, mission)
+    code = robot.suite.returncode
     if code not in (0, None):
         raise RuntimeError(f"bringup exited with code {code}")
     return summary
@@ -266,14 +193,14 @@ def _spans(summary: dict) -> list[tuple[str, float, float]]:
     return [(s["step"], s["start_s"], s["start_s"] + s.get("sim_s", 0.0)) for s in steps]
 
 
-def write_outputs(out: pathlib.Path, frames: pathlib.Path, fps: float, node: MissionClient,
+def write_outputs(out: pathlib.Path, frames: pathlib.Path, fps: float, rec: Records,
                   summary: dict, mission) -> None:
     try:
         n = write_gif(out / "demo.gif", frames, fps)
         summary["gif"] = {"path": str(out / "demo.gif"), "frames": n}
     except RuntimeError as e:
         summary["gif"] = {"error": str(e)}
-    summary["plots"] = write_plots(out, node, _spans(summary))
+    summary["plots"] = write_plots(out, rec, _spans(summary))
     summary["bag"] = bag_summary(out)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "summary.md").write_text(markdown(summary))
@@ -318,7 +245,7 @@ def markdown(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_plots(out: pathlib.Path, node: MissionClient, spans) -> list[str]:
+def write_plots(out: pathlib.Path, rec: Records, spans) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -328,10 +255,10 @@ def write_plots(out: pathlib.Path, node: MissionClient, spans) -> list[str]:
     by_name = {name: (a, b) for name, a, b in spans}
 
     def joint_plot(fname, title, span, joints, labels):
-        if span is None or not node.joints[SNAKES[0]]:
+        if span is None or not rec.joints[SNAKES[0]]:
             return
-        t = np.array([x[0] for x in node.joints[SNAKES[0]]])
-        q = np.degrees(np.array([x[1] for x in node.joints[SNAKES[0]]]))
+        t = np.array([x[0] for x in rec.joints[SNAKES[0]]])
+        q = np.degrees(np.array([x[1] for x in rec.joints[SNAKES[0]]]))
         sel = (t >= span[0]) & (t <= span[1])
         if sel.sum() < 2:
             return
@@ -354,9 +281,9 @@ def write_plots(out: pathlib.Path, node: MissionClient, spans) -> list[str]:
     joint_plot("biped_leg.png", "Biped walking: the joints of one leg (snake_a)",
                by_name.get("walk as two bipeds"), (0, 1, 2, 3),
                ("ankle (joint_0)", "knee (joint_1)", "hip yaw (joint_2)", "centre (joint_3)"))
-    if any(node.margins.values()):
+    if any(rec.margins.values()):
         fig, ax = plt.subplots(figsize=(10, 3.5))
-        for key, vals in node.margins.items():
+        for key, vals in rec.margins.items():
             if vals:
                 ax.plot([v[0] for v in vals], [1000 * v[1] for v in vals], label=key, lw=1)
         for i, (name, a, b) in enumerate(spans):

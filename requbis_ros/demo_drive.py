@@ -26,32 +26,20 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import pathlib
-import subprocess
 import sys
 import time
 
 import numpy as np
-import rclpy
-from geometry_msgs.msg import PoseStamped, Twist
-from nav_msgs.msg import Odometry
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from requbis_msgs.msg import ModeState
-from requbis_msgs.srv import SetMode
-from sensor_msgs.msg import JointState
-from std_msgs.msg import String
-from std_srvs.srv import Trigger
 
-from requbis_ros.bench_stack import stop_bringup
+from requbis_ros.commander import STALL, Commander
 from requbis_ros.core import biped_drive as bdv
 from requbis_ros.core import drive as dv
 from requbis_ros.core import model, tf_frames
 from requbis_ros.core import odometry as odo
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
 
-STALL = 60.0  # wall s without sim time moving: the sim is gone
 A, B = SNAKES
 
 
@@ -71,121 +59,44 @@ def gt_base(kind: str, q, p, r, q_b=None, p_b=None, r_b=None) -> np.ndarray:
     return odo.biped_base(*feet)
 
 
-class DriveClient(Node):
-    def __init__(self):
-        super().__init__("drive_demo", parameter_overrides=[Parameter("use_sim_time", value=True)])
-        self.gt: dict[str, tuple] = {}
-        self.q: dict[str, np.ndarray] = {}
-        self.odom: dict[str, np.ndarray] = {}
-        self.status: dict[str, str] = {}
-        self.mode: ModeState | None = None
-        manual = ManualCallbackGroup()
-        self._latest = []
-        for s in SNAKES:
-            self._latest.append(LatestMessage(self.create_subscription(
-                PoseStamped, f"/{s}/ground_truth", self._gt_cb(s), LATEST,
-                callback_group=manual)))
-            self._latest.append(LatestMessage(self.create_subscription(
-                JointState, f"/{s}/joint_states", self._js_cb(s), LATEST,
-                callback_group=manual)))
-        self.cmd = {}
-        for agent in (*SNAKES, "quadruped"):
-            self.create_subscription(Odometry, f"/{agent}/odom", self._odom_cb(agent), 10)
-            self.create_subscription(String, f"/{agent}/drive_status", self._status_cb(agent),
-                                     LATCHED)
-            self.cmd[agent] = self.create_publisher(Twist, f"/{agent}/cmd_vel", 10)
-        self.create_subscription(ModeState, "/mode_state", self._mode_cb, LATCHED)
-        self.set_mode = self.create_client(SetMode, "/set_mode")
-        self.align = self.create_client(Trigger, "/sim/align_snakes")
+def joints(robot: Commander, snake: str) -> np.ndarray | None:
+    """The snake's joint angles in the model's order, or None."""
+    j = robot.joint_states(snake)
+    names = model.joint_names(snake)
+    if j is None or not all(n in j.positions for n in names):
+        return None
+    return np.array([j.positions[n] for n in names])
 
-    def now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
 
-    def _gt_cb(self, s):
-        def cb(m: PoseStamped):
-            p, o = m.pose.position, m.pose.orientation
-            self.gt[s] = ((p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
-        return cb
-
-    def _js_cb(self, s):
-        names = model.joint_names(s)
-
-        def cb(m: JointState):
-            pos = dict(zip(m.name, m.position))
-            if all(n in pos for n in names):
-                self.q[s] = np.array([pos[n] for n in names])
-        return cb
-
-    def _odom_cb(self, agent):
-        def cb(m: Odometry):
-            o = m.pose.pose.orientation
-            self.odom[agent] = np.array([m.pose.pose.position.x, m.pose.pose.position.y,
-                                         2 * math.atan2(o.z, o.w)])
-        return cb
-
-    def _status_cb(self, agent):
-        def cb(m: String):
-            self.status[agent] = m.data
-        return cb
-
-    def _mode_cb(self, m):
-        self.mode = m
-
-    def modes(self) -> dict:
-        return dict(zip(self.mode.snakes, self.mode.modes)) if self.mode else {}
-
-    def spin_until(self, cond, timeout: float, what: str, proc=None, every=None) -> None:
-        deadline = time.monotonic() + timeout
-        last_sim, last_move = self.now(), time.monotonic()
-        while True:
-            for latest in self._latest:
-                latest.take()
-            if every is not None:
-                every()
-            if cond():
-                return
-            if proc is not None and proc.poll() is not None:
-                raise RuntimeError(f"bringup exited with code {proc.returncode}")
-            now = time.monotonic()
-            if self.now() != last_sim:
-                last_sim, last_move = self.now(), now
-            elif now - last_move > STALL:
-                raise TimeoutError(f"sim time stood still for {STALL:.0f} s waiting for {what}")
-            if now > deadline:
-                raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
-            rclpy.spin_once(self, timeout_sec=0.02)
-
-    def call(self, client, req, what: str):
-        fut = client.call_async(req)
-        self.spin_until(fut.done, 60.0, what)
-        return fut.result()
-
-    def truth(self, kind: str) -> np.ndarray:
-        if kind == "quadruped":
-            return gt_base(kind, None, *self.gt[A])
-        return gt_base(kind, self.q[A], *self.gt[A])
+def truth(robot: Commander, kind: str) -> np.ndarray:
+    """Ground truth (x, y, yaw) of snake_a's (or the quadruped's) base."""
+    p = robot.ground_truth(A)
+    q = None if kind == "quadruped" else joints(robot, A)
+    return gt_base(kind, q, p.position, p.orientation)
 
 
 class Course:
     """One mode's drive: ground truth and odometry sampled at 10 Hz sim, relative to the
     start."""
 
-    def __init__(self, client: DriveClient, kind: str, agent: str):
-        self.c, self.kind, self.agent = client, kind, agent
+    def __init__(self, robot: Commander, kind: str, agent: str):
+        self.c, self.kind, self.agent = robot, kind, agent
         self.truth, self.odom, self.times, self.log = [], [], [], []
         self._t0 = self._o0 = None
         self._next = 0.0
 
     def sample(self) -> None:
         c = self.c
-        t = c.now()
-        if t < self._next or self.agent not in c.odom or A not in c.gt or A not in c.q:
+        t = c.sim_time()
+        od = c.odom(self.agent)
+        if (t < self._next or od is None or c.ground_truth(A) is None
+                or joints(c, A) is None):
             return
         self._next = t + 0.1
-        truth, od = c.truth(self.kind), c.odom[self.agent].copy()
+        gt = truth(c, self.kind)
         if self._t0 is None:
-            self._t0, self._o0 = truth, od
-        tr, o = odo.relative(self._t0, truth), odo.relative(self._o0, od)
+            self._t0, self._o0 = gt, od
+        tr, o = odo.relative(self._t0, gt), odo.relative(self._o0, od)
         for series, v in ((self.truth, tr), (self.odom, o)):
             if series:  # unwrapped yaw
                 v[2] = series[-1][2] + odo.wrap(v[2] - series[-1][2])
@@ -193,25 +104,26 @@ class Course:
         self.times.append(t)
 
     def send(self, twist: dv.Twist) -> None:
-        m = Twist()
-        m.linear.x, m.linear.y, m.angular.z = twist.as_tuple()
-        self.c.cmd[self.agent].publish(m)
+        self.c.cmd_vel(self.agent, *twist.as_tuple())
 
-    def drive(self, twist: dv.Twist, seconds: float, proc, wait_start: str | None = None,
+    def status(self) -> str:
+        return self.c.drive_status(self.agent) or ""
+
+    def drive(self, twist: dv.Twist, seconds: float, wait_start: str | None = None,
               timeout: float = 900.0) -> None:
         """Send ``twist`` at 10 Hz sim for ``seconds`` sim s (after the status shows
         ``wait_start``: a legged plan being checked)."""
         c = self.c
         state = {"next": 0.0, "t0": None}
-        before = c.status.get(self.agent, "")
+        before = self.status()
 
         def tick():
-            t = c.now()
+            t = c.sim_time()
             if t >= state["next"]:
                 self.send(twist)
                 state["next"] = t + 0.1
             self.sample()
-            s = c.status.get(self.agent, "")
+            s = self.status()
             if state["t0"] is None and (wait_start is None or (
                     s.startswith(f"driving {wait_start}") and s != before)):
                 state["t0"] = t
@@ -221,17 +133,15 @@ class Course:
                     raise RuntimeError(f"/{self.agent}/cmd_vel refused: {s}")
             else:
                 state.pop("refused_at", None)
-        c.spin_until(lambda: state["t0"] is not None and c.now() - state["t0"] >= seconds,
-                     timeout, f"{self.agent} driving {twist}", proc, every=tick)
-        self.log.append({"twist": twist.as_tuple(), "sim_s": seconds,
-                         "status": c.status.get(self.agent, "")})
+        c.spin_until(lambda: state["t0"] is not None and c.sim_time() - state["t0"] >= seconds,
+                     timeout, f"{self.agent} driving {twist}", every=tick, stall=STALL)
+        self.log.append({"twist": twist.as_tuple(), "sim_s": seconds, "status": self.status()})
 
-    def stop_legged(self, proc, timeout: float = 300.0) -> None:
+    def stop_legged(self, timeout: float = 300.0) -> None:
         """A zero Twist: the legged drive stops at its cycle's end."""
-        c = self.c
         self.send(dv.Twist())
-        c.spin_until(lambda: c.status.get(self.agent, "").startswith("stopped"), timeout,
-                     f"{self.agent} to stop", proc, every=self.sample)
+        self.c.spin_until(lambda: self.status().startswith("stopped"), timeout,
+                          f"{self.agent} to stop", every=self.sample, stall=STALL)
 
     def summary(self) -> dict:
         """The odometry's final error over the distance driven: the ground truth's path
@@ -260,32 +170,25 @@ class Course:
                 "sim_s": round(self.times[-1] - self.times[0], 1), "commands": self.log}
 
 
-def set_mode(c: DriveClient, mode: str, snakes, proc) -> None:
-    before = c.mode.last_result if c.mode else ""
-    r = c.call(c.set_mode, SetMode.Request(mode=mode, snakes=list(snakes)), f"/set_mode {mode}")
-    if not r.accepted:
-        raise RuntimeError(f"/set_mode {mode} refused: {r.message}")
-    if not r.message.startswith("already"):
-        c.spin_until(lambda: c.mode is not None and not c.mode.transition
-                     and c.mode.last_result != before, 1800, f"mode {mode}", proc)
-    got = {s: c.modes().get(s) for s in (snakes or SNAKES)}
-    if set(got.values()) != {mode}:
-        raise RuntimeError(f"/set_mode {mode}: {c.mode.last_result}")
+def set_mode(robot: Commander, mode: str, snakes) -> None:
+    r = robot.set_mode(mode, snakes, timeout=1800)
+    if not r.success:
+        raise RuntimeError(f"/set_mode {mode}: {r.reason}")
 
 
-def snake_course(c: DriveClient, proc) -> Course:
+def snake_course(c: Commander) -> Course:
     d = dv.SnakeDrive()
     v = d.plan(dv.Twist(1.0)).expected.vx / 2
     w = d.plan(dv.Twist(v, 0.0, 10.0)).expected.wz
     course = Course(c, "snake", A)
     for _ in range(4):
-        course.drive(dv.Twist(v), 1.0 / v, proc)
-        course.drive(dv.Twist(v, 0.0, w), math.pi / 2 / w, proc)
+        course.drive(dv.Twist(v), 1.0 / v)
+        course.drive(dv.Twist(v, 0.0, w), math.pi / 2 / w)
     course.send(dv.Twist())
     return course
 
 
-def biped_course(c: DriveClient, proc) -> Course:
+def biped_course(c: Commander) -> Course:
     from requbis_ros.core import biped
 
     course = Course(c, "biped", A)
@@ -295,32 +198,31 @@ def biped_course(c: DriveClient, proc) -> Course:
     # the first cycle starts with the sidestep's first step (the stance to its centre pose)
     entry = biped.walk_sequence(biped.WalkParams(steps=1))[0].duration
     n = int(round(math.pi / 2 / bdv.TURN_ANGLE))
-    course.drive(dv.Twist(0.0, 0.0, wz), entry + (n - 1) * cycle + 1.0, proc,
+    course.drive(dv.Twist(0.0, 0.0, wz), entry + (n - 1) * cycle + 1.0,
                  wait_start="drive_turn")
-    course.stop_legged(proc)
+    course.stop_legged()
     vx = turn.reach("linear.x")
     walk = bdv.gait("twist_walk", 1, check=False)[3]
-    course.drive(dv.Twist(vx), walk + 1.0, proc, wait_start="drive_twist_walk")  # two pairs
-    course.stop_legged(proc)
+    course.drive(dv.Twist(vx), walk + 1.0, wait_start="drive_twist_walk")  # two pairs
+    course.stop_legged()
     return course
 
 
-def quad_course(c: DriveClient, proc) -> Course:
+def quad_course(c: Commander) -> Course:
     from requbis_ros.core.quad_drive import QuadDrive
 
     q = QuadDrive()
     course = Course(c, "quadruped", "quadruped")
     fwd = q.plan(dv.Twist(1.0))
     strides = int(round(0.5 / fwd.motion[0]))
-    course.drive(dv.Twist(fwd.expected.vx), (strides - 1) * fwd.stride_time + 1.0, proc,
+    course.drive(dv.Twist(fwd.expected.vx), (strides - 1) * fwd.stride_time + 1.0,
                  wait_start="drive_creep")
-    course.stop_legged(proc)
+    course.stop_legged()
     turn = q.plan(dv.Twist(0.0, 0.0, 1.0))
     strides = int(round(math.pi / 2 / turn.motion[2]))
     course.drive(dv.Twist(0.0, 0.0, turn.expected.wz), (strides - 1) * turn.stride_time + 1.0,
-                 proc,
                  wait_start="drive_creep")
-    course.stop_legged(proc)
+    course.stop_legged()
     return course
 
 
@@ -353,51 +255,46 @@ def plot(out: pathlib.Path, courses: dict) -> str:
     return "drive_courses.png"
 
 
-def run(out: pathlib.Path, rtf: float | None, only=("snake", "biped", "quadruped")) -> dict:
+def run(out: pathlib.Path, rtf: float | None, only=("snake", "biped", "quadruped"),
+        domain: int | None = None) -> dict:
+    """``domain``: the suite's ROS domain (default: this shell's)."""
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.monotonic()
-    # snake_b lies 3 m away (its default spawn, 0.15 m beside snake_a, is on the square's
-    # last leg); /sim/align_snakes brings it beside snake_a for the quadruped
-    cmd = [sys.executable, "-m", "requbis_ros.bringup", "--sim-param",
-           "snake_b.spawn:=[-0.225,3.0,0.02,0.0]"]
-    if rtf is not None:
-        cmd += ["--real-time-factor", str(rtf)]
-    proc = subprocess.Popen(cmd, start_new_session=True)
-    rclpy.init()
-    c = DriveClient()
     courses: dict[str, Course] = {}
     summary: dict = {"ok": False, "modes": {}}
+    c = None
     try:
-        c.spin_until(lambda: all(s in c.gt for s in SNAKES) and c.mode is not None
-                     and c.set_mode.service_is_ready() and A in c.odom, 120, "the suite", proc)
+        # snake_b lies 3 m away (its default spawn, 0.15 m beside snake_a, is on the square's
+        # last leg); /sim/align_snakes brings it beside snake_a for the quadruped
+        c = Commander.start(domain=int(os.environ.get("ROS_DOMAIN_ID", "0")) if domain is None
+                            else domain, name="drive_demo", real_time_factor=rtf,
+                            sim_params={"snake_b.spawn": "[-0.225,3.0,0.02,0.0]"})
+        c.spin_until(lambda: c.odom(A) is not None, 120, f"/{A}/odom")
         if "snake" in only:
             print("[drive] snake_a: the 1 m square ...", flush=True)
-            courses["snake"] = snake_course(c, proc)
+            courses["snake"] = snake_course(c)
         if "biped" in only:
             print("[drive] snake_a stands up ...", flush=True)
-            set_mode(c, "biped", [A], proc)
+            set_mode(c, "biped", [A])
             print("[drive] biped: 90 deg turn, then a few steps (the first plans take a "
                   "while) ...", flush=True)
-            courses["biped"] = biped_course(c, proc)
-            set_mode(c, "snake", [A], proc)
+            courses["biped"] = biped_course(c)
+            set_mode(c, "snake", [A])
         if "quadruped" in only:
             print("[drive] align and join ...", flush=True)
-            r = c.call(c.align, Trigger.Request(), "/sim/align_snakes")
-            if not r.success:
-                raise RuntimeError(f"/sim/align_snakes: {r.message}")
-            set_mode(c, "quadruped", [], proc)
+            c.align_snakes().check("/sim/align_snakes")
+            set_mode(c, "quadruped", [])
             print("[drive] quadruped: 0.5 m forward, 90 deg turn ...", flush=True)
-            courses["quadruped"] = quad_course(c, proc)
+            courses["quadruped"] = quad_course(c)
         summary["ok"] = True
     except (RuntimeError, TimeoutError) as e:
         summary["failure"] = str(e)
         print(f"[drive] failed: {e}", file=sys.stderr, flush=True)
     finally:
         summary["wall_s"] = round(time.monotonic() - wall0, 1)
-        summary["sim_s"] = round(c.now(), 1)
-        c.destroy_node()
-        rclpy.try_shutdown()
-        stop_bringup(proc)
+        if c is not None:
+            summary["sim_s"] = round(c.sim_time() or 0.0, 1)
+            c.close()
         done = {k: v for k, v in courses.items() if len(v.truth) > 1}
         for k, v in done.items():
             summary["modes"][k] = v.summary()
