@@ -74,10 +74,11 @@ def installed_dirs() -> tuple[str | None, str | None]:
     return lib, config
 
 
-def child_env() -> dict:
-    """The environment of the children: this one, plus this source tree on PYTHONPATH (for
-    the ``python -m`` fallback; installed executables find their installed package first)."""
-    env = dict(os.environ)
+def child_env(base: dict | None = None) -> dict:
+    """The environment of the children: ``base`` (default: this one), plus this source tree
+    on PYTHONPATH (for the ``python -m`` fallback; installed executables find their
+    installed package first)."""
+    env = dict(os.environ if base is None else base)
     paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     if str(REPO) not in paths:
         env["PYTHONPATH"] = os.pathsep.join(paths + [str(REPO)])

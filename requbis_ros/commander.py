@@ -42,7 +42,6 @@ import signal
 import subprocess
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -62,7 +61,6 @@ from std_srvs.srv import Trigger
 from requbis_ros.core.urdf import SNAKES
 from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
 
-REPO = Path(__file__).resolve().parents[1]
 OWN_DOMAINS = range(210, 231)  # Commander.start's own ROS domain is one of these
 AGENTS = (*SNAKES, "quadruped")
 WALL_PER_SIM = 20.0  # wall s a sim s may take at most by default (a real-time factor 0.05)
@@ -169,12 +167,13 @@ def bringup_command(*, real_time_factor: float | None = None, lockstep: bool = T
 
 def suite_env(domain: int, base: dict | None = None) -> dict:
     """``base`` (default: this environment) on ROS domain ``domain`` (localhost only unless
-    set), with this checkout first on the Python path."""
-    env = dict(os.environ if base is None else base)
+    set), as bringup gives it to its children (requbis_ros.bringup.child_env: an
+    installed requbis_ros first, this source tree after it)."""
+    from requbis_ros.bringup import child_env
+
+    env = child_env(base)
     env["ROS_DOMAIN_ID"] = str(domain)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p and p != str(REPO)]
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + paths)
     return env
 
 

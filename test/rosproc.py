@@ -13,6 +13,9 @@ The ROS environment comes from the caller (``make test`` sets ``ROS_DOMAIN_ID`` 
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``); :func:`isolated_env` only fills in what is
 missing, for a bare ``pytest`` run.
 
+A whole suite (:func:`start_bringup`) is bringup with its log here, and its client the
+commander (``requbis_ros.commander.Commander(process)``), as a user's script has.
+
 Waits poll with deadlines (:func:`wait_until`, :meth:`RosClient.spin_until`) and never
 sleep for a fixed time: on a loaded 2-core machine a process may need seconds to start.
 
@@ -52,7 +55,6 @@ MODULES = {
     "driver": "requbis_ros.driver_node",
     "gait": "requbis_ros.gait_node",
     "mode_manager": "requbis_ros.mode_manager",
-    "bringup": "requbis_ros.bringup",
     "recorder": "requbis_ros.recorder_node",
     "live_view": "requbis_ros.live_view",
 }
@@ -328,6 +330,18 @@ def start_node(executable: str, *, label: str | None = None,
     return NodeProcess(label or executable, cmd, env=env, log_dir=log_dir).start()
 
 
+def start_bringup(*args: str, log_dir: str | os.PathLike | None = None,
+                  env: Mapping[str, str] | None = None, **options) -> NodeProcess:
+    """bringup (requbis_ros.commander.bringup_command: ``args`` and its options) on this
+    environment's ROS domain, its output (and every node's) to its log; its client is
+    ``Commander(process)``."""
+    from requbis_ros.commander import bringup_command, suite_env
+
+    env = isolated_env() if env is None else dict(env)
+    return NodeProcess("bringup", bringup_command(args=args, **options),
+                       env=suite_env(int(env["ROS_DOMAIN_ID"]), env), log_dir=log_dir).start()
+
+
 @atexit.register
 def stop_all() -> None:
     """Stop every process started here that is still running (also at interpreter exit)."""
@@ -365,26 +379,28 @@ class Inbox:
         self.messages.clear()
 
 
+def inbox(node, topic: str, msg_type, qos=10) -> Inbox:
+    """Every message on ``topic`` (through ``node``'s executor) into a new :class:`Inbox`."""
+    box = Inbox()
+    node.create_subscription(msg_type, topic, box, qos)
+    return box
+
+
 class RosClient:
-    """An rclpy context, node and executor of its own, for talking to node processes."""
+    """A client of single node processes: a commander's rclpy context, node and executor
+    (requbis_ros.commander; nothing subscribed until asked), with the tests' waits."""
 
     def __init__(self, name: str = "test_client", env: Mapping[str, str] | None = None):
         """``env``: the ROS domain of this environment (e.g. :func:`other_domain_env`)."""
-        import rclpy
-        from rclpy.executors import SingleThreadedExecutor
+        from requbis_ros.commander import Commander
 
         isolated_env()
-        self.context = rclpy.Context()
-        domain = int((env or os.environ)["ROS_DOMAIN_ID"])
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        self.commander = Commander(name=name, domain=int((env or os.environ)["ROS_DOMAIN_ID"]))
+        self.context, self.node = self.commander.context, self.commander.node
+        self.executor = self.commander.executor
 
     def subscribe(self, topic: str, msg_type, qos=10) -> Inbox:
-        inbox = Inbox()
-        self.node.create_subscription(msg_type, topic, inbox, qos)
-        return inbox
+        return inbox(self.node, topic, msg_type, qos)
 
     def publisher(self, topic: str, msg_type, qos=10):
         return self.node.create_publisher(msg_type, topic, qos)
@@ -412,11 +428,7 @@ class RosClient:
         return {name for name, _ in self.node.get_topic_names_and_types()}
 
     def close(self) -> None:
-        import rclpy
-
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
+        self.commander.close()
 
 
 def set_parameters(client: RosClient, node: str, values: Mapping[str, Any],

@@ -26,10 +26,6 @@ def run_bringup(*args: str, **kwargs) -> subprocess.CompletedProcess:
                           **kwargs)
 
 
-def start_bringup(log_dir: Path, *args: str) -> rosproc.NodeProcess:
-    return rosproc.start_node("bringup", extra_args=list(args), log_dir=log_dir)
-
-
 def children(proc: rosproc.NodeProcess) -> dict[str, int]:
     """{label: pid} from bringup's start lines."""
     return {m.group(1): int(m.group(2)) for m in
@@ -189,37 +185,34 @@ def test_launch_file_uses_the_shared_node_list():
 @pytest.fixture(scope="module")
 def suite(tmp_path_factory):
     pytest.importorskip("rclpy")
-    from rclpy.qos import qos_profile_sensor_data
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState
+    from requbis_ros.commander import Commander
 
-    rosproc.test_env()
-    proc = start_bringup(tmp_path_factory.mktemp("bringup"))
-    ros = rosproc.RosClient("test_bringup_observer")
+    proc = rosproc.start_bringup(log_dir=tmp_path_factory.mktemp("bringup"))
+    robot = Commander(proc, name="test_bringup_observer")
     try:
-        clock = ros.subscribe("/clock", Clock, qos_profile_sensor_data)
-        states = {s: ros.subscribe(f"/{s}/joint_states", JointState, qos_profile_sensor_data)
-                  for s in ("snake_a", "snake_b")}
-        yield proc, ros, clock, states
+        yield proc, robot
     finally:
-        ros.close()
+        robot.close()
         if proc.alive():
             kill_all(proc)
 
 
+def seven_joints(robot, snakes=("snake_a", "snake_b")) -> bool:
+    return all((j := robot.joint_states(s)) is not None and len(j.positions) == 7
+               for s in snakes)
+
+
 def test_bringup_starts_everything(suite):
-    proc, ros, clock, states = suite
+    proc, robot = suite
     rosproc.wait_until(lambda: set(children(proc)) == set(EXPECTED), 20.0,
                        message="a start line per node", procs=[proc])
-
-    def sim_time(m):
-        return m.clock.sec + m.clock.nanosec * 1e-9
-
-    ros.spin_until(lambda: clock.count >= 2 and sim_time(clock.last) > sim_time(clock.messages[0]),
-                   40.0, "/clock advancing", procs=[proc])
-    ros.spin_until(lambda: all(s.last is not None and len(s.last.position) == 7
-                               for s in states.values()),
-                   40.0, "/snake_a/joint_states and /snake_b/joint_states", procs=[proc])
+    deadline = time.monotonic() + 40.0
+    robot.spin_until(lambda: robot.sim_time() is not None, 40.0, "/clock")
+    t0 = robot.sim_time()
+    robot.spin_until(lambda: robot.sim_time() > t0, deadline - time.monotonic(),
+                     "/clock advancing")
+    robot.spin_until(lambda: seven_joints(robot), 40.0,
+                     "/snake_a/joint_states and /snake_b/joint_states")
     assert all(alive(pid) for pid in children(proc).values()), proc.describe()
 
 
@@ -240,7 +233,7 @@ def test_sigint_stops_all_children(suite):
 
 
 def test_a_dying_child_stops_bringup(tmp_path):
-    proc = start_bringup(tmp_path)
+    proc = rosproc.start_bringup(log_dir=tmp_path)
     try:
         rosproc.wait_until(lambda: set(children(proc)) == set(EXPECTED), 20.0,
                            message="a start line per node", procs=[proc])
@@ -347,14 +340,12 @@ def test_bringup_real_against_virtual_buses(tmp_path):
     dynamixel drivers come up on wall-clock time, torque on; SIGINT stops everything and
     every servo's torque is off."""
     pytest.importorskip("rclpy")
-    from rclpy.qos import qos_profile_sensor_data
-    from sensor_msgs.msg import JointState
-
+    from requbis_ros.commander import Commander
     from requbis_sim.virtual_bus import ControlClient
 
     env = rosproc.test_env()
     buses, links, socks = [], {}, {}
-    ros = proc = None
+    robot = proc = None
     try:
         for snake in ("snake_a", "snake_b"):
             link, sock = str(tmp_path / f"{snake}.tty"), str(tmp_path / f"{snake}.sock")
@@ -368,20 +359,17 @@ def test_bringup_real_against_virtual_buses(tmp_path):
             bus.wait_for_log("virtual_bus: control", 60.0)
             links[snake], socks[snake] = link, sock
         # latency_timer 25: a loaded machine's stalls must not look like silent servos
-        proc = start_bringup(tmp_path, "--real", "--port", f"snake_a:={links['snake_a']}",
-                             "--port", f"snake_b:={links['snake_b']}",
-                             "--driver-param", "latency_timer:=25.0")
+        proc = rosproc.start_bringup("--real", "--port", f"snake_a:={links['snake_a']}",
+                                     "--port", f"snake_b:={links['snake_b']}",
+                                     "--driver-param", "latency_timer:=25.0", log_dir=tmp_path)
         expected = {"driver_snake_a", "driver_snake_b", "gait", "mode_manager"}
         rosproc.wait_until(lambda: set(children(proc)) == expected, 20.0,
                            message="the start lines, no sim", procs=[proc])
-        ros = rosproc.RosClient("test_bringup_real_observer")
-        states = {s: ros.subscribe(f"/{s}/joint_states", JointState, qos_profile_sensor_data)
-                  for s in ("snake_a", "snake_b")}
-        ros.spin_until(lambda: all(s.last is not None and len(s.last.position) == 7
-                                   for s in states.values()),
-                       60.0, "joint_states of both real snakes", procs=[proc, *buses])
-        for inbox in states.values():  # wall-clock stamps: use_sim_time is false
-            stamp = inbox.last.header.stamp.sec + inbox.last.header.stamp.nanosec * 1e-9
+        robot = Commander(proc, name="test_bringup_real_observer")
+        robot.spin_until(lambda: seven_joints(robot), 60.0, "joint_states of both real snakes",
+                         every=lambda: [bus.check_alive() for bus in buses])
+        for s in ("snake_a", "snake_b"):  # wall-clock stamps: use_sim_time is false
+            stamp = robot.joint_states(s).stamp
             assert abs(stamp - time.time()) < 60.0, stamp
 
         def torques(snake):
@@ -396,8 +384,8 @@ def test_bringup_real_against_virtual_buses(tmp_path):
         assert not [label for label, pid in pids.items() if alive(pid)]
         assert all(torques(s) == [0] * 7 for s in socks), {s: torques(s) for s in socks}
     finally:
-        if ros is not None:
-            ros.close()
+        if robot is not None:
+            robot.close()
         if proc is not None and proc.alive():
             kill_all(proc)
         for bus in buses:

@@ -56,6 +56,7 @@ from requbis_msgs.srv import SetAttachment, SetGait, SetMode  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
+from requbis_ros.commander import Commander  # noqa: E402
 from requbis_ros.core import model as m  # noqa: E402
 
 SNAKES = ("snake_a", "snake_b")
@@ -237,12 +238,12 @@ def _late(text: str, snake: str) -> int:
 
 @pytest.fixture
 def suite(tmp_path):
-    proc = rosproc.start_node("bringup", log_dir=tmp_path)
-    ros = rosproc.RosClient("test_fuzz")
+    proc = rosproc.start_bringup(log_dir=tmp_path)
+    robot = Commander(proc, name="test_fuzz")
     try:
-        yield proc, ros
+        yield proc, robot
     finally:
-        ros.close()
+        robot.close()
         if proc.alive():
             proc.stop(timeout=20.0)
 
@@ -250,15 +251,15 @@ def suite(tmp_path):
 @pytest.mark.fuzz
 @pytest.mark.timeout(900)
 def test_ten_thousand_random_and_malformed_inputs(suite):
-    proc, ros = suite
-    procs = [proc]
-    node = ros.node
+    proc, robot = suite
+    node = robot.node
     seed_note = f"(FUZZ_SEED={SEED})"
-    states = {s: ros.subscribe(f"/{s}/joint_states", JointState, DEEP) for s in SNAKES}
-    goals = {s: ros.subscribe(f"/{s}/sim/joint_command", JointState, DEEP) for s in SNAKES}
-    truth = {s: ros.subscribe(f"/{s}/ground_truth", PoseStamped, 10) for s in SNAKES}
-    mode_state = ros.subscribe("/mode_state", ModeState, LATCHED)
-    diagnostics = ros.subscribe("/diagnostics", DiagnosticArray, DEEP)
+    states = {s: rosproc.inbox(node, f"/{s}/joint_states", JointState, DEEP) for s in SNAKES}
+    goals = {s: rosproc.inbox(node, f"/{s}/sim/joint_command", JointState, DEEP)
+             for s in SNAKES}
+    truth = {s: rosproc.inbox(node, f"/{s}/ground_truth", PoseStamped, 10) for s in SNAKES}
+    mode_state = rosproc.inbox(node, "/mode_state", ModeState, LATCHED)
+    diagnostics = rosproc.inbox(node, "/diagnostics", DiagnosticArray, DEEP)
     pubs = {s: node.create_publisher(JointTrajectory, f"/{s}/joint_trajectory", 1000)
             for s in SNAKES}
     # deep reply readers: a Fast DDS reply reader keeps every client's replies of that
@@ -268,11 +269,11 @@ def test_ten_thousand_random_and_malformed_inputs(suite):
         ("/set_mode", SetMode), ("/set_gait", SetGait),
         ("/snake_a/set_attachment", SetAttachment), ("/snake_b/set_attachment", SetAttachment))}
 
-    ros.spin_until(lambda: all(i.count > 10 for i in states.values())
+    robot.spin_until(lambda: all(i.count > 10 for i in states.values())
                    and mode_state.last is not None
                    and all(c.service_is_ready() for c in clients.values())
                    and all(p.get_subscription_count() >= 1 for p in pubs.values()),
-                   120.0, "the suite up (joint states, /mode_state, services)", procs)
+                   120.0, "the suite up (joint states, /mode_state, services)")
 
     gen = Generator(SEED)
     malformed = {s: 0 for s in SNAKES}
@@ -284,8 +285,8 @@ def test_ten_thousand_random_and_malformed_inputs(suite):
     def call(name, req) -> None:
         """Call, with at most IN_FLIGHT calls of one service waiting (a caller waits for its
         answer; /set_mode's queue holds 100, the others 10)."""
-        ros.spin_until(lambda: sum(not f.done() for n, _, f in pending if n == name)
-                       < IN_FLIGHT, 120.0, f"an answer from {name} {seed_note}", procs)
+        robot.spin_until(lambda: sum(not f.done() for n, _, f in pending if n == name)
+                       < IN_FLIGHT, 120.0, f"an answer from {name} {seed_note}")
         pending.append((name, req, clients[name].call_async(req)))
 
     def driver_caught_up() -> bool:
@@ -305,18 +306,18 @@ def test_ten_thousand_random_and_malformed_inputs(suite):
             if sent % calls_every == 0 and n_calls < N_CALLS:
                 call(*gen.call())
                 n_calls += 1
-        ros.spin_until(driver_caught_up, 120.0,
+        robot.spin_until(driver_caught_up, 120.0,
                        f"the drivers' refusals of {malformed} malformed trajectories "
-                       f"{seed_note}", procs)
+                       f"{seed_note}")
     while n_calls < N_CALLS:
         call(*gen.call())
         n_calls += 1
     assert sent + n_calls >= 10_000
 
     # every call answered
-    ros.spin_until(lambda: all(f.done() for _, _, f in pending), 180.0,
+    robot.spin_until(lambda: all(f.done() for _, _, f in pending), 180.0,
                    f"answers to all {len(pending)} calls "
-                   f"({sum(not f.done() for _, _, f in pending)} open) {seed_note}", procs)
+                   f"({sum(not f.done() for _, _, f in pending)} open) {seed_note}")
     # one refusal per malformed trajectory. Valid ones may be refused as late (the catch-up
     # rule: "it started ..."; this test's view of the clock lags when it is busy, and a
     # valid trajectory moves a snake off the curve of the gait node's stream) and the
@@ -334,17 +335,17 @@ def test_ten_thousand_random_and_malformed_inputs(suite):
     def settled():
         st = mode_state.last
         return st is not None and not st.transition and "transition" not in st.modes
-    ros.spin_until(settled, 120.0, "no transition running", procs)
+    robot.spin_until(settled, 120.0, "no transition running")
 
     def truthful():  # a biped stands (in snake mode any pose goes: an arch is no biped)
         st = mode_state.last
         return all(truth[snake].last.pose.position.z > STANDING_Z
                    for snake, mode in zip(st.snakes, st.modes) if mode == "biped")
-    ros.spin_until(lambda: all(i.last is not None for i in truth.values()), 10.0,
-                   "ground truth", procs)
+    robot.spin_until(lambda: all(i.last is not None for i in truth.values()), 10.0,
+                   "ground truth")
     try:
-        ros.spin_until(truthful, 15.0, "/mode_state agreeing with ground truth", procs)
-    except rosproc.WaitTimeout:
+        robot.spin_until(truthful, 15.0, "/mode_state agreeing with ground truth")
+    except TimeoutError:
         pytest.fail(f"/mode_state {list(mode_state.last.modes)} against the centre links' "
                     f"heights {[round(truth[s].last.pose.position.z, 3) for s in SNAKES]} m "
                     f"(standing above {STANDING_Z} m) {seed_note}")
