@@ -248,7 +248,7 @@ def gait_run(name: str, cycles: float, rtf: float, period: float, busy: int = 0
     started at sim time GAIT_START (``/set_gait`` with a start time) and measured on the
     sim's own ground-truth stamps from one cycle after the blend for ``cycles`` cycles;
     track: (stamp, x, y) of every ground-truth pose of that window."""
-    # lateral undulation needs anisotropic friction on flat ground (README, Simulation);
+    # lateral undulation needs anisotropic friction on flat ground (docs/model.md, Simulation);
     # snake_b lies 3 m away: rolling and sidewinding move snake_a sideways, into snake_b at
     # its default spawn 0.3 m beside it within a cycle or two (then they measured the crash)
     sim_params = {"snake_b.spawn": "[-0.225,3.0,0.02,0.0]"}

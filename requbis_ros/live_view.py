@@ -9,7 +9,7 @@ Serves every topic of the graph as the publishers serialized it (CDR, with the
 truth, ``/tf_static`` and ``/robot_description`` (:class:`requbis_ros.topic_tap.TfSynth`),
 on ``ws://<host>:<port>`` (foxglove.sdk.v1 protocol). In the Foxglove app: "Open
 connection", "Foxglove WebSocket", that URL; ``config/foxglove_layout.json`` opens the
-panels (README, "Watching the robot"). A client that subscribes to a latched topic
+panels (docs/recording.md). A client that subscribes to a latched topic
 (``/robot_description``, ``/mode_state``, ...) gets its last message at once. Messages of
 topics nobody watches are not sent.
 

@@ -434,7 +434,7 @@ def test_fifty_callers_at_once_all_get_an_answer(robot):
     """Case 8: 50 clients call /set_mode at once: the service takes them all (its queue
     was 10 deep: 40 were never answered). Every reply reaches every caller's reader (the
     middleware does not filter replies), so each caller needs a queue as deep as the
-    calls in flight (here 64; README: the limit). Case 9: a hostile mode name comes
+    calls in flight (here 64; docs/nodes.md: the limit). Case 9: a hostile mode name comes
     back bounded."""
     qos = QoSProfile(depth=64, reliability=ReliabilityPolicy.RELIABLE)
     clients = [robot.ros.node.create_client(SetMode, "/set_mode", qos_profile=qos)
