@@ -785,7 +785,7 @@ class GaitNode(Node):
             self._say(agent, drive_ros.describe(
                 f"{plan.gait} (speed factor {plan.speed:.2f}, steer {plan.steer:+.2f})",
                 plan.expected, plan.limits + unused))
-        self._publish_drive(agent, ns, now[1])
+        self._publish_drive(agent, now[1])
 
     def _drive_legged(self, agent: _Agent, mode: str, twist: Twist, unused, now) -> None:
         ns, t = now
@@ -878,7 +878,7 @@ class GaitNode(Node):
         unused = getattr(self, "_pending_unused", {}).get(agent.name, ())
         self._say(agent, drive_ros.describe(f"{name}, {what}", plan.expected,
                                             tuple(plan.limits) + tuple(unused)))
-        self._publish_drive(agent, ns, t)
+        self._publish_drive(agent, t)
 
     def _drive_stop(self, agent: _Agent, why: str) -> str:
         """Stop ``agent``'s drive as /set_gait stop does: a snake holds its pose now, a
@@ -915,7 +915,7 @@ class GaitNode(Node):
                 self._drive_stop(agent, f"no cmd_vel for {self._cmd_vel_timeout:g} s")
             if agent.legged is not None and agent.legged.motion is not None:
                 if not agent.legged.tick(t):
-                    self._publish_drive(agent, ns, t)  # the rest pose, held from now on
+                    self._publish_drive(agent, t)  # the rest pose, held from now on
                     self._odometry(agent, ns, t)
                     agent.legged.finish()
                     if not agent.planning:
@@ -925,18 +925,20 @@ class GaitNode(Node):
             if agent.mode is not None and (agent.snake_drv is not None
                                            or agent.legged is not None
                                            and agent.legged.motion is not None):
-                self._publish_drive(agent, ns, t)
+                self._publish_drive(agent, t)
             self._odometry(agent, ns, t)
 
-    def _publish_drive(self, agent: _Agent, ns: int, t: float) -> None:
+    def _publish_drive(self, agent: _Agent, t: float) -> None:
         if agent.snake_drv is not None and agent.snake_drv.motion is not None:
             snake = self._snakes[agent.name]
-            times, pos, vel = agent.snake_drv.points(t, self._horizon, self._point_period)
-            self._send(snake, ns, _ns(times), pos, vel)
+            first, offsets, pos, vel = agent.snake_drv.points(t, self._horizon,
+                                                              self._point_period)
+            self._send(snake, self._epoch_ns + first, offsets, pos, vel)
         elif agent.legged is not None and agent.legged.motion is not None:
             for name in agent.snakes:
-                times, pos, _ = agent.legged.points(name, t, self._horizon, self._point_period)
-                self._send(self._snakes[name], ns, _ns(times), pos, None)
+                first, offsets, pos, _ = agent.legged.points(name, t, self._horizon,
+                                                             self._point_period)
+                self._send(self._snakes[name], self._epoch_ns + first, offsets, pos, None)
 
     def _odometry(self, agent: _Agent, ns: int, t: float) -> None:
         """Publish /<agent>/odom: the agent's own estimate (never ground truth), for the
@@ -1079,11 +1081,6 @@ class GaitNode(Node):
             ))
         snake.traj_pub.publish(msg)
         snake.commanded = np.array(pos[0], dtype=float)
-
-
-def _ns(times) -> np.ndarray:
-    """Seconds after a stamp as whole nanoseconds (a drive's points, sampled from now)."""
-    return np.round(np.asarray(times, dtype=float) * 1e9).astype(np.int64)
 
 
 def main(args=None) -> int:

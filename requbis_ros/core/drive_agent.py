@@ -30,7 +30,7 @@ import numpy as np
 from . import keyframes as kf
 from . import odometry as odo
 from . import quadruped as qd
-from .gait_motion import LeggedGait, LeggedMotion
+from .gait_motion import LeggedGait, LeggedMotion, sample_on_grid
 
 REST = {"biped": "both_feet", "quadruped": "four_feet"}
 
@@ -173,15 +173,9 @@ class LeggedDriver:
         return self.motion.state(snake, t)
 
     def points(self, snake: str, now: float, horizon: float, step: float):
-        """(times_from_start, positions, velocities) from now to now + horizon, across a
-        cycle switch."""
-        n = max(1, int(math.floor(horizon / step + 1e-9)))
-        times = np.arange(n + 1) * step
-        pos = np.empty((len(times), 7))
-        vel = np.empty_like(pos)
-        for i, dt in enumerate(times):
-            pos[i], vel[i] = self.state(snake, now + float(dt))
-        return times, pos, vel
+        """(first, offsets, positions, velocities) of ``snake`` on the clock's grid of
+        ``step`` from 0, across a cycle switch (as the snakes' drive)."""
+        return sample_on_grid(lambda t: self.state(snake, t), now, 0.0, horizon, step)
 
     # -- odometry --
 

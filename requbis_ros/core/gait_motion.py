@@ -264,9 +264,15 @@ class SnakeMotion:
         """(first, offsets, positions, velocities) over ``horizon`` s on the plan's grid
         (:func:`grid_points`): ``first`` its point at or before ``now`` (ns of this clock),
         ``offsets`` the points' ns after it."""
-        first, offsets, at = grid_points(now, self.t_grid, horizon, step)
-        states = [self.state(t) for t in at]
-        return first, offsets, np.array([p for p, _ in states]), np.array([v for _, v in states])
+        return sample_on_grid(self.state, now, self.t_grid, horizon, step)
+
+
+def sample_on_grid(state, now: float, anchor: float, horizon: float, step: float):
+    """(first, offsets, positions, velocities) of ``state(t) -> (positions, velocities)``
+    at the times :func:`grid_points` gives: what every stream's message carries."""
+    first, offsets, at = grid_points(now, anchor, horizon, step)
+    states = [state(t) for t in at]
+    return first, offsets, np.array([p for p, _ in states]), np.array([v for _, v in states])
 
 
 def grid_points(now: float, anchor: float, horizon: float, step: float):
@@ -460,6 +466,4 @@ class LeggedMotion:
     def points(self, snake: str, now: float, horizon: float, step: float):
         """(first, offsets, positions, velocities) of ``snake`` on the plan's grid, as
         :meth:`SnakeMotion.points`."""
-        first, offsets, at = grid_points(now, self.t0, horizon, step)
-        states = [self.state(snake, t) for t in at]
-        return first, offsets, np.array([p for p, _ in states]), np.array([v for _, v in states])
+        return sample_on_grid(lambda t: self.state(snake, t), now, self.t0, horizon, step)

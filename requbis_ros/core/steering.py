@@ -41,7 +41,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from . import model as m
-from .gait_motion import Blend, nearest_phase, plan_blend
+from .gait_motion import Blend, nearest_phase, plan_blend, sample_on_grid
 from .gaits import MODIFIED_JOINTS, SinusoidGait, terminal_modifier
 
 LATERAL = tuple(m.YAW_JOINTS)  # (2, 4): the joints that turn about z
@@ -311,11 +311,6 @@ class DriveMotion:
             self.blend = Blend(b.start + dt, b.duration, b.p0, b.v0, b.p1, b.v1)
 
     def points(self, now: float, horizon: float, step: float):
-        """(times_from_start, positions, velocities) sampled from now to now + horizon."""
-        n = max(1, int(math.floor(horizon / step + 1e-9)))
-        times = np.arange(n + 1) * step
-        pos = np.empty((len(times), m.N_JOINTS))
-        vel = np.empty_like(pos)
-        for i, dt in enumerate(times):
-            pos[i], vel[i] = self.state(now + float(dt))
-        return times, pos, vel
+        """(first, offsets, positions, velocities) over ``horizon`` s on the clock's grid of
+        ``step`` from 0 (:func:`~requbis_ros.core.gait_motion.sample_on_grid`)."""
+        return sample_on_grid(self.state, now, 0.0, horizon, step)
