@@ -65,7 +65,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -76,6 +75,7 @@ import numpy as np
 
 from requbis_ros.backends import dxl_bus
 from requbis_ros.backends.dynamixel import READ_LEN, from_options
+from requbis_ros.commander import stop_group
 from requbis_ros.core import model
 from requbis_sim.virtual_bus import ControlClient
 
@@ -162,13 +162,7 @@ def start_virtual_bus(tmp: str, snake: str = "snake_a") -> tuple[subprocess.Pope
 
 
 def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    stop_group(proc, timeout=10)
 
 
 def run_backend_loop(port: str, seconds: float, busy_wait: float | None = None

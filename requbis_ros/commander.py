@@ -62,7 +62,6 @@ from requbis_ros.core.urdf import SNAKES
 from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
 
 OWN_DOMAINS = range(210, 231)  # Commander.start's own ROS domain is one of these
-AGENTS = (*SNAKES, "quadruped")
 WALL_PER_SIM = 20.0  # wall s a sim s may take at most by default (a real-time factor 0.05)
 STALL = 60.0  # wall s without /clock moving before a wait on sim time gives up
 CALL_TIMEOUT = 30.0  # wall s for a service to be there and to answer
@@ -127,6 +126,11 @@ class Stability:
     stance: str  # "" when no stance fits
     margin: float  # m, NaN when no stance fits
     com: np.ndarray  # m, support frame
+
+
+def busy(state: ModeState) -> bool:
+    """A transition runs in this /mode_state."""
+    return bool(state.transition) or "transition" in state.modes
 
 
 def _seconds(stamp) -> float:
@@ -197,7 +201,6 @@ class Suite:
     def __init__(self, *, domain: int | None = None, quiet: bool = False, **options):
         self.domain = random.choice(OWN_DOMAINS) if domain is None else int(domain)
         self.env = suite_env(self.domain)
-        self.options = options
         self.proc = subprocess.Popen(bringup_command(**options), env=self.env,
                                      start_new_session=True,
                                      stdout=subprocess.DEVNULL if quiet else None)
@@ -238,7 +241,6 @@ class Commander:
         self._topics: dict[str, LatestMessage] = {}
         self._clients: dict[str, Any] = {}
         self._publishers: dict[str, Any] = {}
-        self._mode: ModeState | None = None
         self._mode_busy = False  # a /mode_state with a transition came since it was reset
 
     # -- starting, joining, closing --
@@ -309,9 +311,6 @@ class Commander:
         self.close()
 
     # -- waiting --
-
-    def alive(self) -> bool:
-        return self.suite is None or self.suite.alive()
 
     def check_alive(self, what: str = "") -> None:
         """StackError if the suite this commander watches has exited."""
@@ -414,13 +413,12 @@ class Commander:
 
     # -- modes --
 
-    def _take_mode(self) -> None:
-        if "/mode_state" in self._topics:
-            self._topics["/mode_state"].take()
+    def _take_mode(self) -> ModeState | None:
+        reader = self._topics.get("/mode_state")
+        return None if reader is None else reader.take()
 
-    def _on_mode(self, msg: ModeState) -> None:
-        self._mode = msg
-        if msg.transition or "transition" in msg.modes:
+    def _on_mode(self, msg: ModeState) -> None:  # each message, in order
+        if busy(msg):
             self._mode_busy = True
 
     def mode_state(self) -> ModeState | None:
@@ -429,8 +427,7 @@ class Commander:
             self._topics["/mode_state"] = LatestMessage(self.node.create_subscription(
                 ModeState, "/mode_state", self._on_mode, MODE_QOS,
                 callback_group=self._manual))
-        self._take_mode()
-        return self._mode
+        return self._take_mode()
 
     def modes(self) -> dict[str, str]:
         """{snake: mode} of the newest /mode_state ({} before one came)."""
@@ -448,12 +445,14 @@ class Commander:
                        f"/set_mode {mode}")
         if not r.accepted or r.message.startswith("already"):
             return Result(bool(r.accepted), r.message)
-        self.spin_until(lambda: self._mode_busy and not self._mode.transition
-                        and "transition" not in self._mode.modes, timeout,
-                        f"the transition to {mode}", stall=STALL)
-        now = self.modes()
-        done = all(now.get(s) == mode for s in (snakes or self._mode.snakes))
-        return Result(done, self._mode.last_result)
+        def ended() -> ModeState | None:  # a transition was seen, and none runs now
+            m = self.mode_state()
+            return m if self._mode_busy and not busy(m) else None
+
+        state = self.spin_until(ended, timeout, f"the transition to {mode}", stall=STALL)
+        now = dict(zip(state.snakes, state.modes))
+        return Result(all(now.get(s) == mode for s in (snakes or state.snakes)),
+                      state.last_result)
 
     # -- gaits, driving, the sim --
 
