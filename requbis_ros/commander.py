@@ -255,27 +255,25 @@ class Commander:
         except BaseException:
             suite.stop()
             raise
-        try:
-            args = list(options.get("args", ()))
-            real = "--real" in args  # the mode manager runs when both snakes have a port
-            robot.wait_ready(timeout, sim=not real, gait=options.get("gait", True),
-                             modes=not real or args.count("--port") > 1)
-        except BaseException:
-            robot.close()
-            raise
-        return robot
+        args = list(options.get("args", ()))
+        real = "--real" in args  # the mode manager runs when both snakes have a port
+        return robot._ready(timeout, sim=not real, gait=options.get("gait", True),
+                            modes=not real or args.count("--port") > 1)
 
     @classmethod
     def join(cls, *, domain: int | None = None, timeout: float = 60.0, sim: bool = True,
              name: str = "commander") -> Commander:
         """Join the suite running on ``domain`` (default: ``ROS_DOMAIN_ID``) once it is up."""
-        robot = cls(name=name, domain=domain)
+        return cls(name=name, domain=domain)._ready(timeout, sim=sim)
+
+    def _ready(self, timeout: float, **needs) -> Commander:
+        """This commander once :meth:`wait_ready`; closed if the suite does not come up."""
         try:
-            robot.wait_ready(timeout, sim=sim)
+            self.wait_ready(timeout, **needs)
         except BaseException:
-            robot.close()
+            self.close()
             raise
-        return robot
+        return self
 
     def wait_ready(self, timeout: float = 90.0, *, sim: bool = True, gait: bool = True,
                    modes: bool = True) -> None:

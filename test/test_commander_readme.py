@@ -87,6 +87,12 @@ def test_a_transition_is_waited_for(robot):
     assert robot.modes()["snake_a"] == "snake"
 
 
+def test_join_a_running_suite(robot):
+    with Commander.join(domain=robot.domain, name="test_commander_join") as other:
+        assert other.suite is None and other.modes() == robot.modes()
+        assert other.sim_time() > 0.0 and other.ground_truth("snake_b") is not None
+
+
 def test_no_stack_is_a_clear_error_not_a_hang():
     alone = Commander(domain=int(rosproc.other_domain_env(os.environ)["ROS_DOMAIN_ID"]))
     try:
