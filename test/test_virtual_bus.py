@@ -681,7 +681,9 @@ def test_wire_timing(tmp_path, monkeypatch):
     the upper bounds use the fastest of 40 (a loaded 2-core machine delays some replies
     by whole scheduler slices: the report in the PR has the medians on an idle machine).
     """
-    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 40)  # 82 ms: no timeouts here
+    # 2 s: a reply is never given up on (at 40, 82 ms, a loaded machine timed one out in a
+    # full run at load 8); the bounds below are on the fastest round trip, not the slowest
+    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 1000)
     proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "1",
                                           "--usb-latency-model", "fixed")
     try:
