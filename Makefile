@@ -2,7 +2,7 @@
 #
 #   make setup   create .venv, install the pinned packages, colcon build
 #   make test    setup, then ruff and pytest
-#   make fuzz    setup, then the fuzz test against a running bringup (about 2 min)
+#   make fuzz    setup, then only the fuzz test against a running bringup (about 2 min)
 #   make demo    setup, then python -m requbis_ros.demo  (ARGS="..." passes arguments)
 #   make bench   setup, then python -m requbis_ros.bench (ARGS="..." passes arguments)
 #   make clean   remove build products (build/ install/ log/ caches); distclean also .venv
@@ -62,7 +62,7 @@ test: setup lint
 	  echo "ROS_DOMAIN_ID=$$ROS_DOMAIN_ID" && \
 	  python -m pytest $(PYTEST_ARGS)
 
-# the fuzz test (test/test_fuzz.py, about 2 min; not in make test), e.g. FUZZ_SEED=7 make fuzz
+# the fuzz test alone (test/test_fuzz.py, about 2 min; make test runs it too), e.g. FUZZ_SEED=7 make fuzz
 fuzz: setup
 	$(ENV) && $(ROS_TEST_ENV) && python -m pytest -m fuzz $(PYTEST_ARGS)
 

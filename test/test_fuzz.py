@@ -1,7 +1,6 @@
 """Fuzz: 10 000 random and malformed trajectories and service calls against a running suite.
 
-Not in ``make test`` (about 2 min, and the suite's 15 min budget is nearly spent):
-``make fuzz`` runs it.
+In ``make test`` (about 1 to 2 min); ``make fuzz`` runs it alone.
 
 ``bringup`` starts the whole simulated suite (sim in lockstep at real time, both drivers,
 the gait node, the mode manager). A seeded generator (``FUZZ_SEED``, default below; the
