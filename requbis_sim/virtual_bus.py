@@ -1233,6 +1233,9 @@ class _ControlServer:
                         "ok": False, "error": "expected a JSON object"}
                 except json.JSONDecodeError as e:
                     reply = {"ok": False, "error": f"bad JSON: {e}"}
+                except Exception as e:  # noqa: BLE001 - e.g. an OSError of the pty: the
+                    # client is answered with it (it once saw "control socket closed")
+                    reply = {"ok": False, "error": f"{type(e).__name__}: {e}"}
                 try:
                     f.write(json.dumps(reply).encode() + b"\n")
                     f.flush()

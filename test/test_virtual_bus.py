@@ -646,6 +646,23 @@ def stop_executable(proc):
             proc.kill()
 
 
+def test_control_socket_answers_a_command_that_fails(bus, tmp_path, monkeypatch):
+    """A command that raises (e.g. an OSError of the pty on replug) is answered with the
+    error, and the connection serves the next command: the client thread used to die
+    without a reply ("control socket closed")."""
+    sock = str(tmp_path / "ctl.sock")
+    bus.serve_control(sock)
+
+    def broken():
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(bus, "replug", broken)
+    with ControlClient(sock) as c:
+        reply = c.send("replug")
+        assert reply == {"ok": False, "error": "OSError: [Errno 5] Input/output error"}
+        assert c.send("ping") == {"ok": True}
+
+
 def test_executable_control_socket(tmp_path):
     proc, link, sock, lines = start_executable(tmp_path)
     try:
