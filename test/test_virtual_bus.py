@@ -646,6 +646,23 @@ def stop_executable(proc):
             proc.kill()
 
 
+def test_control_socket_answers_a_command_that_fails(bus, tmp_path, monkeypatch):
+    """A command that raises (e.g. an OSError of the pty on replug) is answered with the
+    error, and the connection serves the next command: the client thread used to die
+    without a reply ("control socket closed")."""
+    sock = str(tmp_path / "ctl.sock")
+    bus.serve_control(sock)
+
+    def broken():
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(bus, "replug", broken)
+    with ControlClient(sock) as c:
+        reply = c.send("replug")
+        assert reply == {"ok": False, "error": "OSError: [Errno 5] Input/output error"}
+        assert c.send("ping") == {"ok": True}
+
+
 def test_executable_control_socket(tmp_path):
     proc, link, sock, lines = start_executable(tmp_path)
     try:
@@ -681,7 +698,9 @@ def test_wire_timing(tmp_path, monkeypatch):
     the upper bounds use the fastest of 40 (a loaded 2-core machine delays some replies
     by whole scheduler slices: the report in the PR has the medians on an idle machine).
     """
-    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 40)  # 82 ms: no timeouts here
+    # 2 s: a reply is never given up on (at 40, 82 ms, a loaded machine timed one out in a
+    # full run at load 8); the bounds below are on the fastest round trip, not the slowest
+    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 1000)
     proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "1",
                                           "--usb-latency-model", "fixed")
     try:
