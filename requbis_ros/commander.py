@@ -210,7 +210,7 @@ class Suite:
         return self.proc.poll()
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        return self.returncode is None
 
     def stop(self, timeout: float = 30.0) -> int:
         return stop_group(self.proc, timeout)
