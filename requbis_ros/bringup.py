@@ -74,23 +74,27 @@ def installed_dirs() -> tuple[str | None, str | None]:
     return lib, config
 
 
-def child_env() -> dict:
-    """The environment of the children: this one, plus this source tree on PYTHONPATH (for
-    the ``python -m`` fallback; installed executables find their installed package first)."""
-    env = dict(os.environ)
+def child_env(base: dict | None = None) -> dict:
+    """The environment of the children: ``base`` (default: this one), plus this source tree
+    on PYTHONPATH (for the ``python -m`` fallback; installed executables find their
+    installed package first)."""
+    env = dict(os.environ if base is None else base)
     paths = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     if str(REPO) not in paths:
         env["PYTHONPATH"] = os.pathsep.join(paths + [str(REPO)])
     return env
 
 
-def command(spec: NodeSpec, lib: str | None, config: str | None) -> list[str]:
-    exe = os.path.join(lib, spec.executable) if lib else None
+def executable(name: str, module: str, lib: str | None) -> list[str]:
+    """The installed executable ``name`` in ``lib``, else ``python -m module``."""
+    exe = os.path.join(lib, name) if lib else None
     if exe and os.path.isfile(exe) and os.access(exe, os.X_OK):
-        cmd = [exe]
-    else:
-        cmd = [sys.executable, "-m", spec.module]
-    cmd.append("--ros-args")
+        return [exe]
+    return [sys.executable, "-m", module]
+
+
+def command(spec: NodeSpec, lib: str | None, config: str | None) -> list[str]:
+    cmd = executable(spec.executable, spec.module, lib) + ["--ros-args"]
     if spec.namespace:
         cmd += ["-r", f"__ns:=/{spec.namespace}"]
     if config and spec.params_file:
