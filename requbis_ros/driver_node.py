@@ -131,7 +131,7 @@ from requbis_ros.core.trajectory import (
     parse_trajectory,
 )
 from requbis_ros.nodes import as_number
-from requbis_ros.waiting import SWITCH_INTERVAL, spin_in_thread
+from requbis_ros.waiting import SWITCH_INTERVAL, SpinThread
 
 THROTTLE_S = 2.0  # s between repeats of the same backend error in the log
 ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachment state
@@ -318,8 +318,8 @@ class DriverNode(LifecycleNode):
         self._attach_node.create_timer(ATTACHED_POLL_S, self._poll_attached, clock=steady)
         self._attach_executor = SingleThreadedExecutor(context=self.context)
         self._attach_executor.add_node(self._attach_node)
-        self._attach_thread = spin_in_thread(self._attach_executor, self.context,
-                                             self.get_logger(), "driver-attachment")
+        self._attach_thread = SpinThread(self._attach_executor, self.context,
+                                         self.get_logger(), "driver-attachment")
         self.add_on_set_parameters_callback(self._on_set_parameters)  # all declared now
 
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -765,8 +765,7 @@ class DriverNode(LifecycleNode):
             # SIGINT shut the context down while a tick was running: nothing to publish to
 
     def destroy_node(self) -> None:
-        self._attach_executor.shutdown(timeout_sec=1.0)
-        self._attach_thread.join(timeout=5.0)  # before the node goes: it holds handles
+        self._attach_thread.stop(timeout=5.0)  # before the node goes: it holds handles
         self._attach_node.destroy_node()
         super().destroy_node()
 

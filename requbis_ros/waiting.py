@@ -135,23 +135,46 @@ class LatestMessage:
                 sub.callback(self.last)
 
 
-def spin_in_thread(executor, context, logger, name: str) -> threading.Thread:
-    """Spin ``executor`` in a daemon thread until it or ``context`` shuts down. A callback
-    that raises is logged and the executor spins on (rclpy's spin() ends at the first
-    exception, which would leave that executor's services unanswered for good)."""
+class SpinThread:
+    """Spins ``executor`` in a daemon thread until :meth:`stop` or ``context`` shuts down.
+    A callback that raises is logged and the executor spins on (rclpy's spin() ends at the
+    first exception, which would leave that executor's services unanswered for good).
 
-    def run() -> None:
-        while context.ok():
+    :meth:`stop` ends the thread before it shuts the executor down. rclpy's
+    ``Executor.shutdown`` called from another thread destroys the guard condition the
+    spinning thread waits on: the sim and the drivers segfaulted that way, now and then,
+    at SIGINT (faulthandler: the spinning thread in ``_wait_for_ready_callbacks``, the
+    main thread joining it after ``shutdown``)."""
+
+    def __init__(self, executor, context, logger, name: str):
+        self.executor, self.context, self.name = executor, context, name
+        self._logger = logger
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while self.context.ok() and not self._stop.is_set():
             try:
-                executor.spin()
-                return
+                self.executor.spin_once()
             except (ExternalShutdownException, ShutdownException):
                 return
             except Exception as e:  # noqa: BLE001
-                if not context.ok():
+                if not self.context.ok() or self._stop.is_set():
                     return
-                logger.error(f"{name}: a callback failed: {e!r}")
+                self._logger.error(f"{self.name}: a callback failed: {e!r}")
 
-    thread = threading.Thread(target=run, name=name, daemon=True)
-    thread.start()
-    return thread
+    def stop(self, timeout: float = 5.0) -> bool:
+        """End the thread (waiting up to ``timeout`` s for a callback that runs), then shut
+        the executor down. False if the thread is still in a callback: the executor is
+        then left alone (a daemon thread; the process is about to end)."""
+        self._stop.set()
+        try:
+            self.executor.wake()
+        except Exception:  # noqa: BLE001 - already shut down
+            pass
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            return False
+        self.executor.shutdown(timeout_sec=1.0)
+        return True

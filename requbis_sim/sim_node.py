@@ -102,8 +102,8 @@ from requbis_ros.waiting import (
     SWITCH_INTERVAL,
     LatestMessage,
     ManualCallbackGroup,
+    SpinThread,
     SubscriptionWaiter,
-    spin_in_thread,
 )
 
 from . import attachment_sim
@@ -272,8 +272,8 @@ class SimNode(Node):
         self._sim_start = 0.0
         self._service_executor = SingleThreadedExecutor(context=self.context)
         self._service_executor.add_node(self)
-        self._services_thread = spin_in_thread(self._service_executor, self.context,
-                                               self.get_logger(), "sim-services")
+        self._services_thread = SpinThread(self._service_executor, self.context,
+                                           self.get_logger(), "sim-services")
         self.get_logger().info(
             f"world up: {', '.join(self.snakes)}, {self.physics_rate:g} Hz physics, servos "
             f"at {self.servo_rate:g} Hz, real_time_factor {self.real_time_factor:g}, "
@@ -630,8 +630,7 @@ class SimNode(Node):
             box.append((False, "the simulation stopped"))
             done.set()
         self._pending = []
-        self._service_executor.shutdown(timeout_sec=2.0)
-        self._services_thread.join(timeout=5.0)  # before the node goes: it holds handles
+        self._services_thread.stop(timeout=5.0)  # before the node goes: it holds handles
         self._waiter.destroy()
         # after SIGINT the context is gone: log without the node's /rosout publisher
         log = self.get_logger() if self.context.ok() else get_logger("sim.shutdown")

@@ -45,7 +45,7 @@ from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
 from ..joint_state_cdr import CdrError, JointStateCodec
-from ..waiting import ManualCallbackGroup, SubscriptionWaiter, spin_in_thread
+from ..waiting import ManualCallbackGroup, SpinThread, SubscriptionWaiter
 from .base import (
     ATTACHMENT_TIMEOUT,
     DIAG_ERROR,
@@ -130,8 +130,8 @@ class SimBridgeBackend(ServoBackend):
                                                        f"{self.topic}/set_attachment")
         self._executor = SingleThreadedExecutor(context=context)
         self._executor.add_node(self._node)
-        self._thread = spin_in_thread(self._executor, context, self._node.get_logger(),
-                                      f"{self.snake}-sim-bridge")
+        self._thread = SpinThread(self._executor, context, self._node.get_logger(),
+                                  f"{self.snake}-sim-bridge")
         deadline = time.monotonic() + self.connect_timeout
         while not (self._seq or self._bad_names) and time.monotonic() < deadline:
             self._waiter.spin_once(deadline - time.monotonic())
@@ -152,9 +152,8 @@ class SimBridgeBackend(ServoBackend):
         if node is None:
             return
         try:
-            self._executor.shutdown(timeout_sec=1.0)
             if self._thread is not None:
-                self._thread.join(timeout=2.0)
+                self._thread.stop(timeout=2.0)
             self._waiter.destroy()
             node.destroy_node()
         except Exception:  # noqa: BLE001 - best effort, never raises
