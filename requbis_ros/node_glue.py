@@ -1,0 +1,471 @@
+"""What every node of the suite shares: QoS profiles, ConfigError, the parameter tables,
+the ``main`` of a node.
+
+The parameter table of each node (:data:`PARAMETERS`, node -> parameter name ->
+:class:`Param`) is the one home of its parameters: type, default, description, range,
+and whether it may change at runtime. A node class with :class:`TableNode` among its
+bases declares them all in one style (:meth:`TableNode.declare_table`: a
+ParameterDescriptor with the description and the range as text; numbers dynamically
+typed, so that ``-p rate:=50`` is a float) and checks each value against its range
+(:class:`ConfigError` with the reason). A parameter not marked ``runtime`` is read at
+start: :meth:`TableNode.check_changes` refuses a change of it at runtime, with the
+reason. ``ros2 param describe`` shows each range as a FloatingPointRange /
+IntegerRange; the node checks it itself, in its words (a range in the stored descriptor
+would be checked by rclpy first, in its own).
+
+The config/*.yaml params files give these parameters too; test/test_node_glue.py checks
+that they name only parameters of the tables, with their types, and the tables'
+defaults (bar the deliberate deployment settings it lists).
+
+    python -m requbis_ros.node_glue --markdown driver   # the table as Markdown rows
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import signal
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from requbis_ros.backends.base import ATTACHMENT_TIMEOUT
+from requbis_ros.core.echo import show
+from requbis_ros.core.model import N_LINKS
+from requbis_ros.core.urdf import SNAKES
+
+PACKAGE = "requbis_ros"
+
+# -- QoS -------------------------------------------------------------------------------
+
+#: a latched topic: its last message, also for a late subscriber
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: the newest message of a stream only
+LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+#: every message, one waiting (the sim's servo states and commands)
+RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class ConfigError(ValueError):
+    """The node's parameters are unusable; the message says why."""
+
+
+def config_path(name: str) -> str | None:
+    """The installed share/requbis_ros/config/<name> (a file or directory), else the
+    repository's, else None."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        path = os.path.join(get_package_share_directory(PACKAGE), "config", name)
+        if os.path.exists(path):
+            return path
+    except (ImportError, LookupError, ValueError, OSError):
+        pass
+    repo = Path(__file__).resolve().parents[1] / "config" / name
+    return str(repo) if repo.exists() else None
+
+
+def as_number(name: str, value):
+    """A float parameter (or list of floats) given as int or float; ValueError otherwise."""
+    try:
+        if isinstance(value, (list, tuple)) or hasattr(value, "tolist"):
+            return [float(v) for v in value]
+        if isinstance(value, bool):
+            raise TypeError
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"parameter {name} must be a number (or a list of numbers), "
+                         f"got {value!r}") from None
+
+
+# -- parameter tables ------------------------------------------------------------------
+
+NUMBER_TYPES = ("double", "double[]")  # dynamically typed: an int is taken as a float
+TYPES = {bool: "bool", int: "int", float: "double", str: "string"}
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter of a node. ``low`` / ``high``: its range (``low_open``: ``low`` itself
+    is refused); ``runtime``: it may change while the node runs (else it is read at
+    start and a change is refused, with ``why`` if given). A name with ``<...>`` in it
+    is a family (``<snake>.spawn``): the node declares its members itself
+    (:meth:`TableNode.declare_member`). ``type``: from the default unless given
+    (``any``: dynamically typed, the node checks)."""
+
+    name: str
+    default: Any
+    description: str
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    runtime: bool = False
+    why: str = ""
+    type: str = ""
+
+    @property
+    def kind(self) -> str:
+        if self.type:
+            return self.type
+        d = self.default
+        if isinstance(d, (list, tuple)):
+            return f"{TYPES[type(d[0])]}[]"
+        return TYPES[type(d)]
+
+    @property
+    def family(self) -> bool:
+        return "<" in self.name
+
+    def range_text(self) -> str:
+        parts = []
+        if self.low is not None:
+            parts.append(f"{'>' if self.low_open else '>='} {self.low:g}")
+        if self.high is not None:
+            parts.append(f"<= {self.high:g}")
+        return " and ".join(parts)
+
+    def check(self, value):
+        """``value`` as the node uses it (numbers as floats), within the range; ValueError
+        with the reason."""
+        if self.kind in NUMBER_TYPES:
+            value = as_number(self.name, value)
+            if isinstance(value, float) and not math.isfinite(value) and (
+                    self.low is not None or self.high is not None):
+                raise ValueError(f"parameter {self.name} must be a finite number, "
+                                 f"got {show(value)}")
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and (
+                (self.low is not None and (value < self.low or
+                                           (self.low_open and value == self.low)))
+                or (self.high is not None and value > self.high)):
+            raise ValueError(f"parameter {self.name} must be {self.range_text()}, "
+                             f"got {value:g}")
+        return value
+
+    def descriptor(self, ranged: bool = False):
+        """Its ParameterDescriptor; ``ranged``: with the range as a FloatingPointRange or
+        IntegerRange (what ``describe`` shows; see :class:`TableNode`)."""
+        from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+        notes = [self.range_text()] if self.range_text() else []
+        notes.append("changeable at runtime" if self.runtime else "read at start")
+        d = ParameterDescriptor(description=self.description,
+                                additional_constraints="; ".join(notes),
+                                dynamic_typing=self.kind in NUMBER_TYPES or self.kind == "any")
+        if ranged and (self.low is not None or self.high is not None):
+            low = -math.inf if self.low is None else self.low
+            high = math.inf if self.high is None else self.high
+            if self.kind == "int":
+                big = 2 ** 63 - 1
+                d.integer_range = [IntegerRange(
+                    from_value=int(low) if math.isfinite(low) else -big,
+                    to_value=int(high) if math.isfinite(high) else big)]
+            else:
+                d.floating_point_range = [FloatingPointRange(from_value=float(low),
+                                                             to_value=float(high))]
+        return d
+
+    def markdown_row(self) -> str:
+        default = "" if self.default is None else f"`{_yaml_text(self.default)}`"
+        text = self.description + ("" if not self.runtime else " (changeable at runtime)")
+        rng = self.range_text()
+        return (f"| `{self.name}` | {self.kind} | {default} | {rng and f'`{rng}`'} | "
+                f"{text.replace('|', '/')} |")
+
+
+def _yaml_text(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return repr(value) if value == "" else value
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml_text(v) for v in value) + "]"
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def _table(*params: Param) -> dict[str, Param]:
+    return {p.name: p for p in params}
+
+
+_POSITIVE = {"low": 0.0, "low_open": True}
+_DYNAMIXEL = [  # the dynamixel backend's, given to it as options (the driver's others too)
+    Param("port", "/dev/ttyUSB0", "dynamixel: serial port of the bus adapter"),
+    Param("baud_rate", 1_000_000, "dynamixel: bus rate in bps"),
+    Param("servos", "", "dynamixel: servo table YAML ('' = config/servos.yaml)"),
+    Param("latency_timer", 16.0, "dynamixel: USB latency (ms) the timeouts assume (1 with "
+          "the FTDI udev rule)"),
+    Param("return_delay_time", 0, "dynamixel: wanted return delay (2 us units)"),
+    Param("status_return_level", 2, "dynamixel: wanted status return level (1 or 2)"),
+    Param("set_servo_settings", True, "dynamixel: write those two when they differ"),
+    Param("ping_retries", 3, "dynamixel: PINGs per servo at configure"),
+    Param("read_retries", 1, "dynamixel: re-reads of a damaged reply per cycle"),
+    Param("drop_after", 3, "dynamixel: missed cycles before a servo is dropped"),
+    Param("reprobe_period", 1.0, "dynamixel: s between PINGs of a dropped servo"),
+    Param("reconnect_max_backoff", 2.0, "dynamixel: longest wait between reconnects (s)"),
+    Param("busy_wait", 0.0, "dynamixel: us of polling before a reply is due (0 = off)"),
+    Param("attachment_port", "", "dynamixel: attachment board port ('' = none)"),
+    Param("attachment_timeout", ATTACHMENT_TIMEOUT, "wall s for a rack motion (sim: for the "
+          "sim's answer)"),
+]
+_TAP = [  # the recorder's and the live view's
+    Param("exclude", [""], "topics not to take"),
+    Param("snakes", list(SNAKES), "snakes whose TF is made"),
+    Param("tf_rate", 50.0, "TF per joint-state second without ground truth"),
+]
+
+PARAMETERS: dict[str, dict[str, Param]] = {
+    "driver": _table(
+        Param("snake", "snake_a", "URDF prefix of the snake"),
+        Param("backend", "sim", "servo backend: sim, dynamixel"),
+        Param("rate", 100.0, "control ticks per second (dynamixel; the sim's states pace "
+              "the sim backend)", **_POSITIVE),
+        Param("autostart", True, "configure and activate at start"),
+        Param("diagnostics_rate", 1.0, "/diagnostics messages per wall s", **_POSITIVE),
+        Param("connect_timeout", 10.0, "s to wait for the backend to open"),
+        Param("state_timeout", 2.0, "sim: s without a state from the sim that is an error"),
+        Param("watchdog_timeout", 0.2, "s between two ticks, on the driver's clock and the "
+              "wall clock both, after which the running trajectory is dropped",
+              runtime=True, **_POSITIVE),
+        *_DYNAMIXEL),
+    "gait": _table(
+        Param("snakes", ["snake_a", "snake_b"], "snakes the node plays gaits for"),
+        Param("publish_period", 0.1, "s between trajectory messages", **_POSITIVE),
+        Param("horizon", 1.0, "s of motion in each message (must exceed publish_period)",
+              **_POSITIVE),
+        Param("point_period", 0.05, "s between the points of a message", **_POSITIVE),
+        Param("start_lead", 0.3, "s from the start pose to the blend (the first message's "
+              "lag)", **_POSITIVE),
+        Param("max_speed", 0.0, "speed cap; 0: per gait, the speed at which the fastest "
+              "joint reaches its velocity limit", low=0.0),
+        Param("cmd_vel_timeout", 0.5, "s without a cmd_vel after which the drive stops",
+              **_POSITIVE),
+        Param("drive_linear", "crawl", "the snake drive's gait for linear.x: crawl, "
+              "undulation"),
+        Param("drive_lateral", "roll", "the snake drive's gait for linear.y: roll"),
+        Param("odom_frame", "odom", "frame of the drive's odometry"),
+        Param("gaits.<gait>.<key>", None, "a snake gait's parameter; the gaits of "
+              "config/gaits.yaml are the base layer", type="any")),
+    "mode_manager": _table(
+        Param("snakes", ["snake_a", "snake_b"], "the two snakes",
+              why="the snakes and their topics are made at start"),
+        Param("initial_mode", "snake", "what the snakes are when it starts",
+              why="it is the mode at start"),
+        Param("settle_time", 0.5, "s held after a keyframe sequence before its end is "
+              "checked", low=0.0, high=60.0, runtime=True),
+        Param("tracking_tolerance_deg", 10.0, "joint error at the end of a sequence that is "
+              "a failure", high=180.0, runtime=True, **_POSITIVE),
+        Param("fall_tilt_deg", 45.0, "body off the model's stance (sim ground truth): a "
+              "fall", high=180.0, runtime=True, **_POSITIVE),
+        Param("upright_tilt_deg", 30.0, "a snake rolled more onto its side is refused to "
+              "rise (sim)", high=180.0, runtime=True, **_POSITIVE),
+        Param("joint_state_timeout", 1.0, "s (of node and wall clock both) without joint "
+              "states: driver gone", high=60.0, runtime=True, **_POSITIVE),
+        Param("peer_timeout", 1.5, "s (wall) without /clock or the gait node's heartbeat: "
+              "gone", high=60.0, runtime=True, **_POSITIVE),
+        Param("service_timeout", 10.0, "s (wall) for /set_gait and /<snake>/set_attachment "
+              "answers", high=600.0, runtime=True, **_POSITIVE),
+        Param("point_period", 0.05, "s between the points of a keyframe trajectory",
+              high=1.0, runtime=True, **_POSITIVE),
+        Param("lead_time", 0.1, "s from publishing a trajectory to its start", low=0.0,
+              high=10.0, runtime=True),
+        Param("stability_rate", 2.0, "Hz of /<snake>/stability (up to 50 ms of model a "
+              "snake); 0 = off", low=0.0, high=50.0, runtime=True),
+        Param("keyframe_dir", "", "keyframe directory ('' = the installed "
+              "config/keyframes)", why="the keyframes are loaded from it at start")),
+    "sim": _table(
+        Param("gui", False, "open the PyBullet GUI (needs a display)"),
+        Param("physics_rate", 240.0, "physics steps per sim second", **_POSITIVE),
+        Param("servo_rate", 120.0, "servo states (control periods) per sim second; "
+              "physics_rate / servo_rate must be whole", **_POSITIVE),
+        Param("clock_rate", 20.0, "/clock messages per sim second", **_POSITIVE),
+        Param("real_time_factor", 1.0, "sim seconds per wall second; 0 = as fast as "
+              "possible", low=0.0),
+        Param("lockstep", True, "step on only when every driver has answered"),
+        Param("lockstep_timeout", 1.0, "wall s to wait for a driver's answer", **_POSITIVE),
+        Param("attachment_timeout", 3.0, "sim s for the rack's joint to form or go",
+              **_POSITIVE),
+        Param("snakes", list(SNAKES), "URDF prefixes of the snakes"),
+        Param("wait_for_drivers", None, "snakes whose drivers must take part before the "
+              "first step (none: step at once)", type="string[]"),
+        Param("ground_truth_rate", 50.0, "ground-truth poses per sim s; 0 = off"),
+        Param("lateral_friction", [0.5] * N_LINKS, "friction coefficient per link (8) or "
+              "for all (1)"),
+        Param("anisotropic_friction", [1.0, 1.0, 1.0], "friction scale along link x, y, z: "
+              "3 values or 8 x 3"),
+        Param("self_collision", True, "links of a snake collide"),
+        Param("record_dir", "", "write rendered frames here; '' = off"),
+        Param("record_fps", 5.0, "rendered frames per sim second (> 0 when recording)"),
+        Param("record_size", [360, 240], "[width, height] of the frames"),
+        Param("discovery_wait", 1.0, "s to look for another sim on this ROS domain at start"),
+        Param("<snake>.spawn", None, "[x, y, z, yaw] of <snake>_link_0 at start (default: "
+              "side by side)", type="double[]")),
+    "recorder": _table(
+        Param("dir", "", "bag directory (created; must not hold a bag); required"),
+        Param("name", "run", "bag file name without .mcap"),
+        Param("chunk_period", 1.0, "wall s between chunks", **_POSITIVE),
+        Param("chunk_bytes", 1_000_000, "bytes of messages per chunk"),
+        Param("compression", "zstd", "chunk compression: zstd, lz4, none"),
+        Param("batch_period", 0.05, "wall s between takes", **_POSITIVE),
+        Param("depth", 500, "messages kept per topic between takes", low=1),
+        *_TAP,
+        Param("tf", True, "make /tf, /tf_static, /robot_description"),
+        Param("diagnostics_period", 1.0, "wall s between diagnostics", **_POSITIVE)),
+    "live_view": _table(
+        Param("host", "127.0.0.1", "address to serve on (0.0.0.0: other machines too)"),
+        Param("port", 8765, "WebSocket port", low=0, high=65535),
+        Param("batch_period", 0.05, "wall s between takes", **_POSITIVE),
+        Param("depth", 100, "messages kept per topic between takes"),
+        *_TAP),
+}
+
+
+def find(table: str, name: str) -> Param | None:
+    """The parameter of ``table`` that ``name`` is (also a member of one of its families)."""
+    params = PARAMETERS[table]
+    if name in params:
+        return params[name]
+    for p in params.values():
+        if p.family and re.fullmatch(re.sub(r"<[^>]*>", r"[^.]+", re.escape(p.name)), name):
+            return p
+    return None
+
+
+class TableNode:
+    """A node mixin (before Node / LifecycleNode in the bases) for a node with a table in
+    :data:`PARAMETERS` (``TABLE``, its key): :meth:`declare_table` declares and checks
+    them, :meth:`check_changes` judges a change at runtime, and ``describe_parameter``
+    gives each with its range as a FloatingPointRange or IntegerRange, which the node
+    checks itself, with its reasons (:meth:`Param.check`)."""
+
+    TABLE = ""
+
+    def declare_table(self) -> dict[str, Any]:
+        """Declare every parameter of the table (the families are the node's to declare,
+        :meth:`declare_member`); {name: checked value}; ConfigError with the reason."""
+        return {p.name: self.declare_member(p)
+                for p in PARAMETERS[self.TABLE].values() if not p.family}
+
+    def declare_member(self, p: Param, name: str | None = None, default=None):
+        """Declare ``p`` (or its family's member ``name``, with ``default``) and return its
+        checked value; ConfigError with the reason. One declared already (from the
+        parameter overrides) is declared again with its descriptor, the same value."""
+        from rclpy.exceptions import ParameterException
+        from rclpy.parameter import Parameter
+
+        name = name or p.name
+        default = p.default if default is None else default
+        if self.has_parameter(name):
+            default = self.get_parameter(name).value
+            self.undeclare_parameter(name)
+        if default is None and p.kind == "string[]":  # typed, no value: none
+            default = Parameter.Type.STRING_ARRAY
+        try:
+            return p.check(self.declare_parameter(name, default, p.descriptor()).value)
+        except (ParameterException, ValueError, TypeError) as e:
+            text = str(e)
+            raise ConfigError(text if text.startswith("parameter ") else
+                              f"parameter {name}: {text}") from None
+
+    def check_changes(self, params) -> dict[str, Any]:
+        """{name: checked value} of a change at runtime, or ValueError with the reason for
+        the first parameter that is read at start (not ``runtime`` in the table; also
+        use_sim_time and the families) or has a value outside its range."""
+        out = {}
+        for prm in params:
+            p = PARAMETERS[self.TABLE].get(prm.name)
+            if p is None or not p.runtime:
+                why = p.why if p is not None else \
+                    "the clock is chosen at start" if prm.name == "use_sim_time" else ""
+                why = f" ({why})" if why else ""
+                raise ValueError(f"{prm.name[:200]} is read at start{why}; restart the node "
+                                 "to change it")
+            out[p.name] = p.check(prm.value)
+        return out
+
+    def describe_parameter(self, name: str):
+        d = super().describe_parameter(name)
+        p = find(self.TABLE, name)
+        if p is not None and (p.low is not None or p.high is not None):
+            ranged = p.descriptor(ranged=True)
+            d.floating_point_range = ranged.floating_point_range
+            d.integer_range = ranged.integer_range
+        return d
+
+
+def markdown(node: str) -> str:
+    """``node``'s parameter table as Markdown: a header and one row a parameter."""
+    rows = ["| name | type | default | range | description |", "|---|---|---|---|---|"]
+    return "\n".join(rows + [p.markdown_row() for p in PARAMETERS[node].values()])
+
+
+# -- main ------------------------------------------------------------------------------
+
+def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple = (ConfigError,),
+         exit_code: int = 1, spin: Callable | None = None, close: Callable | None = None,
+         stop=None) -> int:
+    """Run a node process: init, ``make_node()``, ``spin(node)`` (default rclpy.spin),
+    ``close(node)`` and destroy it however that ended, shut down; the exit code.
+
+    SIGINT / SIGTERM (rclpy's handlers; ``stop``, a threading.Event: handlers that set it
+    instead, for a node whose ``spin`` watches it) and an external shutdown end it with
+    0, as does an error raised after the context was shut down; one of ``errors`` with
+    ``exit_code``, its reason logged as fatal by the logger ``name`` (``<what>: <reason>``);
+    any other exception propagates."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.logging import get_logger
+    from rclpy.signals import SignalHandlerOptions
+
+    if stop is None:
+        rclpy.init(args=args)
+    else:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, frame: stop.set())
+    node = None
+    code = 0
+    try:
+        node = make_node()
+        (spin or rclpy.spin)(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except errors as e:
+        if rclpy.ok():
+            get_logger(name).fatal(f"{what}: {e}")
+            code = exit_code
+    except Exception:
+        if rclpy.ok():
+            raise
+        # else: SIGINT / SIGTERM shut the context down in the middle: a clean stop
+    finally:
+        if node is not None:
+            if close is not None:
+                close(node)
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001 - best effort at exit
+                pass
+        rclpy.try_shutdown()
+    return code
+
+
+def _cli(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m requbis_ros.node_glue",
+                                 description="The nodes' parameter tables.")
+    ap.add_argument("--markdown", metavar="NODE", choices=sorted(PARAMETERS),
+                    help="print NODE's parameter table as Markdown")
+    a = ap.parse_args(argv)
+    if a.markdown is None:
+        ap.print_help()
+        return 2
+    print(markdown(a.markdown))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

@@ -1,0 +1,207 @@
+"""The nodes' parameter tables (requbis_ros.node_glue) against the params files of config/
+and against rclpy: every parameter a file gives is in its node's table with a compatible
+type, and the defaults agree; declared from a table, a parameter has its descriptor, its
+range in ``describe``, its checks and, read at start, its refusal at runtime."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import yaml
+
+from requbis_ros import node_glue
+from requbis_ros.node_glue import PARAMETERS, ConfigError, find
+from requbis_ros.nodes import node_specs
+
+REPO = Path(__file__).resolve().parents[1]
+# what a params file sets to another value than the node's default, on purpose
+DELIBERATE = {
+    ("driver.yaml", "connect_timeout"): "in simulation the sim may start after the drivers",
+    ("driver_dynamixel.yaml", "backend"): "the real robot's file",
+}
+NOT_NODES = {"virtual_bus.yaml": "the emulator's flags, not a ROS node"}
+STANDARD = {"use_sim_time"}  # rclpy's own
+
+
+def _files() -> dict[str, str]:
+    """params file -> the node (table) it is for, from the launch list."""
+    specs = node_specs() + node_specs(real=True, ports={"snake_a": "/dev/null",
+                                                        "snake_b": "/dev/null"})
+    return {s.params_file: s.executable for s in specs if s.params_file}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _given(path: Path) -> dict:
+    data = yaml.safe_load(path.read_text()) or {}
+    out = {}
+    for section in data.values() if isinstance(data, dict) else ():
+        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
+            out.update(_flat(section["ros__parameters"]))
+    return out
+
+
+def _compatible(kind: str, value) -> bool:
+    scalar = {"bool": lambda v: isinstance(v, bool),
+              "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+              "double": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+              "string": lambda v: isinstance(v, str)}
+    if kind == "any":
+        return True
+    if kind.endswith("[]"):
+        return isinstance(value, list) and all(scalar[kind[:-2]](v) for v in value)
+    return scalar[kind](value)
+
+
+def test_every_params_file_is_a_nodes_and_names_only_its_parameters():
+    files = _files()
+    with_params = sorted(p.name for p in (REPO / "config").glob("*.yaml") if _given(p))
+    assert sorted(set(with_params) - set(NOT_NODES)) == sorted(files)
+    assert set(files.values()) <= set(PARAMETERS)
+    for file, node in files.items():
+        for name, value in _given(REPO / "config" / file).items():
+            if name in STANDARD:
+                continue
+            p = find(node, name)
+            assert p is not None, f"{file}: {name} is no parameter of {node}"
+            assert _compatible(p.kind, value), f"{file}: {name} = {value!r} is not {p.kind}"
+
+
+def test_the_params_files_give_the_tables_defaults():
+    for file, node in _files().items():
+        for name, value in _given(REPO / "config" / file).items():
+            p = find(node, name)
+            if p is None or p.default is None or (file, name) in DELIBERATE:
+                continue
+            assert value == p.default, f"{file}: {name} = {value!r}, {node}'s default " \
+                                       f"{p.default!r}"
+    assert all((file, name) in {(f, n) for f in _files() for n in _given(REPO / "config" / f)}
+               for file, name in DELIBERATE)
+
+
+def test_the_sim_table_and_the_world_agree():
+    from requbis_sim import world
+
+    sim = PARAMETERS["sim"]
+    assert sim["lateral_friction"].default == [world.DEFAULT_LATERAL_FRICTION] * 8
+    assert sim["anisotropic_friction"].default == list(world.ISOTROPIC)
+    assert tuple(sim["snakes"].default) == world.DEFAULT_SNAKES
+    given = _given(REPO / "config" / "sim.yaml")
+    for i, s in enumerate(sim["snakes"].default):  # the spawn family's default is the world's
+        assert given[f"{s}.spawn"] == pytest.approx(world.default_spawn(i).as_list())
+
+
+def test_each_default_passes_its_own_check_and_a_row_per_parameter():
+    for node, table in PARAMETERS.items():
+        for p in table.values():
+            if p.default is not None:
+                assert p.check(p.default) == p.default, (node, p.name)
+        rows = node_glue.markdown(node).splitlines()
+        assert rows[0] == "| name | type | default | range | description |"
+        assert len(rows) == 2 + len(table)
+        assert all(row.startswith(f"| `{name}` |") for row, name in zip(rows[2:], table))
+
+
+def test_checks_and_their_reasons():
+    mm = PARAMETERS["mode_manager"]
+    assert mm["settle_time"].check(1) == 1.0 and isinstance(mm["settle_time"].check(1), float)
+    with pytest.raises(ValueError, match=r"joint_state_timeout must be > 0 and <= 60, got 0"):
+        mm["joint_state_timeout"].check(0.0)
+    with pytest.raises(ValueError, match="must be a finite number"):
+        mm["fall_tilt_deg"].check(math.inf)
+    with pytest.raises(ValueError, match="must be a number"):
+        mm["settle_time"].check("long")
+    with pytest.raises(ValueError, match=r"port must be >= 0 and <= 65535, got 70000"):
+        PARAMETERS["live_view"]["port"].check(70000)
+    assert find("gait", "gaits.rolling.ax_deg").name == "gaits.<gait>.<key>"
+    assert find("gait", "gaits.rolling") is None
+    assert find("sim", "snake_a.spawn").name == "<snake>.spawn"
+
+
+@pytest.fixture
+def ros():
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.shutdown(context=context)
+
+
+def _node(context, table: str, **overrides):
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    class Probe(node_glue.TableNode, Node):
+        TABLE = table
+
+    return Probe(f"probe_{table}", context=context, start_parameter_services=False,
+                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+
+
+def test_a_table_declared_on_a_node(ros):
+    from rclpy.parameter import Parameter
+
+    node = _node(ros, "mode_manager", settle_time=2)
+    try:
+        values = node.declare_table()
+        assert values["settle_time"] == 2.0 and values["snakes"] == ["snake_a", "snake_b"]
+        d = node.describe_parameter("joint_state_timeout")
+        assert d.description.startswith("s (of node and wall clock both)")
+        assert d.additional_constraints == "> 0 and <= 60; changeable at runtime"
+        assert d.dynamic_typing
+        (r,) = d.floating_point_range
+        assert (r.from_value, r.to_value) == (0.0, 60.0)
+        assert node.describe_parameter("snakes").additional_constraints == "read at start"
+        assert not node.describe_parameter("snakes").floating_point_range
+        assert node.check_changes([Parameter("lead_time", value=0)]) == {"lead_time": 0.0}
+        for name, value, reason in (
+                ("snakes", ["snake_a"], "snakes is read at start (the snakes and their topics "
+                                        "are made at start); restart the node to change it"),
+                ("use_sim_time", True, "use_sim_time is read at start (the clock is chosen "
+                                       "at start)"),
+                ("lead_time", -1.0, "parameter lead_time must be >= 0 and <= 10, got -1")):
+            with pytest.raises(ValueError) as e:
+                node.check_changes([Parameter(name, value=value)])
+            assert reason in str(e.value)
+    finally:
+        node.destroy_node()
+
+
+def test_a_bad_value_at_start_is_a_config_error(ros):
+    for overrides, reason in (({"rate": 0}, "parameter rate must be > 0, got 0"),
+                              ({"baud_rate": 1.5}, "parameter baud_rate: "),
+                              ({"watchdog_timeout": "x"}, "watchdog_timeout must be a number")):
+        node = _node(ros, "driver", **overrides)
+        try:
+            with pytest.raises(ConfigError) as e:
+                node.declare_table()
+            assert reason in str(e.value)
+        finally:
+            node.destroy_node()
+
+
+def test_an_integer_range_in_describe(ros):
+    node = _node(ros, "live_view")
+    try:
+        assert node.declare_table()["port"] == 8765
+        (r,) = node.describe_parameter("port").integer_range
+        assert (r.from_value, r.to_value) == (0, 65535)
+    finally:
+        node.destroy_node()
+
+
+def test_markdown_on_the_command_line(capsys):
+    assert node_glue._cli(["--markdown", "gait"]) == 0
+    out = capsys.readouterr().out
+    assert "| `publish_period` | double | `0.1` | `> 0` | s between trajectory messages |" in out
