@@ -92,7 +92,6 @@ trajectory is dropped and the present positions held. Backend errors are logged
 from __future__ import annotations
 
 import collections
-import math
 import sys
 import threading
 import time
@@ -100,19 +99,18 @@ import time
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.logging import get_logger
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_msgs.srv import SetAttachment
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from requbis_ros import node_glue
 from requbis_ros.backends import (
     DIAG_ERROR,
     DIAG_OK,
@@ -121,7 +119,6 @@ from requbis_ros.backends import (
     DiagStatus,
     ServoBackend,
 )
-from requbis_ros.backends.base import ATTACHMENT_TIMEOUT
 from requbis_ros.backends.factory import make_backend
 from requbis_ros.core import model
 from requbis_ros.core.trajectory import (
@@ -130,7 +127,7 @@ from requbis_ros.core.trajectory import (
     message_arrays,
     parse_trajectory,
 )
-from requbis_ros.nodes import as_number
+from requbis_ros.node_glue import LATCHED, TableNode
 from requbis_ros.waiting import SWITCH_INTERVAL, spin_in_thread
 
 THROTTLE_S = 2.0  # s between repeats of the same backend error in the log
@@ -138,30 +135,11 @@ ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachm
 LOOP_WINDOW = 2.0  # wall s over which the control loop's rate and missed ticks are judged
 MISSED_WARN = 0.01  # fraction of missed ticks in that window that makes it a WARN
 LEVEL_CHECK_S = 0.1  # wall s between the loop's looks at the diagnostic levels
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
 
-# name -> (default, description, number): the dynamixel backend's parameters
-DYNAMIXEL_PARAMETERS = {
-    "port": ("/dev/ttyUSB0", "dynamixel: serial port of the bus adapter", False),
-    "baud_rate": (1_000_000, "dynamixel: bus rate in bps", False),
-    "servos": ("", "dynamixel: servo table YAML ('' = config/servos.yaml)", False),
-    "latency_timer": (16.0, "dynamixel: USB latency (ms) the timeouts assume", True),
-    "return_delay_time": (0, "dynamixel: wanted return delay (2 us units)", False),
-    "status_return_level": (2, "dynamixel: wanted status return level (1 or 2)", False),
-    "set_servo_settings": (True, "dynamixel: write those two when they differ", False),
-    "ping_retries": (3, "dynamixel: PINGs per servo at configure", False),
-    "read_retries": (1, "dynamixel: re-reads of a damaged reply per cycle", False),
-    "drop_after": (3, "dynamixel: missed cycles before a servo is dropped", False),
-    "reprobe_period": (1.0, "dynamixel: s between PINGs of a dropped servo", True),
-    "reconnect_max_backoff": (2.0, "dynamixel: longest wait between reconnects (s)", True),
-    "busy_wait": (0.0, "dynamixel: us of polling before a reply is due (0 = off)", True),
-    "attachment_port": ("", "dynamixel: attachment board port ('' = none)", False),
-    "attachment_timeout": (ATTACHMENT_TIMEOUT, "wall s for a rack motion (sim: for the sim's "
-                           "answer)", True),
-}
+# the driver's own parameters; the others of its table are options of the backend
+OWN_PARAMETERS = ("backend", "rate", "autostart", "diagnostics_rate", "watchdog_timeout")
 
 
 class StartupError(RuntimeError):
@@ -232,42 +210,21 @@ class LoopStats:
         return len(recent) / span, self.missed_fraction(), max(b for _, _, b in recent)
 
 
-class DriverNode(LifecycleNode):
+class DriverNode(TableNode, LifecycleNode):
+    TABLE = "driver"
+
     def __init__(self, backend: ServoBackend | None = None, **kwargs):
         """``backend``: use this one instead of making it from the parameters (tests)."""
         super().__init__("driver", **kwargs)
-
-        def declare(name, default, text, number=False):
-            # number: accept ints for floats (`-p rate:=50`) and check the type here
-            desc = ParameterDescriptor(description=text, dynamic_typing=number)
-            value = self.declare_parameter(name, default, desc).value
-            return as_number(name, value) if number else value
-
-        self.snake = str(declare("snake", "snake_a", "URDF prefix of the snake"))
-        self.backend_name = str(declare("backend", "sim", "servo backend: sim, dynamixel"))
-        self.rate = declare("rate", 100.0, "control ticks per second (dynamixel)", True)
-        self.autostart = bool(declare("autostart", True, "configure and activate at start"))
-        diag_rate = declare("diagnostics_rate", 1.0, "/diagnostics messages per wall s", True)
-        self._options = {
-            "snake": self.snake,
-            "context": self.context,
-            "connect_timeout": declare("connect_timeout", 10.0,
-                                       "s to wait for the backend to open", True),
-            "state_timeout": declare("state_timeout", 2.0,
-                                     "sim: s without a state from the sim that is an error",
-                                     True),
-        }
-        self.watchdog_timeout = declare(
-            "watchdog_timeout", 0.2, "s between two ticks, on the driver's clock and the wall "
-            "clock both, after which the running trajectory is dropped (changeable)", True)
-        for name, (default, text, number) in DYNAMIXEL_PARAMETERS.items():
-            self._options[name] = declare(name, default, text, number)
-        if not (self.rate > 0 and math.isfinite(self.rate)):
-            raise ValueError(f"rate must be > 0, got {self.rate}")
-        if not (diag_rate > 0 and math.isfinite(diag_rate)):
-            raise ValueError(f"diagnostics_rate must be > 0, got {diag_rate}")
-        if not (self.watchdog_timeout > 0 and math.isfinite(self.watchdog_timeout)):
-            raise ValueError(f"watchdog_timeout must be > 0, got {self.watchdog_timeout}")
+        p = self.declare_table()
+        self.snake = str(p["snake"])
+        self.backend_name = str(p["backend"])
+        self.rate = p["rate"]
+        self.autostart = bool(p["autostart"])
+        self.watchdog_timeout = p["watchdog_timeout"]
+        self._options = {"context": self.context,
+                         **{k: v for k, v in p.items() if k not in OWN_PARAMETERS}}
+        diag_rate = p["diagnostics_rate"]
 
         self.joint_names = model.joint_names(self.snake)
         self.lower, self.upper = model.joint_limits()
@@ -325,21 +282,11 @@ class DriverNode(LifecycleNode):
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Parameters are read at start (the backend, its port, the rates, the clock); only
         ``watchdog_timeout`` changes at runtime."""
-        fixed = [p.name for p in params if p.name != "watchdog_timeout"]
-        if fixed:
-            return SetParametersResult(
-                successful=False, reason=f"{', '.join(fixed)[:200]}: read at start; restart "
-                                         "the driver to change it (only watchdog_timeout "
-                                         "changes at runtime)")
-        for p in params:
-            try:
-                value = as_number(p.name, p.value)
-            except ValueError as e:
-                return SetParametersResult(successful=False, reason=str(e))
-            if not (value > 0 and math.isfinite(value)):
-                return SetParametersResult(successful=False,
-                                           reason=f"watchdog_timeout must be > 0, got {value}")
-            self.watchdog_timeout = value
+        try:
+            new = self.check_changes(params)
+        except ValueError as e:
+            return SetParametersResult(successful=False, reason=str(e))
+        self.watchdog_timeout = new.get("watchdog_timeout", self.watchdog_timeout)
         return SetParametersResult(successful=True)
 
     # -- lifecycle transitions --
@@ -771,15 +718,12 @@ class DriverNode(LifecycleNode):
         super().destroy_node()
 
 
-def main(args=None) -> int:
-    sys.setswitchinterval(SWITCH_INTERVAL)
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    executor = None
+def _spin(node: DriverNode) -> None:
+    """Configure and activate (``autostart``), then spin the node's executor (its
+    trajectories, lifecycle, parameters, rearm and diagnostics; the ticks have a thread of
+    their own)."""
+    executor = SingleThreadedExecutor()
     try:
-        node = DriverNode()
-        executor = SingleThreadedExecutor()
         if node.autostart:
             if node.trigger_configure() != SUCCESS:
                 raise StartupError(node.last_error or "configure failed")
@@ -787,26 +731,16 @@ def main(args=None) -> int:
                 raise StartupError(node.last_error or "activate failed")
         executor.add_node(node)
         executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (StartupError, BackendError, ValueError, ParameterException) as e:
-        get_logger("driver").fatal(f"cannot run the driver: {e}")
-        rc = 1
-    except Exception:
-        if rclpy.ok():
-            raise
-        # else: SIGINT/SIGTERM shut the context down in the middle of spinning
     finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.release()  # torque off (real servos) + close, also after SIGINT / errors
-            try:
-                node.destroy_node()
-            except Exception:  # noqa: BLE001 - best effort at exit
-                pass
-        rclpy.try_shutdown()
-    return rc
+        executor.shutdown(timeout_sec=2.0)
+
+
+def main(args=None) -> int:
+    sys.setswitchinterval(SWITCH_INTERVAL)
+    # release: torque off (real servos) + close, also after SIGINT / errors
+    return node_glue.main(DriverNode, args, name="driver", what="cannot run the driver",
+                          errors=(StartupError, BackendError, ValueError, ParameterException),
+                          spin=_spin, close=DriverNode.release)
 
 
 if __name__ == "__main__":

@@ -250,11 +250,11 @@ def test_make_backend_by_name():
 
 
 def test_one_attachment_timeout_for_the_driver_and_its_backends():
-    from requbis_ros.driver_node import DYNAMIXEL_PARAMETERS
+    from requbis_ros.node_glue import PARAMETERS
 
     sim = make_backend("sim", NAMES, LO, HI, snake=SNAKE)
     bus = make_backend("dynamixel", NAMES, LO, HI, snake=SNAKE, port="/dev/null")  # not opened
-    assert DYNAMIXEL_PARAMETERS["attachment_timeout"][0] == ATTACHMENT_TIMEOUT
+    assert PARAMETERS["driver"]["attachment_timeout"].default == ATTACHMENT_TIMEOUT
     assert sim.attachment_timeout == bus.attachment_timeout == ATTACHMENT_TIMEOUT
     assert make_backend("dynamixel", NAMES, LO, HI, port="/dev/null",
                         attachment_timeout=2.5).attachment_timeout == 2.5
