@@ -68,7 +68,6 @@ loop and wait for it (so an attachment can take sim time).
 from __future__ import annotations
 
 import collections
-import math
 import os
 import queue
 import sys
@@ -78,13 +77,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as p
-import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -95,9 +93,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64
 from std_srvs.srv import SetBool, Trigger
 
+from requbis_ros import node_glue
 from requbis_ros.core import model
 from requbis_ros.joint_state_cdr import CdrError, JointStateCodec
-from requbis_ros.nodes import as_number
+from requbis_ros.node_glue import LATCHED, PARAMETERS, RELIABLE, TableNode
 from requbis_ros.waiting import (
     SWITCH_INTERVAL,
     LatestMessage,
@@ -108,11 +107,8 @@ from requbis_ros.waiting import (
 
 from . import attachment_sim
 from .servos import AttachmentRequest, SnakeServos
-from .world import DEFAULT_LATERAL_FRICTION, DEFAULT_SNAKES, ISOTROPIC, Spawn, World, default_spawn
+from .world import Spawn, World, default_spawn
 
-RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 LATCHED_ALL = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)  # every sim's sample
 MAX_LAG = 0.1  # wall s behind the pacing schedule after which it stops catching up
@@ -148,8 +144,10 @@ class _Bus:
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2000))
 
 
-class SimNode(Node):
+class SimNode(TableNode, Node):
     """Parameters and services; :meth:`run` steps the world (see the module doc)."""
+
+    TABLE = "sim"
 
     def __init__(self, **kwargs):
         super().__init__("sim", **kwargs)
@@ -157,60 +155,32 @@ class SimNode(Node):
             self.get_logger().warn("the sim provides /clock and never uses sim time itself")
             self.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, False)])
 
-        def declare(name, default, text, number=False):
-            # number: accept ints for floats (`-p rate:=50`) and check the type here
-            desc = ParameterDescriptor(description=text, dynamic_typing=number)
-            value = self.declare_parameter(name, default, desc).value
-            return as_number(name, value) if number else value
-
-        self.gui = bool(declare("gui", False, "open the PyBullet GUI"))
-        self.physics_rate = declare("physics_rate", 240.0, "physics steps per sim second", True)
-        self.servo_rate = declare("servo_rate", 120.0,
-                                  "servo states (control periods) per sim second", True)
-        self.real_time_factor = declare(
-            "real_time_factor", 1.0, "sim seconds per wall second; 0 = as fast as possible", True)
-        self.lockstep = bool(declare("lockstep", True,
-                                     "step on only when every driver has answered"))
-        self.lockstep_timeout = declare("lockstep_timeout", 1.0,
-                                        "wall s to wait for a driver's answer", True)
-        self.attachment_timeout = declare("attachment_timeout", 3.0,
-                                          "sim s for the rack's joint to form or go", True)
-        clock_rate = declare("clock_rate", 20.0, "/clock messages per sim second", True)
-        self.snakes = list(declare("snakes", list(DEFAULT_SNAKES), "URDF prefixes of the snakes"))
-        self.wait_for_drivers = list(self.declare_parameter(
-            "wait_for_drivers", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
-                description="snakes whose drivers must take part before the first step "
-                            "(none: step at once)")).value or [])
+        p = self.declare_table()
+        self.gui = bool(p["gui"])
+        self.physics_rate = p["physics_rate"]
+        self.servo_rate = p["servo_rate"]
+        self.real_time_factor = p["real_time_factor"]
+        self.lockstep = bool(p["lockstep"])
+        self.lockstep_timeout = p["lockstep_timeout"]
+        self.attachment_timeout = p["attachment_timeout"]
+        clock_rate = p["clock_rate"]
+        self.snakes = list(p["snakes"])
+        self.wait_for_drivers = list(p["wait_for_drivers"] or [])
         unknown = [s for s in self.wait_for_drivers if s not in self.snakes]
         if unknown:
             raise ValueError(f"wait_for_drivers names {unknown}, not among the snakes "
                              f"{self.snakes}")
-        gt_rate = declare("ground_truth_rate", 50.0, "ground-truth poses per sim s; 0=off", True)
-        friction = declare("lateral_friction", [DEFAULT_LATERAL_FRICTION] * model.N_LINKS,
-                           "friction coefficient per link (8) or for all (1)", True)
-        aniso = declare("anisotropic_friction", list(ISOTROPIC),
-                        "friction scale along link x, y, z: 3 values or 8 x 3", True)
-        self_collision = bool(declare("self_collision", True, "links of a snake collide"))
-        self.record_dir = str(declare("record_dir", "", "write rendered frames here; '' = off"))
-        record_fps = declare("record_fps", 5.0, "rendered frames per sim second", True)
-        self.record_size = [int(v) for v in declare("record_size", [360, 240],
-                                                    "[width, height] of the frames", True)]
+        gt_rate = p["ground_truth_rate"]
+        self.record_dir = str(p["record_dir"])
+        record_fps = p["record_fps"]
+        self.record_size = [int(v) for v in p["record_size"]]
         spawn = {}
         for i, s in enumerate(self.snakes):
-            v = declare(f"{s}.spawn", default_spawn(i).as_list(),
-                        f"[x, y, z, yaw] of {s}_link_0 at start", True)
+            v = self.declare_member(PARAMETERS["sim"]["<snake>.spawn"], f"{s}.spawn",
+                                    default_spawn(i).as_list())
             if len(v) != 4:
                 raise ValueError(f"{s}.spawn needs [x, y, z, yaw], got {v}")
             spawn[s] = Spawn(*map(float, v))
-        for name, value, low in (("physics_rate", self.physics_rate, 0.0),
-                                 ("servo_rate", self.servo_rate, 0.0),
-                                 ("lockstep_timeout", self.lockstep_timeout, 0.0),
-                                 ("attachment_timeout", self.attachment_timeout, 0.0),
-                                 ("clock_rate", clock_rate, 0.0)):
-            if not (math.isfinite(value) and value > low):
-                raise ValueError(f"{name} must be > {low:g}, got {value}")
-        if self.real_time_factor < 0 or not math.isfinite(self.real_time_factor):
-            raise ValueError(f"real_time_factor must be >= 0, got {self.real_time_factor}")
         steps = self.physics_rate / self.servo_rate
         if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
             raise ValueError(f"physics_rate / servo_rate must be a whole number of steps, got "
@@ -225,8 +195,9 @@ class SimNode(Node):
         self._record_every = max(1, round(self.physics_rate / record_fps)) if self.record_dir \
             else 0
         world_kwargs = dict(snakes=self.snakes, spawn=spawn, physics_rate=self.physics_rate,
-                            lateral_friction=friction, anisotropic_friction=aniso,
-                            self_collision=self_collision)
+                            lateral_friction=p["lateral_friction"],
+                            anisotropic_friction=p["anisotropic_friction"],
+                            self_collision=bool(p["self_collision"]))
         World(-1, **world_kwargs)  # validate the parameters before connecting
 
         self.client_id = p.connect(p.GUI if self.gui else p.DIRECT)
@@ -254,8 +225,7 @@ class SimNode(Node):
             self.create_service(SetAttachment, f"/{s}/sim/set_attachment",
                                 self._attachment_cb(s))
         self.create_service(Trigger, "/sim/align_snakes", self._on_align)
-        self._watch_for_another_sim(declare("discovery_wait", 1.0, "s to look for another "
-                                            "sim on this ROS domain at start", True))
+        self._watch_for_another_sim(p["discovery_wait"])
         self.add_on_set_parameters_callback(self._on_set_parameters)  # all declared now
         self._clock_pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self._gt_pubs = {s: self.create_publisher(PoseStamped, f"/{s}/ground_truth", 10)
@@ -310,11 +280,10 @@ class SimNode(Node):
             "mix the clocks and the drivers of both; stop it or set another ROS_DOMAIN_ID")
 
     def _on_set_parameters(self, params) -> SetParametersResult:
-        names = [q.name for q in params if q.name != "use_sim_time" or q.value]
-        if names:
-            return SetParametersResult(
-                successful=False,
-                reason=f"{', '.join(names)}: read at start; restart the sim to change it")
+        try:  # (use_sim_time false: what the sim set itself)
+            self.check_changes([q for q in params if q.name != "use_sim_time" or q.value])
+        except ValueError as e:
+            return SetParametersResult(successful=False, reason=str(e))
         return SetParametersResult(successful=True)
 
     # -- the stepping loop (every PyBullet call is made here) --
@@ -645,29 +614,9 @@ class SimNode(Node):
 
 def main(args=None) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL)
-    rclpy.init(args=args)
-    node = None
-    rc = 0
-    try:
-        node = SimNode()
-        node.run()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (RuntimeError, ValueError, ParameterException) as e:
-        if rclpy.ok():
-            get_logger("sim").fatal(str(e))
-            rc = 1
-        # else: SIGINT/SIGTERM shut the context down while the node started or ran: a
-        # clean stop
-    except Exception:
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.shutdown()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return rc
+    return node_glue.main(SimNode, args, name="sim", what="cannot run the sim",
+                          errors=(RuntimeError, ValueError, ParameterException),
+                          spin=SimNode.run, close=SimNode.shutdown)
 
 
 if __name__ == "__main__":

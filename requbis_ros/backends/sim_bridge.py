@@ -38,13 +38,13 @@ from typing import Sequence
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_msgs.srv import SetAttachment
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
 from ..joint_state_cdr import CdrError, JointStateCodec
+from ..node_glue import LATCHED, RELIABLE
 from ..waiting import ManualCallbackGroup, SubscriptionWaiter, spin_in_thread
 from .base import (
     ATTACHMENT_TIMEOUT,
@@ -56,10 +56,6 @@ from .base import (
     JointReading,
     ServoBackend,
 )
-
-RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class SimBridgeBackend(ServoBackend):
