@@ -285,9 +285,9 @@ def bench_gaits(cycles: float, slow_rtf: float) -> dict:
     import yaml
 
     from requbis_ros.core.gaits import SNAKE_GAITS, load_gaits
-    from requbis_ros.gait_node import default_params_file
+    from requbis_ros.node_glue import config_path
 
-    with open(default_params_file(), encoding="utf-8") as f:
+    with open(config_path("gaits.yaml"), encoding="utf-8") as f:
         gaits = load_gaits(yaml.safe_load(f)["gait"]["ros__parameters"]["gaits"])
     out = {"gait.slow_real_time_factor": slow_rtf}
     for name in SNAKE_GAITS:

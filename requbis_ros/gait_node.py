@@ -37,34 +37,32 @@ Parameters (read at start): ``snakes``, ``publish_period``, ``horizon``, ``point
 ``max_speed`` (0: derived per gait from the velocity limits; > 0: also at most this),
 ``cmd_vel_timeout`` (0.5 s), ``drive_linear`` (crawl | undulation), ``drive_lateral``
 (roll), ``odom_frame`` (odom) and
-``gaits.<gait>.<key>`` as in config/gaits.yaml. The installed config/gaits.yaml (or the
-repository's, when not installed) is the base layer; parameter overrides (params files,
-``-p``) replace it key by key. A bad configuration exits with status 2 and the reason.
+``gaits.<gait>.<key>`` as in config/gaits.yaml (their table, with the defaults:
+:data:`requbis_ros.node_glue.PARAMETERS`). The gaits of the installed config/gaits.yaml (or
+the repository's, when not installed) are the base layer of the ``gaits.*`` parameters;
+parameter overrides (params files, ``-p``) replace them key by key. A bad configuration
+exits with status 2 and the reason.
 """
 
 from __future__ import annotations
 
 import math
 import multiprocessing
-import os
 import re
 import signal
 import sys
 import threading
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
-import rclpy
 import yaml
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Twist as TwistMsg
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
 from requbis_msgs.msg import ModeState
 from requbis_msgs.srv import SetGait
@@ -72,7 +70,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from requbis_ros import drive_ros
+from requbis_ros import drive_ros, node_glue
 from requbis_ros.core import biped, creep, model
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import quadruped as qd
@@ -88,6 +86,7 @@ from requbis_ros.core.gait_motion import (
 )
 from requbis_ros.core.gaits import GaitError, SinusoidGait, load_gaits
 from requbis_ros.core.peers import HEARTBEAT
+from requbis_ros.node_glue import LATCHED, PARAMETERS, ConfigError, TableNode, config_path
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 NODE_NAME = "gait"
@@ -99,18 +98,6 @@ MAX_CYCLE_TIME = 3600.0  # s: a speed at which one cycle takes longer is refused
 MAX_START_AHEAD = 3600.0  # s a start time may lie ahead of the clock
 # legged gaits: the mode their snakes must be in (when a mode manager publishes /mode_state)
 LEGGED = {"biped_walk": "biped", "quadruped_creep": "quadruped"}
-DEFAULTS = {
-    "snakes": ["snake_a", "snake_b"],
-    "publish_period": 0.1,
-    "horizon": 1.0,
-    "point_period": 0.05,
-    "start_lead": 0.3,
-    "max_speed": 0.0,
-    "cmd_vel_timeout": 0.5,
-    "drive_linear": "crawl",
-    "drive_lateral": "roll",
-    "odom_frame": "odom",
-}
 QUADRUPED = "quadruped"  # the joined agent's name: /quadruped/cmd_vel, /quadruped/odom
 _NAME_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -138,48 +125,22 @@ def _plan_worker(conn) -> None:
     conn.close()
 
 
-class ConfigError(Exception):
-    """The node's parameters are unusable; the message says why."""
-
-
-def default_params_file(name: str = "gaits.yaml") -> str | None:
-    """The installed share/requbis_ros/config/<name>, else the repository's, else None."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        path = os.path.join(get_package_share_directory("requbis_ros"), "config", name)
-        if os.path.isfile(path):
-            return path
-    except (ImportError, LookupError, ValueError, OSError):
-        pass
-    repo = Path(__file__).resolve().parents[1] / "config" / name
-    return str(repo) if repo.is_file() else None
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, name + "."))
-        else:
-            out[name] = v
-    return out
-
-
-def read_params_file(path: str) -> dict:
-    """Flat {name: value} of this node's section (``gait`` or ``/**``) of a params file."""
+def gait_definitions() -> dict:
+    """The gaits of the installed config/gaits.yaml (or the repository's), flat:
+    {"gaits.<gait>.<key>": value}; {} without the file. The base layer of the gait
+    parameters: a bare ``ros2 run requbis_ros gait`` plays them, and parameter overrides
+    replace them key by key."""
+    path = config_path("gaits.yaml")
+    if path is None:
+        return {}
     try:
         with open(path, encoding="utf-8") as f:
             data = yaml.safe_load(f) or {}
-    except (OSError, yaml.YAMLError) as e:
-        raise ConfigError(f"cannot read {path}: {e}") from e
-    params = {}
-    for key in ("/**", NODE_NAME, "/" + NODE_NAME):
-        section = data.get(key) if isinstance(data, dict) else None
-        if isinstance(section, dict) and isinstance(section.get("ros__parameters"), dict):
-            params.update(_flatten(section["ros__parameters"]))
-    return params
+        gaits = data[NODE_NAME]["ros__parameters"]["gaits"]
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as e:
+        raise ConfigError(f"cannot read the gaits of {path}: {e!r}") from e
+    return {f"gaits.{gait}.{key}": value for gait, keys in gaits.items()
+            for key, value in keys.items()}
 
 
 @dataclass
@@ -223,26 +184,25 @@ class _Agent:
     refused: str = ""  # the last refusal logged (a repeated one is not logged again)
 
 
-class GaitNode(Node):
+class GaitNode(TableNode, Node):
+    TABLE = NODE_NAME
+
     def __init__(self, **kwargs):
         super().__init__(
             NODE_NAME, automatically_declare_parameters_from_overrides=True, **kwargs
         )
-        self._declare_base_layer()
-        self._read_config()
+        self._read_config(self.declare_table())
         self._epoch_ns: int | None = None
         self._last_t: float | None = None
         self._lo, self._hi = model.joint_limits()
 
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._snakes: dict[str, _Snake] = {}
         for name in self._snake_names:
             s = _Snake(
                 name=name,
                 joints=model.joint_names(name),
                 traj_pub=self.create_publisher(JointTrajectory, f"/{name}/joint_trajectory", 10),
-                gait_pub=self.create_publisher(String, f"/{name}/gait", latched),
+                gait_pub=self.create_publisher(String, f"/{name}/gait", LATCHED),
             )
             # taken when a start needs the pose, not each of the driver's ticks (an
             # executor wake-up per joint state would cost this node a core at 120 Hz)
@@ -253,8 +213,8 @@ class GaitNode(Node):
             self._snakes[name] = s
 
         self._modes: dict[str, str] | None = None  # from /mode_state, once one arrives
-        self._setup_drive(latched)
-        self.create_subscription(ModeState, "/mode_state", self._on_mode_state, latched)
+        self._setup_drive()
+        self.create_subscription(ModeState, "/mode_state", self._on_mode_state, LATCHED)
         self._legged: dict[str, object] = {}  # gait -> its plan, or the Exception it raised
         threading.Thread(target=self._plan_legged, name="plan_legged", daemon=True).start()
         self.create_service(SetGait, "/set_gait", self._on_set_gait)
@@ -270,26 +230,8 @@ class GaitNode(Node):
 
     # --- configuration -------------------------------------------------------------------
 
-    def _declare_base_layer(self) -> None:
-        base = dict(DEFAULTS)
-        path = default_params_file()
-        if path is not None:
-            base.update(read_params_file(path))
-        for name, value in base.items():
-            if not self.has_parameter(name):
-                try:
-                    self.declare_parameter(name, value)
-                except Exception as e:  # noqa: BLE001 - rclpy raises several types here
-                    raise ConfigError(f"{path or 'defaults'}: parameter {name}: {e}") from e
-
-    def _read_config(self) -> None:
-        def get(name):
-            return self.get_parameter(name).value
-
-        snakes = get("snakes")
-        if isinstance(snakes, str):
-            snakes = [snakes]
-        snakes = list(snakes or [])
+    def _read_config(self, p: dict) -> None:
+        snakes = list(p["snakes"])
         if not snakes:
             raise ConfigError("parameter snakes is empty")
         bad = [s for s in snakes if not isinstance(s, str) or not _NAME_RE.match(s)]
@@ -298,42 +240,35 @@ class GaitNode(Node):
         if len(set(snakes)) != len(snakes):
             raise ConfigError(f"parameter snakes has duplicates: {snakes}")
         self._snake_names = snakes
-
-        def positive(name):
-            v = get(name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v <= 0:
-                raise ConfigError(f"parameter {name} must be a positive number, got {v!r}")
-            return float(v)
-
-        self._publish_period = positive("publish_period")
-        self._cmd_vel_timeout = positive("cmd_vel_timeout")
-        self._odom_frame = str(get("odom_frame"))
+        self._publish_period = p["publish_period"]
+        self._cmd_vel_timeout = p["cmd_vel_timeout"]
+        self._odom_frame = str(p["odom_frame"])
         if not _NAME_RE.match(self._odom_frame):
             raise ConfigError(f"parameter odom_frame: not a frame name: {self._odom_frame!r}")
-        path = default_params_file("drive.yaml")
+        path = config_path("drive.yaml")
         try:
             cal = Calibration.load(path) if path else Calibration.load()
-            self._snake_drive = SnakeDrive(cal, linear=str(get("drive_linear")),
-                                           lateral=str(get("drive_lateral")))
+            self._snake_drive = SnakeDrive(cal, linear=str(p["drive_linear"]),
+                                           lateral=str(p["drive_lateral"]))
         except (OSError, KeyError, ValueError, TypeError) as e:
             raise ConfigError(f"drive (drive_linear, drive_lateral, config/drive.yaml): "
                               f"{e}") from e
-        self._horizon = positive("horizon")
-        self._point_period = positive("point_period")
+        self._horizon = p["horizon"]
+        self._point_period = p["point_period"]
         if self._horizon <= self._publish_period:
             raise ConfigError(
                 f"horizon ({self._horizon} s) must exceed publish_period "
                 f"({self._publish_period} s), or the driver runs out of trajectory")
         if self._point_period > self._horizon:
             raise ConfigError(f"point_period ({self._point_period} s) exceeds horizon")
-        self._start_lead = positive("start_lead")
-        cap = get("max_speed")
-        if isinstance(cap, bool) or not isinstance(cap, (int, float)) or not math.isfinite(cap) \
-                or cap < 0:
-            raise ConfigError(f"parameter max_speed must be >= 0 (0: from the velocity limits), "
-                              f"got {cap!r}")
+        self._start_lead = p["start_lead"]
+        cap = p["max_speed"]
 
+        family = PARAMETERS[NODE_NAME]["gaits.<gait>.<key>"]
+        base = gait_definitions()
+        given = {f"gaits.{key}" for key in self.get_parameters_by_prefix("gaits")}
+        for name in sorted(set(base) | given):
+            self.declare_member(family, name, base.get(name))
         cfg: dict[str, dict] = {}
         for key, param in self.get_parameters_by_prefix("gaits").items():
             gait, _, sub = key.partition(".")
@@ -359,11 +294,10 @@ class GaitNode(Node):
                 raise ConfigError(f"gait {name}: {e}") from e
 
     def _on_set_parameters(self, params) -> SetParametersResult:
-        fixed = set(DEFAULTS) | {"use_sim_time"}  # (the gaits' times run on the start's clock)
-        for p in params:
-            if p.name in fixed or p.name.startswith("gaits."):
-                return SetParametersResult(
-                    successful=False, reason=f"{p.name} is read at start; restart the node")
+        try:
+            self.check_changes(params)  # (the gaits' times run on the start's clock)
+        except ValueError as e:
+            return SetParametersResult(successful=False, reason=str(e))
         return SetParametersResult(successful=True)
 
     def _heartbeat(self) -> None:
@@ -629,7 +563,7 @@ class GaitNode(Node):
 
     # --- drive: cmd_vel and odometry (issue 11; requbis_ros.drive_ros) -------------------
 
-    def _setup_drive(self, latched) -> None:
+    def _setup_drive(self) -> None:
         names = [(s, (s,)) for s in self._snake_names]
         if len(self._snake_names) == 2:
             names.append((QUADRUPED, tuple(self._snake_names)))
@@ -638,8 +572,8 @@ class GaitNode(Node):
             a = _Agent(
                 name=name, snakes=snakes,
                 odom_pub=self.create_publisher(Odometry, f"/{name}/odom", 10),
-                limited_pub=self.create_publisher(TwistMsg, f"/{name}/cmd_vel_limited", latched),
-                status_pub=self.create_publisher(String, f"/{name}/drive_status", latched),
+                limited_pub=self.create_publisher(TwistMsg, f"/{name}/cmd_vel_limited", LATCHED),
+                status_pub=self.create_publisher(String, f"/{name}/drive_status", LATCHED),
                 base_frame=f"{name}_base", pose=np.zeros(3))
             self.create_subscription(TwistMsg, f"/{name}/cmd_vel",
                                      lambda msg, a=a: self._on_cmd_vel(a, msg), 10)
@@ -1087,22 +1021,8 @@ def _ns(times) -> np.ndarray:
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = GaitNode()
-        rclpy.spin(node)
-    except ConfigError as e:
-        print(f"gait: bad configuration: {e}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return node_glue.main(GaitNode, args, name=NODE_NAME, what="bad configuration",
+                          exit_code=2)
 
 
 if __name__ == "__main__":
