@@ -61,22 +61,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point32, PoseStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration as RosDuration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_services_default
+from rclpy.qos import QoSProfile, qos_profile_services_default
 from requbis_msgs.msg import ModeState, Stability
 from requbis_msgs.srv import SetAttachment, SetGait, SetMode
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from requbis_ros import node_glue
 from requbis_ros.core import keyframes as kf
 from requbis_ros.core import model, recovery, truth_checks
 from requbis_ros.core import modes as mg
@@ -84,11 +83,10 @@ from requbis_ros.core import quadruped as qd
 from requbis_ros.core import stability as stab
 from requbis_ros.core.echo import clip, show, show_list
 from requbis_ros.core.peers import PeerWatch
-from requbis_ros.nodes import as_number
+from requbis_ros.node_glue import LATCHED, LATEST, ConfigError, TableNode, config_path
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 NODE_NAME = "mode_manager"
-LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)  # keep the newest only
 DIAG_ERROR = 2
 STANCE_GAP = 0.005  # m a stance foot may be off the floor by the model (servo sag)
 FALL_PERIOD = 0.2  # s (wall) between two fall checks of a snake: the model costs ~6 ms
@@ -99,32 +97,6 @@ MODE_STANCES = {"snake": ("lying",), "biped": ("foot_a", "foot_b", "both_feet"),
 START_STANCE = {"snake": "lying", "biped": "both_feet", "quadruped": "four_feet"}
 # the same for two-snake (joined) sequences: two bipeds side by side stand on four flat feet
 JOINED_START_STANCE = {"snake": "lying", "biped": "four_feet_bent", "quadruped": "four_feet"}
-PARAMS = {  # name: (default, number?)
-    "snakes": (["snake_a", "snake_b"], False),
-    "initial_mode": ("snake", False),
-    "settle_time": (0.5, True),
-    "tracking_tolerance_deg": (10.0, True),
-    "fall_tilt_deg": (45.0, True),
-    "upright_tilt_deg": (30.0, True),
-    "joint_state_timeout": (1.0, True),
-    "peer_timeout": (1.5, True),
-    "service_timeout": (10.0, True),
-    "point_period": (0.05, True),
-    "lead_time": (0.1, True),
-    "stability_rate": (2.0, True),
-    "keyframe_dir": ("", False),
-}
-# what a number parameter must be: (lowest, lowest allowed?, highest)
-RANGES = {"settle_time": (0.0, True, 60.0), "tracking_tolerance_deg": (0.0, False, 180.0),
-          "fall_tilt_deg": (0.0, False, 180.0), "upright_tilt_deg": (0.0, False, 180.0),
-          "joint_state_timeout": (0.0, False, 60.0), "peer_timeout": (0.0, False, 60.0),
-          "service_timeout": (0.0, False, 600.0), "point_period": (0.0, False, 1.0),
-          "lead_time": (0.0, True, 10.0), "stability_rate": (0.0, True, 50.0)}
-# read once at start: a change at runtime is refused with this reason
-AT_START = {"snakes": "the snakes and their topics are made at start",
-            "initial_mode": "it is the mode at start",
-            "keyframe_dir": "the keyframes are loaded from it at start",
-            "use_sim_time": "the transitions' times are on the clock chosen at start"}
 WATCHDOG_PERIOD = 0.25  # s (steady) between two looks at the peers
 RISE = ("snake_to_biped", "snakes_to_quadruped")  # sequences that rise from the floor
 WAYS_DOWN = ("biped_to_snake", "quadruped_to_snakes")  # planned anew when refused
@@ -132,37 +104,8 @@ RECOVER = "recover"  # lie down straight from a fault (planned when standing)
 SERVICE_DEPTH = 100  # /set_mode requests waiting at once; more are dropped by the middleware
 
 
-def default_keyframe_dir() -> Path:
-    """The installed share/requbis_ros/config/keyframes, else the repository's."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        path = Path(get_package_share_directory("requbis_ros")) / "config" / "keyframes"
-        if path.is_dir():
-            return path
-    except (ImportError, LookupError, ValueError, OSError):
-        pass
-    return kf.KEYFRAME_DIR
-
-
-class ConfigError(Exception):
-    """The node's parameters are unusable; the message says why."""
-
-
 class StepFailed(Exception):
     """A transition step failed; the message says why."""
-
-
-def _number(name: str, value) -> float:
-    """A number parameter's value, checked against its range (ValueError with the reason)."""
-    v = as_number(name, value)
-    if isinstance(v, list) or not math.isfinite(v):
-        raise ValueError(f"parameter {name} must be a finite number, got {show(value)}")
-    lo, lo_ok, hi = RANGES.get(name, (-math.inf, True, math.inf))
-    if v < lo or (v == lo and not lo_ok) or v > hi:
-        low = f">= {lo:g}" if lo_ok else f"> {lo:g}"
-        raise ValueError(f"parameter {name} must be {low} and <= {hi:g}, got {v:g}")
-    return v
 
 
 def _duration(seconds: float) -> Duration:
@@ -228,23 +171,19 @@ class _Run:
         return f"{self.t.name} [{', '.join(self.t.snakes)}] {where}".strip()
 
 
-class ModeManager(Node):
+class ModeManager(TableNode, Node):
+    TABLE = NODE_NAME
+
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
-        p = {}
-        for name, (default, number) in PARAMS.items():
-            v = self.declare_parameter(name, default).value
-            try:
-                p[name] = _number(name, v) if number else v
-            except ValueError as e:
-                raise ConfigError(str(e)) from None
+        p = self.declare_table()
         try:
             self.state = mg.RobotState.initial(tuple(p["snakes"]), str(p["initial_mode"]))
         except ValueError as e:
             raise ConfigError(str(e)) from None
         self.p = p
-        self._keyframe_dir = Path(p["keyframe_dir"]) if p["keyframe_dir"] else \
-            default_keyframe_dir()
+        self._keyframe_dir = Path(p["keyframe_dir"] or config_path("keyframes")
+                                  or kf.KEYFRAME_DIR)
         self._tol = math.radians(p["tracking_tolerance_deg"])
         self._fall = math.radians(p["fall_tilt_deg"])
         self._runs: list[_Run] = []
@@ -254,9 +193,7 @@ class ModeManager(Node):
         self._planner_lock = threading.Lock()  # the two check threads build them once
         self._peers = PeerWatch(timeout=p["peer_timeout"])
         self._warned: set[str] = set()  # peers gone that faulted nobody, warned once
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._state_pub = self.create_publisher(ModeState, "/mode_state", latched)
+        self._state_pub = self.create_publisher(ModeState, "/mode_state", LATCHED)
         self._gait_client = self.create_client(SetGait, "/set_gait")
         self.snakes: dict[str, _Snake] = {}
         for name in self.state.snakes:
@@ -273,7 +210,7 @@ class ModeManager(Node):
                 callback_group=manual)), LatestMessage(self.create_subscription(
                     PoseStamped, f"/{name}/ground_truth", self._on_truth(s), LATEST,
                     callback_group=manual)), LatestMessage(self.create_subscription(
-                        String, f"/{name}/gait", self._on_gait(s), latched,
+                        String, f"/{name}/gait", self._on_gait(s), LATCHED,
                         callback_group=manual))]
             self.snakes[name] = s
         self.roles = dict(zip(self.state.snakes, qd.SNAKES))  # who plays snake_a / snake_b
@@ -338,17 +275,10 @@ class ModeManager(Node):
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Parameters read at start are refused with the reason; the others are checked
         (all of them before any is applied) and applied at once."""
-        new = {}
-        for prm in params:
-            if prm.name in AT_START:
-                return SetParametersResult(
-                    successful=False, reason=f"{prm.name} is read at start ({AT_START[prm.name]});"
-                                             f" restart the node to change it")
-            if prm.name in PARAMS and PARAMS[prm.name][1]:
-                try:
-                    new[prm.name] = _number(prm.name, prm.value)
-                except ValueError as e:
-                    return SetParametersResult(successful=False, reason=str(e))
+        try:
+            new = self.check_changes(params)
+        except ValueError as e:
+            return SetParametersResult(successful=False, reason=str(e))
         for name, v in new.items():
             self.p[name] = v
             if name == "stability_rate":
@@ -829,22 +759,8 @@ def _stability_msg(stamp, frame: str, stance: str | None, r) -> Stability:
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = ModeManager()
-        rclpy.spin(node)
-    except ConfigError as e:
-        print(f"mode_manager: bad configuration: {e}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return node_glue.main(ModeManager, args, name=NODE_NAME, what="bad configuration",
+                          exit_code=2)
 
 
 if __name__ == "__main__":
