@@ -22,20 +22,16 @@ machines connect), ``port`` (8765), ``batch_period`` (0.05 wall s), ``depth`` (1
 from __future__ import annotations
 
 import queue
-import signal
 import sys
 import threading
 import time
 
-import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 
-from requbis_ros import msgdefs
+from requbis_ros import msgdefs, node_glue
 from requbis_ros.core import tf_frames
-from requbis_ros.core.urdf import SNAKES
-from requbis_ros.nodes import declare_parameter
+from requbis_ros.node_glue import TableNode
 from requbis_ros.topic_tap import (
     DESCRIPTION_TOPIC,
     STRING_TYPE,
@@ -63,29 +59,21 @@ class _Listener:
         self.subscribed.put(channel.id)
 
 
-class LiveViewNode(Node):
+class LiveViewNode(TableNode, Node):
     """Forwards the tap's messages to a Foxglove WebSocket server (:meth:`run`)."""
+
+    TABLE = "live_view"
 
     def __init__(self, **kwargs):
         import foxglove
 
         super().__init__("live_view", start_parameter_services=False, **kwargs)
 
-        def declare(name, default, text, number=False):
-            return declare_parameter(self, name, default, text, number)
-
-        self.host = str(declare("host", "127.0.0.1", "address to serve on"))
-        port = declare("port", 8765, "WebSocket port", True)
-        self.batch_period = declare("batch_period", 0.05, "wall s between takes", True)
-        depth = int(declare("depth", 100, "messages kept per topic between takes", True))
-        exclude = list(declare("exclude", [""], "topics not to serve"))
-        self.snakes = list(declare("snakes", list(SNAKES), "snakes whose TF is made"))
-        tf_rate = declare("tf_rate", 50.0, "TF per joint-state second without ground truth",
-                          True)
-        if port != int(port) or not 0 <= port <= 65535:
-            raise ValueError(f"port must be a whole number in 0..65535, got {port}")
-        if not self.batch_period > 0:
-            raise ValueError(f"batch_period must be > 0, got {self.batch_period}")
+        p = self.declare_table()
+        self.host = str(p["host"])
+        port = p["port"]
+        self.batch_period = p["batch_period"]
+        self.snakes = list(p["snakes"])
         self._fg = foxglove
         self.listener = _Listener()
         try:
@@ -98,10 +86,10 @@ class LiveViewNode(Node):
         self.port = self.server.port
         self.channels: dict[int, object] = {}
         self.latched: dict[int, bytes] = {}  # channel id -> last message, re-sent on subscribe
-        self.tap = TopicTap(self, self._on_topic, self._on_message, depth=depth,
-                            exclude=[t for t in exclude if t],
+        self.tap = TopicTap(self, self._on_topic, self._on_message, depth=p["depth"],
+                            exclude=[t for t in p["exclude"] if t],
                             skip={TF_TOPIC, TF_STATIC_TOPIC, DESCRIPTION_TOPIC})
-        self.synth = TfSynth(self.snakes, tf_rate)
+        self.synth = TfSynth(self.snakes, p["tf_rate"])
         tf_def = msgdefs.definition(tf_frames.TF_MESSAGE_TYPE)
         self._tf = self._channel(TF_TOPIC, tf_frames.TF_MESSAGE_TYPE, tf_def)
         for topic, type_name, definition, data in (
@@ -160,23 +148,9 @@ class LiveViewNode(Node):
 
 def main(args=None) -> int:
     batch_scheduling()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, frame: STOP.set())
-    node = None
-    code = 0
-    try:
-        node = LiveViewNode()
-        node.run()
-    except (LiveViewError, ValueError, ParameterException) as e:
-        print(f"[live_view] refused: {e}", file=sys.stderr, flush=True)
-        code = 1
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return node_glue.main(LiveViewNode, args, name="live_view", what="refused",
+                          errors=(LiveViewError, ValueError, ParameterException),
+                          spin=LiveViewNode.run, close=LiveViewNode.close, stop=STOP)
 
 
 if __name__ == "__main__":

@@ -164,29 +164,6 @@ def parse_ports(items) -> dict[str, str]:
     return out
 
 
-def as_number(name: str, value):
-    """A float parameter (or list of floats) given as int or float; ValueError otherwise."""
-    try:
-        if isinstance(value, (list, tuple)) or hasattr(value, "tolist"):
-            return [float(v) for v in value]
-        if isinstance(value, bool):
-            raise TypeError
-        return float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"parameter {name} must be a number (or a list of numbers), "
-                         f"got {value!r}") from None
-
-
-def declare_parameter(node, name: str, default, text: str, number: bool = False):
-    """Declare a node's parameter with its description and return its value; ``number``: a
-    float given as int or float (:func:`as_number`)."""
-    from rcl_interfaces.msg import ParameterDescriptor
-
-    desc = ParameterDescriptor(description=text, dynamic_typing=number)
-    value = node.declare_parameter(name, default, desc).value
-    return as_number(name, value) if number else value
-
-
 def parse_bool(text: str) -> bool:
     t = str(text).strip().lower()
     if t in ("true", "1", "yes", "on"):

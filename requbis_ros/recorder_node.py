@@ -31,21 +31,17 @@ ground truth), ``diagnostics_period`` (1.0 wall s).
 
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 import time
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 
-from requbis_ros import bag, msgdefs
+from requbis_ros import bag, msgdefs, node_glue
 from requbis_ros.core import tf_frames
-from requbis_ros.core.urdf import SNAKES
-from requbis_ros.nodes import declare_parameter
+from requbis_ros.node_glue import TableNode
 from requbis_ros.topic_tap import (
     DESCRIPTION_TOPIC,
     LATCHED_QOS,
@@ -62,45 +58,30 @@ OK, WARN, ERROR = b"\x00", b"\x01", b"\x02"
 STOP = threading.Event()  # SIGINT / SIGTERM
 
 
-class RecorderNode(Node):
+class RecorderNode(TableNode, Node):
     """Takes the tap's messages into a :class:`requbis_ros.bag.BagWriter` (:meth:`run`)."""
+
+    TABLE = "recorder"
 
     def __init__(self, **kwargs):
         super().__init__("recorder", start_parameter_services=False, **kwargs)
 
-        def declare(name, default, text, number=False):
-            return declare_parameter(self, name, default, text, number)
-
-        directory = str(declare("dir", "", "bag directory (created; must not hold a bag)"))
-        name = str(declare("name", "run", "bag file name without .mcap"))
-        self.chunk_period = declare("chunk_period", 1.0, "wall s between chunks", True)
-        chunk_bytes = int(declare("chunk_bytes", 1_000_000, "bytes of messages per chunk", True))
-        compression = str(declare("compression", "zstd", "chunk compression: zstd, lz4, none"))
-        self.batch_period = declare("batch_period", 0.05, "wall s between takes", True)
-        depth = int(declare("depth", 500, "messages kept per topic between takes", True))
-        exclude = list(declare("exclude", [""], "topics not to record"))
-        self.snakes = list(declare("snakes", list(SNAKES), "snakes whose TF is made"))
-        self.make_tf = bool(declare("tf", True, "make /tf, /tf_static, /robot_description"))
-        tf_rate = declare("tf_rate", 50.0, "TF per joint-state second without ground truth",
-                          True)
-        self.diag_period = declare("diagnostics_period", 1.0, "wall s between diagnostics",
-                                   True)
-        for pname, value in (("chunk_period", self.chunk_period),
-                             ("batch_period", self.batch_period),
-                             ("diagnostics_period", self.diag_period)):
-            if not value > 0:
-                raise ValueError(f"{pname} must be > 0, got {value}")
-        if depth < 1:
-            raise ValueError(f"depth must be >= 1, got {depth}")
+        p = self.declare_table()
+        directory = str(p["dir"])
+        self.chunk_period = p["chunk_period"]
+        self.batch_period = p["batch_period"]
+        self.snakes = list(p["snakes"])
+        self.make_tf = bool(p["tf"])
+        self.diag_period = p["diagnostics_period"]
         if not directory.strip():
             raise ValueError("parameter dir (the bag directory) is required")
-        self.writer = bag.BagWriter(directory, name, chunk_bytes=chunk_bytes,
-                                    compression=compression)
+        self.writer = bag.BagWriter(directory, str(p["name"]), chunk_bytes=p["chunk_bytes"],
+                                    compression=str(p["compression"]))
         self.reason = ""  # why recording stopped early
         made = {TF_TOPIC, TF_STATIC_TOPIC, DESCRIPTION_TOPIC} if self.make_tf else set()
-        self.tap = TopicTap(self, self._on_topic, self._on_message, depth=depth,
-                            exclude=[t for t in exclude if t], skip=made)
-        self.synth = TfSynth(self.snakes, tf_rate) if self.make_tf else None
+        self.tap = TopicTap(self, self._on_topic, self._on_message, depth=p["depth"],
+                            exclude=[t for t in p["exclude"] if t], skip=made)
+        self.synth = TfSynth(self.snakes, p["tf_rate"]) if self.make_tf else None
         if self.make_tf:
             now = time.time_ns()
             self._tf_id = self.writer.add_topic(TF_TOPIC, tf_frames.TF_MESSAGE_TYPE,
@@ -201,27 +182,9 @@ class RecorderNode(Node):
 
 def main(args=None) -> int:
     batch_scheduling()
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-    code = 0
-
-    def on_signal(signum, frame):
-        STOP.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
-    try:
-        node = RecorderNode()
-        node.run()
-    except (bag.BagError, ValueError, ParameterException) as e:
-        print(f"[recorder] refused: {e}", file=sys.stderr, flush=True)
-        code = 1
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return node_glue.main(RecorderNode, args, name="recorder", what="refused",
+                          errors=(bag.BagError, ValueError, ParameterException),
+                          spin=RecorderNode.run, close=RecorderNode.close, stop=STOP)
 
 
 if __name__ == "__main__":
