@@ -50,7 +50,8 @@ from std_srvs.srv import Trigger
 from requbis_ros.bench_stack import stop_bringup
 from requbis_ros.core import model
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
+from requbis_ros.node_glue import LATCHED, LATEST
+from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 STALL = 30.0  # wall s without sim time moving: the sim is gone
 WALL_PER_SIM = 20.0  # wall s per sim s a step may take at most (a real-time factor of 0.05)

@@ -49,7 +49,8 @@ from requbis_ros.core import drive as dv
 from requbis_ros.core import model, tf_frames
 from requbis_ros.core import odometry as odo
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
+from requbis_ros.node_glue import LATCHED, LATEST
+from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 STALL = 60.0  # wall s without sim time moving: the sim is gone
 A, B = SNAKES
