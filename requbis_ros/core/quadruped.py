@@ -47,9 +47,9 @@ import numpy as np
 from . import keyframes as kf
 from . import model as m
 from . import stability as st
+from .urdf import SNAKES
 
-SNAKE_A, SNAKE_B = "snake_a", "snake_b"
-SNAKES = (SNAKE_A, SNAKE_B)
+SNAKE_A, SNAKE_B = SNAKES
 B_IN_A = m.trans(0.0, m.LINK_WIDTH, 0.0)  # snake_b's link_3 frame in snake_a's link_3 frame
 SPINE = 3  # joint 3 of each snake, held at 0
 SPINE_TOLERANCE = math.radians(2.0)  # a measured start pose may sag this much under load
