@@ -144,3 +144,20 @@ def test_only_in_process_users_of_the_simulator_import_requbis_sim():
     users = {name for name, deps in graph().items() if name.startswith("requbis_ros")
              and any(d.split(".")[0] == "requbis_sim" for d in deps)}
     assert users == set(SIM_IN_PROCESS)  # every listed one still does: the list stays true
+
+
+# what the node glue may take from the repository: the core and the backends' interface
+GLUE_BELOW = ("requbis_ros.core", "requbis_ros.backends.base")
+
+
+def test_the_node_glue_sits_below_every_node():
+    """requbis_ros.node_glue is imported by the nodes (and by the sim bridge): it imports
+    none of them, only the core and requbis_ros.backends.base (no ROS but rclpy's)."""
+    deps = graph()["requbis_ros.node_glue"]
+    ours = {d for d in deps if d.split(".")[0] in PACKAGES}
+    assert ours and all(any(d == b or d.startswith(b + ".") for b in GLUE_BELOW)
+                        for d in ours), sorted(ours)
+    users = {name for name, d in graph().items() if "requbis_ros.node_glue" in d}
+    assert {"requbis_ros.driver_node", "requbis_ros.gait_node", "requbis_ros.mode_manager",
+            "requbis_ros.recorder_node", "requbis_ros.live_view",
+            "requbis_sim.sim_node"} <= users
