@@ -23,6 +23,7 @@ defaults (bar the deliberate deployment settings it lists).
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import os
 import re
@@ -122,6 +123,10 @@ class Param:
     def family(self) -> bool:
         return "<" in self.name
 
+    @property
+    def bounded(self) -> bool:
+        return self.low is not None or self.high is not None
+
     def range_text(self) -> str:
         parts = []
         if self.low is not None:
@@ -135,8 +140,7 @@ class Param:
         with the reason."""
         if self.kind in NUMBER_TYPES:
             value = as_number(self.name, value)
-            if isinstance(value, float) and not math.isfinite(value) and (
-                    self.low is not None or self.high is not None):
+            if isinstance(value, float) and not math.isfinite(value) and self.bounded:
                 raise ValueError(f"parameter {self.name} must be a finite number, "
                                  f"got {show(value)}")
         if isinstance(value, (int, float)) and not isinstance(value, bool) and (
@@ -147,35 +151,37 @@ class Param:
                              f"got {value:g}")
         return value
 
-    def descriptor(self, ranged: bool = False):
-        """Its ParameterDescriptor; ``ranged``: with the range as a FloatingPointRange or
-        IntegerRange (what ``describe`` shows; see :class:`TableNode`)."""
-        from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+    def descriptor(self):
+        """Its ParameterDescriptor: the description, the range as text, read at start or
+        changeable (the range as numbers only in ``describe``: :class:`TableNode`)."""
+        from rcl_interfaces.msg import ParameterDescriptor
 
-        notes = [self.range_text()] if self.range_text() else []
+        notes = [self.range_text()] if self.bounded else []
         notes.append("changeable at runtime" if self.runtime else "read at start")
-        d = ParameterDescriptor(description=self.description,
-                                additional_constraints="; ".join(notes),
-                                dynamic_typing=self.kind in NUMBER_TYPES or self.kind == "any")
-        if ranged and (self.low is not None or self.high is not None):
-            low = -math.inf if self.low is None else self.low
-            high = math.inf if self.high is None else self.high
-            if self.kind == "int":
-                big = 2 ** 63 - 1
-                d.integer_range = [IntegerRange(
-                    from_value=int(low) if math.isfinite(low) else -big,
-                    to_value=int(high) if math.isfinite(high) else big)]
-            else:
-                d.floating_point_range = [FloatingPointRange(from_value=float(low),
-                                                             to_value=float(high))]
-        return d
+        return ParameterDescriptor(
+            description=self.description, additional_constraints="; ".join(notes),
+            dynamic_typing=self.kind in NUMBER_TYPES or self.kind == "any")
+
+    def describe_range(self, d) -> None:
+        """Give the descriptor ``d`` the range as an IntegerRange or FloatingPointRange."""
+        from rcl_interfaces.msg import FloatingPointRange, IntegerRange
+
+        if self.kind == "int":
+            big = 2 ** 63 - 1
+            d.integer_range = [IntegerRange(
+                from_value=-big if self.low is None else int(self.low),
+                to_value=big if self.high is None else int(self.high))]
+        else:
+            d.floating_point_range = [FloatingPointRange(
+                from_value=-math.inf if self.low is None else float(self.low),
+                to_value=math.inf if self.high is None else float(self.high))]
 
     def markdown_row(self) -> str:
         default = "" if self.default is None else f"`{_yaml_text(self.default)}`"
         text = self.description + ("" if not self.runtime else " (changeable at runtime)")
         rng = self.range_text()
         return (f"| `{self.name}` | {self.kind} | {default} | {rng and f'`{rng}`'} | "
-                f"{text.replace('|', '/')} |")
+                f"{text.replace('|', '/').replace('<', '&lt;')} |")  # no HTML tag
 
 
 def _yaml_text(value) -> str:
@@ -390,10 +396,9 @@ class TableNode:
     def describe_parameter(self, name: str):
         d = super().describe_parameter(name)
         p = find(self.TABLE, name)
-        if p is not None and (p.low is not None or p.high is not None):
-            ranged = p.descriptor(ranged=True)
-            d.floating_point_range = ranged.floating_point_range
-            d.integer_range = ranged.integer_range
+        if p is not None and p.bounded:
+            d = copy.deepcopy(d)  # not the stored one, which rclpy checks
+            p.describe_range(d)
         return d
 
 

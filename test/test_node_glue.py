@@ -149,6 +149,16 @@ def _node(context, table: str, **overrides):
                  parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
 
 
+def _result(node, params):
+    from rcl_interfaces.msg import SetParametersResult
+
+    try:
+        node.check_changes(params)
+    except ValueError as e:
+        return SetParametersResult(successful=False, reason=str(e))
+    return SetParametersResult(successful=True)
+
+
 def test_a_table_declared_on_a_node(ros):
     from rclpy.parameter import Parameter
 
@@ -165,6 +175,13 @@ def test_a_table_declared_on_a_node(ros):
         assert node.describe_parameter("snakes").additional_constraints == "read at start"
         assert not node.describe_parameter("snakes").floating_point_range
         assert node.check_changes([Parameter("lead_time", value=0)]) == {"lead_time": 0.0}
+        # set through rclpy after a describe: refused in the node's words, not rclpy's
+        node.add_on_set_parameters_callback(lambda params: _result(node, params))
+        (r,) = node.set_parameters([Parameter("joint_state_timeout", value=-1.0)])
+        assert not r.successful and "joint_state_timeout must be > 0 and <= 60, got -1" \
+            in r.reason, r.reason
+        (r,) = node.set_parameters([Parameter("joint_state_timeout", value=2)])
+        assert r.successful and node.get_parameter("joint_state_timeout").value == 2
         for name, value, reason in (
                 ("snakes", ["snake_a"], "snakes is read at start (the snakes and their topics "
                                         "are made at start); restart the node to change it"),
