@@ -155,25 +155,25 @@ class SimNode(TableNode, Node):
             self.get_logger().warn("the sim provides /clock and never uses sim time itself")
             self.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, False)])
 
-        p = self.declare_table()
-        self.gui = bool(p["gui"])
-        self.physics_rate = p["physics_rate"]
-        self.servo_rate = p["servo_rate"]
-        self.real_time_factor = p["real_time_factor"]
-        self.lockstep = bool(p["lockstep"])
-        self.lockstep_timeout = p["lockstep_timeout"]
-        self.attachment_timeout = p["attachment_timeout"]
-        clock_rate = p["clock_rate"]
-        self.snakes = list(p["snakes"])
-        self.wait_for_drivers = list(p["wait_for_drivers"] or [])
+        prm = self.declare_table()
+        self.gui = bool(prm["gui"])
+        self.physics_rate = prm["physics_rate"]
+        self.servo_rate = prm["servo_rate"]
+        self.real_time_factor = prm["real_time_factor"]
+        self.lockstep = bool(prm["lockstep"])
+        self.lockstep_timeout = prm["lockstep_timeout"]
+        self.attachment_timeout = prm["attachment_timeout"]
+        clock_rate = prm["clock_rate"]
+        self.snakes = list(prm["snakes"])
+        self.wait_for_drivers = list(prm["wait_for_drivers"] or [])
         unknown = [s for s in self.wait_for_drivers if s not in self.snakes]
         if unknown:
             raise ValueError(f"wait_for_drivers names {unknown}, not among the snakes "
                              f"{self.snakes}")
-        gt_rate = p["ground_truth_rate"]
-        self.record_dir = str(p["record_dir"])
-        record_fps = p["record_fps"]
-        self.record_size = [int(v) for v in p["record_size"]]
+        gt_rate = prm["ground_truth_rate"]
+        self.record_dir = str(prm["record_dir"])
+        record_fps = prm["record_fps"]
+        self.record_size = [int(v) for v in prm["record_size"]]
         spawn = {}
         for i, s in enumerate(self.snakes):
             v = self.declare_member(PARAMETERS["sim"]["<snake>.spawn"], f"{s}.spawn",
@@ -195,9 +195,9 @@ class SimNode(TableNode, Node):
         self._record_every = max(1, round(self.physics_rate / record_fps)) if self.record_dir \
             else 0
         world_kwargs = dict(snakes=self.snakes, spawn=spawn, physics_rate=self.physics_rate,
-                            lateral_friction=p["lateral_friction"],
-                            anisotropic_friction=p["anisotropic_friction"],
-                            self_collision=bool(p["self_collision"]))
+                            lateral_friction=prm["lateral_friction"],
+                            anisotropic_friction=prm["anisotropic_friction"],
+                            self_collision=bool(prm["self_collision"]))
         World(-1, **world_kwargs)  # validate the parameters before connecting
 
         self.client_id = p.connect(p.GUI if self.gui else p.DIRECT)
@@ -225,7 +225,7 @@ class SimNode(TableNode, Node):
             self.create_service(SetAttachment, f"/{s}/sim/set_attachment",
                                 self._attachment_cb(s))
         self.create_service(Trigger, "/sim/align_snakes", self._on_align)
-        self._watch_for_another_sim(p["discovery_wait"])
+        self._watch_for_another_sim(prm["discovery_wait"])
         self.add_on_set_parameters_callback(self._on_set_parameters)  # all declared now
         self._clock_pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self._gt_pubs = {s: self.create_publisher(PoseStamped, f"/{s}/ground_truth", 10)
