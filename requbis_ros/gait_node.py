@@ -231,7 +231,8 @@ class GaitNode(TableNode, Node):
     # --- configuration -------------------------------------------------------------------
 
     def _read_config(self, p: dict) -> None:
-        snakes = list(p["snakes"])
+        snakes = p["snakes"]
+        snakes = [snakes] if isinstance(snakes, str) else list(snakes)
         if not snakes:
             raise ConfigError("parameter snakes is empty")
         bad = [s for s in snakes if not isinstance(s, str) or not _NAME_RE.match(s)]

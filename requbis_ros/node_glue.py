@@ -239,7 +239,8 @@ PARAMETERS: dict[str, dict[str, Param]] = {
               runtime=True, **_POSITIVE),
         *_DYNAMIXEL),
     "gait": _table(
-        Param("snakes", ["snake_a", "snake_b"], "snakes the node plays gaits for"),
+        Param("snakes", ["snake_a", "snake_b"], "snakes the node plays gaits for (a list, "
+              "or one name)", type="any"),
         Param("publish_period", 0.1, "s between trajectory messages", **_POSITIVE),
         Param("horizon", 1.0, "s of motion in each message (must exceed publish_period)",
               **_POSITIVE),
