@@ -140,6 +140,8 @@ class Param:
         with the reason."""
         if self.kind in NUMBER_TYPES:
             value = as_number(self.name, value)
+            if isinstance(value, list) and self.kind == "double":
+                raise ValueError(f"parameter {self.name} must be a number, got {show(value)}")
             if isinstance(value, float) and not math.isfinite(value) and self.bounded:
                 raise ValueError(f"parameter {self.name} must be a finite number, "
                                  f"got {show(value)}")

@@ -121,6 +121,9 @@ def test_checks_and_their_reasons():
         mm["fall_tilt_deg"].check(math.inf)
     with pytest.raises(ValueError, match="must be a number"):
         mm["settle_time"].check("long")
+    with pytest.raises(ValueError, match=r"settle_time must be a number, got \[1.0, 2.0\]"):
+        mm["settle_time"].check([1, 2])
+    assert PARAMETERS["sim"]["lateral_friction"].check(0.7) == 0.7  # one for all links
     with pytest.raises(ValueError, match=r"port must be >= 0 and <= 65535, got 70000"):
         PARAMETERS["live_view"]["port"].check(70000)
     assert find("gait", "gaits.rolling.ax_deg").name == "gaits.<gait>.<key>"
