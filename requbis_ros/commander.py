@@ -59,7 +59,8 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.waiting import LATCHED, LATEST, LatestMessage, ManualCallbackGroup
+from requbis_ros.node_glue import LATCHED, LATEST
+from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 OWN_DOMAINS = range(210, 231)  # Commander.start's own ROS domain is one of these
 WALL_PER_SIM = 20.0  # wall s a sim s may take at most by default (a real-time factor 0.05)
