@@ -730,6 +730,9 @@ def _spin(node: DriverNode) -> None:
                 raise StartupError(node.last_error or "activate failed")
         executor.add_node(node)
         executor.spin()
+    except KeyboardInterrupt:
+        node_glue.after_sigint()  # before the executor's guard conditions go
+        raise
     finally:
         executor.shutdown(timeout_sec=2.0)
 

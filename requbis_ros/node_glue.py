@@ -29,6 +29,7 @@ import os
 import re
 import signal
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -413,6 +414,24 @@ def markdown(node: str) -> str:
 
 # -- main ------------------------------------------------------------------------------
 
+def after_sigint(timeout: float = 2.0) -> None:
+    """Call on KeyboardInterrupt, before anything of rclpy is torn down: wait (up to
+    ``timeout`` s) until rclpy's signal thread has shut the context down.
+
+    At SIGINT that thread triggers every registered SIGINT guard condition (one per
+    executor and per SubscriptionWaiter), walking a list that it does not lock, and then
+    shuts the contexts down; Python raises KeyboardInterrupt in the main thread as soon as
+    the first trigger wakes it. A guard condition destroyed meanwhile (an executor shut
+    down) frees that list under the walk: the nodes segfaulted now and then at Ctrl-C
+    (faulthandler: no Python thread current, the main thread in Executor.shutdown). Once
+    the context is shut down, the walk is over."""
+    import rclpy
+
+    deadline = time.monotonic() + timeout
+    while rclpy.ok() and time.monotonic() < deadline:
+        time.sleep(0.002)
+
+
 def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple = (ConfigError,),
          exit_code: int = 1, spin: Callable | None = None, close: Callable | None = None,
          stop=None) -> int:
@@ -440,7 +459,9 @@ def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple 
     try:
         node = make_node()
         (spin or rclpy.spin)(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except KeyboardInterrupt:
+        after_sigint()
+    except ExternalShutdownException:
         pass
     except errors as e:
         if rclpy.ok():
