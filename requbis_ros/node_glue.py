@@ -412,6 +412,20 @@ def markdown(node: str) -> str:
     return "\n".join(rows + [p.markdown_row() for p in PARAMETERS[node].values()])
 
 
+def parameters_page() -> str:
+    """docs/parameters.md: every node's table (test_node_glue keeps the page equal to it;
+    ``python -m requbis_ros.node_glue --page > docs/parameters.md`` writes it)."""
+    parts = ["# Parameters of every node", "",
+             "Generated from the tables in `requbis_ros/node_glue.py` (`python -m "
+             "requbis_ros.node_glue --page > docs/parameters.md`; a test keeps it equal). "
+             "A parameter read at start is refused at runtime with the reason; the "
+             "description says which may change at runtime. `config/*.yaml` sets some of "
+             "them for the launch (e.g. `connect_timeout: 30` for the drivers in sim)."]
+    for node in PARAMETERS:
+        parts += ["", f"## `{node}`", "", markdown(node)]
+    return "\n".join(parts) + "\n"
+
+
 # -- main ------------------------------------------------------------------------------
 
 def after_sigint(timeout: float = 2.0) -> None:
@@ -488,11 +502,16 @@ def _cli(argv=None) -> int:
                                  description="The nodes' parameter tables.")
     ap.add_argument("--markdown", metavar="NODE", choices=sorted(PARAMETERS),
                     help="print NODE's parameter table as Markdown")
+    ap.add_argument("--page", action="store_true",
+                    help="print docs/parameters.md (every node's table)")
     a = ap.parse_args(argv)
-    if a.markdown is None:
+    if a.page:
+        sys.stdout.write(parameters_page())
+    elif a.markdown is not None:
+        print(markdown(a.markdown))
+    else:
         ap.print_help()
         return 2
-    print(markdown(a.markdown))
     return 0
 
 

@@ -6,6 +6,7 @@ range in ``describe``, its checks and, read at start, its refusal at runtime."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -225,3 +226,37 @@ def test_markdown_on_the_command_line(capsys):
     assert node_glue._cli(["--markdown", "gait"]) == 0
     out = capsys.readouterr().out
     assert "| `publish_period` | double | `0.1` | `> 0` | s between trajectory messages |" in out
+
+
+def test_the_parameters_page_is_the_tables():
+    page = (REPO / "docs" / "parameters.md").read_text()
+    assert page == node_glue.parameters_page(), (
+        "docs/parameters.md is not the tables: python -m requbis_ros.node_glue --page "
+        "> docs/parameters.md")
+
+
+def test_the_readme_names_parameters_of_the_tables_with_their_defaults():
+    """Each README node table's `param` row names parameters of that node's table, and a
+    default given in brackets after a name is the table's."""
+    node, checked = None, 0
+    for line in (REPO / "README.md").read_text().splitlines():
+        m = re.match(r"\*\*`(\w+)`\*\*", line)
+        if m:
+            node = m.group(1)
+        if not line.startswith("| param |"):
+            continue
+        assert node in PARAMETERS, line
+        for name, given in re.findall(r"`([^`]+)`(?: \(([^;,)\s]+))?", line):
+            p = find(node, name)
+            assert p is not None, f"README: {node} has no parameter {name!r}"
+            checked += 1
+            if not given:
+                continue
+            d = p.default
+            if isinstance(d, bool):
+                assert given == str(d).lower(), (node, name, given, d)
+            elif isinstance(d, (int, float)):
+                assert float(given) == pytest.approx(d), (node, name, given, d)
+            else:
+                assert given == d, (node, name, given, d)
+    assert checked >= 20
