@@ -137,12 +137,17 @@ class SpinThread:
     ``Executor.shutdown`` called from another thread destroys the guard condition the
     spinning thread waits on: the sim and the drivers segfaulted that way, now and then,
     at SIGINT (faulthandler: the spinning thread in ``_wait_for_ready_callbacks``, the
-    main thread joining it after ``shutdown``)."""
+    main thread joining it after ``shutdown``). ``Executor.wake`` does not end a
+    ``spin_once`` (it only makes the executor rebuild its wait set), so the thread is
+    woken by a guard condition of the executor's node with a callback: work that ends the
+    ``spin_once``."""
 
     def __init__(self, executor, context, logger, name: str):
         self.executor, self.context, self.name = executor, context, name
         self._logger = logger
         self._stop = threading.Event()
+        node = executor.get_nodes()[0]
+        self._wake = node.create_guard_condition(lambda: None)
         self.thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.thread.start()
 
@@ -163,8 +168,8 @@ class SpinThread:
         then left alone (a daemon thread; the process is about to end)."""
         self._stop.set()
         try:
-            self.executor.wake()
-        except Exception:  # noqa: BLE001 - already shut down
+            self._wake.trigger()
+        except Exception:  # noqa: BLE001 - the context is shut down: the thread ends anyway
             pass
         self.thread.join(timeout)
         if self.thread.is_alive():

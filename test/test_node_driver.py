@@ -448,8 +448,10 @@ def test_driver_without_sim_exits_nonzero(system):
     proc = rosproc.start_node("driver", label="driver_no_sim", log_dir=system.logs, env=env,
                               params={"connect_timeout": 0.5})
     rc = proc.wait_exit(START)
-    assert rc != 0
+    # exit 1, not an abort at exit (a service thread left spinning: "terminate called")
+    assert rc == 1, proc.describe()
     assert "no joint states on /snake_a/sim/joint_states within 0.5 s" in proc.log_text()
+    assert "Fatal Python error" not in proc.log_text(), proc.describe()
 
 
 @pytest.fixture
