@@ -48,6 +48,7 @@ import numpy as np
 import rclpy
 from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry
+from rclpy.exceptions import InvalidTopicNameException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_msgs.msg import ModeState
@@ -58,11 +59,16 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from requbis_ros.core.echo import show
 from requbis_ros.core.urdf import SNAKES
 from requbis_ros.node_glue import LATCHED, LATEST
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
-OWN_DOMAINS = range(210, 231)  # Commander.start's own ROS domain is one of these
+# Commander.start's own ROS domain is one of these (215..232: out of the 0..101 users pick
+# and of the domains whose DDS ports fall into Linux's ephemeral range, 210..214)
+OWN_DOMAINS = range(215, 233)
+MAX_DOMAIN = 232  # the highest ROS domain id whose DDS ports exist on Linux
+MODE_GONE = 5.0  # wall s without /mode_state (published every second) in set_mode: gone
 WALL_PER_SIM = 20.0  # wall s a sim s may take at most by default (a real-time factor 0.05)
 STALL = 60.0  # wall s without /clock moving before a wait on sim time gives up
 CALL_TIMEOUT = 30.0  # wall s for a service to be there and to answer
@@ -92,7 +98,9 @@ class Result:
     def check(self, what: str = "request") -> Result:
         """This result if it succeeded, else :class:`Refused` ("<what> refused: reason")."""
         if not self.success:
-            raise Refused(f"{what} refused: {self.reason}")
+            reason = self.reason
+            raise Refused(f"{what}: {reason}" if reason.startswith("refused") else
+                          f"{what} refused: {reason}")
         return self
 
 
@@ -231,7 +239,11 @@ class Commander:
         if domain is None:
             env = suite.env if suite is not None else os.environ
             domain = int(env.get("ROS_DOMAIN_ID", "0"))
+        if not isinstance(domain, int) or not 0 <= domain <= MAX_DOMAIN:
+            raise ValueError(f"ROS domain must be an integer in 0..{MAX_DOMAIN}, got {domain!r}")
         self.suite, self.domain, self._own = suite, domain, own
+        self._closed = False
+        self._mode_heard = None  # wall s of the newest /mode_state taken
         self.call_timeout = CALL_TIMEOUT
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain)
@@ -295,6 +307,9 @@ class Commander:
 
     def close(self) -> None:
         """Destroy the node (and stop the suite when :meth:`start` started it)."""
+        if self._closed:
+            return
+        self._closed = True
         try:
             self.executor.shutdown()
             self.node.destroy_node()
@@ -312,7 +327,10 @@ class Commander:
     # -- waiting --
 
     def check_alive(self, what: str = "") -> None:
-        """StackError if the suite this commander watches has exited."""
+        """StackError if the suite this commander watches has exited, or this commander
+        is closed."""
+        if self._closed:
+            raise StackError("this commander is closed")
         if self.suite is not None and not self.suite.alive():
             from requbis_ros.bringup import describe
 
@@ -328,6 +346,9 @@ class Commander:
         """Spin the executor until ``cond()`` is truthy (returned); ``every()`` runs before
         each look. TimeoutError after ``timeout`` wall s, or after ``stall`` wall s of
         /clock standing still; StackError when the suite exits."""
+        if not (isinstance(timeout, (int, float)) and math.isfinite(timeout) and timeout >= 0):
+            raise ValueError(f"timeout must be a finite number of s >= 0, got {timeout!r}")
+        self.check_alive(what)
         deadline = time.monotonic() + timeout
         last_sim, last_move = self.sim_time(), time.monotonic()
         while True:
@@ -363,12 +384,21 @@ class Commander:
     # -- topics, read when asked --
 
     def latest(self, topic: str, msg_type, qos: QoSProfile = LATEST):
-        """The newest message on ``topic`` (subscribed from the first call), or None."""
+        """The newest message on ``topic`` (subscribed from the first call: that call
+        gives None unless the topic is latched; wait with :meth:`spin_until`), or None."""
+        self.check_alive()
         reader = self._topics.get(topic)
         if reader is None:
-            reader = self._topics[topic] = LatestMessage(self.node.create_subscription(
-                msg_type, topic, _ignore, qos, callback_group=self._manual))
+            reader = self._topics[topic] = LatestMessage(self._subscribe(
+                msg_type, topic, _ignore, qos))
         return reader.take()
+
+    def _subscribe(self, msg_type, topic: str, callback, qos):
+        try:
+            return self.node.create_subscription(msg_type, topic, callback, qos,
+                                                 callback_group=self._manual)
+        except InvalidTopicNameException:
+            raise ValueError(f"not a topic name: {show(topic)}") from None
 
     def sim_time(self) -> float | None:
         msg = self.latest("/clock", Clock)
@@ -417,15 +447,16 @@ class Commander:
         return None if reader is None else reader.take()
 
     def _on_mode(self, msg: ModeState) -> None:  # each message, in order
+        self._mode_heard = time.monotonic()
         if busy(msg):
             self._mode_busy = True
 
     def mode_state(self) -> ModeState | None:
         """The newest /mode_state (subscribed from the first call)."""
+        self.check_alive()
         if "/mode_state" not in self._topics:
-            self._topics["/mode_state"] = LatestMessage(self.node.create_subscription(
-                ModeState, "/mode_state", self._on_mode, MODE_QOS,
-                callback_group=self._manual))
+            self._topics["/mode_state"] = LatestMessage(self._subscribe(
+                ModeState, "/mode_state", self._on_mode, MODE_QOS))
         return self._take_mode()
 
     def modes(self) -> dict[str, str]:
@@ -437,15 +468,23 @@ class Commander:
                  ) -> Result:
         """``/set_mode`` and, when accepted, wait for the transition to end: success when
         the snakes (all when none are named) are in ``mode``; the reason is the node's
-        refusal, or the transition's ``last_result``."""
+        refusal, or the transition's ``last_result``. StackError when the mode manager
+        stops publishing /mode_state (every second) for MODE_GONE s meanwhile."""
+        snakes = [snakes] if isinstance(snakes, str) else list(snakes)
         self.mode_state()
         self._mode_busy = False
-        r = self._call(SetMode, "/set_mode", SetMode.Request(mode=mode, snakes=list(snakes)),
+        r = self._call(SetMode, "/set_mode", SetMode.Request(mode=mode, snakes=snakes),
                        f"/set_mode {mode}")
         if not r.accepted or r.message.startswith("already"):
             return Result(bool(r.accepted), r.message)
+        heard = time.monotonic()
+
         def ended() -> ModeState | None:  # a transition was seen, and none runs now
             m = self.mode_state()
+            last = max(heard, self._mode_heard or heard)
+            if time.monotonic() - last > MODE_GONE:
+                raise StackError(f"the mode manager is gone: no /mode_state for "
+                                 f"{MODE_GONE:g} s during the transition to {mode}")
             return m if self._mode_busy and not busy(m) else None
 
         state = self.spin_until(ended, timeout, f"the transition to {mode}", stall=STALL)
@@ -458,6 +497,9 @@ class Commander:
     def set_gait(self, snake: str, gait: str, speed: float = 1.0, start: float = 0.0) -> Result:
         """``/set_gait``: start, change or stop (``gait="stop"``) a snake's gait; ``start``:
         the sim time to start at (0: at once)."""
+        if not (isinstance(start, (int, float)) and math.isfinite(start)
+                and 0 <= start < 2**31):
+            raise ValueError(f"start must be a sim time in s in [0, 2^31), got {start!r}")
         req = SetGait.Request(snake=snake, gait=gait, speed=float(speed))
         req.start.sec, req.start.nanosec = divmod(round(start * 1e9), 1_000_000_000)
         r = self._call(SetGait, "/set_gait", req, f"/set_gait {snake} {gait}")
@@ -469,10 +511,14 @@ class Commander:
     def cmd_vel(self, agent: str, vx: float = 0.0, vy: float = 0.0, wz: float = 0.0) -> None:
         """One Twist on ``/<agent>/cmd_vel`` (m/s, rad/s in the agent's base frame); the
         gait node stops the drive after 0.5 s without one: send them continuously."""
+        self.check_alive()
         pub = self._publishers.get(agent)
         if pub is None:
-            pub = self._publishers[agent] = self.node.create_publisher(
-                Twist, f"/{agent}/cmd_vel", 10)
+            try:
+                pub = self.node.create_publisher(Twist, f"/{agent}/cmd_vel", 10)
+            except InvalidTopicNameException:
+                raise ValueError(f"not an agent's name: {show(agent)}") from None
+            self._publishers[agent] = pub
         msg = Twist()
         msg.linear.x, msg.linear.y, msg.angular.z = float(vx), float(vy), float(wz)
         pub.publish(msg)
@@ -485,6 +531,7 @@ class Commander:
     # -- services --
 
     def _client(self, srv_type, name: str):
+        self.check_alive()
         client = self._clients.get(name)
         if client is None:
             client = self._clients[name] = self.node.create_client(srv_type, name)

@@ -445,7 +445,7 @@ class DriverNode(TableNode, LifecycleNode):
                     try:
                         reading = backend.read()
                     except BackendError as e:
-                        if self._running:
+                        if self._running and self.context.ok():  # not at shutdown
                             self._log_events()
                             self.get_logger().error(f"read failed: {e}",
                                                     throttle_duration_sec=THROTTLE_S)
@@ -564,7 +564,8 @@ class DriverNode(TableNode, LifecycleNode):
         try:
             backend.write(setpoint)
         except BackendError as e:
-            self.get_logger().error(f"write failed: {e}", throttle_duration_sec=THROTTLE_S)
+            if self.context.ok():  # at shutdown the publishers' context is gone: not a fault
+                self.get_logger().error(f"write failed: {e}", throttle_duration_sec=THROTTLE_S)
         else:
             self._written = setpoint.copy()
 

@@ -83,7 +83,7 @@ def as_number(name: str, value):
         return float(value)
     except (TypeError, ValueError):
         raise ValueError(f"parameter {name} must be a number (or a list of numbers), "
-                         f"got {value!r}") from None
+                         f"got {show(value)}") from None
 
 
 # -- parameter tables ------------------------------------------------------------------
@@ -110,6 +110,7 @@ class Param:
     runtime: bool = False
     why: str = ""
     type: str = ""
+    choices: tuple = ()  # the values a string (or each item of a list) may take
 
     @property
     def kind(self) -> str:
@@ -152,6 +153,14 @@ class Param:
                 or (self.high is not None and value > self.high)):
             raise ValueError(f"parameter {self.name} must be {self.range_text()}, "
                              f"got {value:g}")
+        if self.choices:
+            many = isinstance(value, (list, tuple)) or hasattr(value, "tolist")
+            items = list(value) if many else [value]
+            if not items or any(v not in self.choices for v in items) or (
+                    len(set(map(str, items))) < len(items)):
+                raise ValueError(
+                    f"parameter {self.name} must be " + ("a list of distinct names of "
+                    if many else "one of ") + f"{list(self.choices)}, got {show(value)}")
         return value
 
     def descriptor(self):
@@ -223,20 +232,21 @@ _DYNAMIXEL = [  # the dynamixel backend's, given to it as options (the driver's 
 ]
 _TAP = [  # the recorder's and the live view's
     Param("exclude", [""], "topics not to take"),
-    Param("snakes", list(SNAKES), "snakes whose TF is made"),
-    Param("tf_rate", 50.0, "TF per joint-state second without ground truth"),
+    Param("snakes", list(SNAKES), "snakes whose TF is made", choices=SNAKES),
+    Param("tf_rate", 50.0, "TF per joint-state second without ground truth", **_POSITIVE),
 ]
 
 PARAMETERS: dict[str, dict[str, Param]] = {
     "driver": _table(
-        Param("snake", "snake_a", "URDF prefix of the snake"),
+        Param("snake", "snake_a", "URDF prefix of the snake", choices=SNAKES),
         Param("backend", "sim", "servo backend: sim, dynamixel"),
         Param("rate", 100.0, "control ticks per second (dynamixel; the sim's states pace "
               "the sim backend)", **_POSITIVE),
         Param("autostart", True, "configure and activate at start"),
         Param("diagnostics_rate", 1.0, "/diagnostics messages per wall s", **_POSITIVE),
-        Param("connect_timeout", 10.0, "s to wait for the backend to open"),
-        Param("state_timeout", 2.0, "sim: s without a state from the sim that is an error"),
+        Param("connect_timeout", 10.0, "s to wait for the backend to open", **_POSITIVE),
+        Param("state_timeout", 2.0, "sim: s without a state from the sim that is an error",
+              **_POSITIVE),
         Param("watchdog_timeout", 0.2, "s between two ticks, on the driver's clock and the "
               "wall clock both, after which the running trajectory is dropped",
               runtime=True, **_POSITIVE),
@@ -261,7 +271,7 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("gaits.<gait>.<key>", None, "a snake gait's parameter; the gaits of "
               "config/gaits.yaml are the base layer", type="any")),
     "mode_manager": _table(
-        Param("snakes", ["snake_a", "snake_b"], "the two snakes",
+        Param("snakes", ["snake_a", "snake_b"], "the two snakes", choices=SNAKES,
               why="the snakes and their topics are made at start"),
         Param("initial_mode", "snake", "what the snakes are when it starts",
               why="it is the mode at start"),
@@ -299,10 +309,10 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("lockstep_timeout", 1.0, "wall s to wait for a driver's answer", **_POSITIVE),
         Param("attachment_timeout", 3.0, "sim s for the rack's joint to form or go",
               **_POSITIVE),
-        Param("snakes", list(SNAKES), "URDF prefixes of the snakes"),
+        Param("snakes", list(SNAKES), "URDF prefixes of the snakes", choices=SNAKES),
         Param("wait_for_drivers", None, "snakes whose drivers must take part before the "
               "first step (none: step at once)", type="string[]"),
-        Param("ground_truth_rate", 50.0, "ground-truth poses per sim s; 0 = off"),
+        Param("ground_truth_rate", 50.0, "ground-truth poses per sim s; 0 = off", low=0.0),
         Param("lateral_friction", [0.5] * N_LINKS, "friction coefficient per link (8) or "
               "for all (1)"),
         Param("anisotropic_friction", [1.0, 1.0, 1.0], "friction scale along link x, y, z: "
@@ -311,7 +321,8 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("record_dir", "", "write rendered frames here; '' = off"),
         Param("record_fps", 5.0, "rendered frames per sim second (> 0 when recording)"),
         Param("record_size", [360, 240], "[width, height] of the frames"),
-        Param("discovery_wait", 1.0, "s to look for another sim on this ROS domain at start"),
+        Param("discovery_wait", 1.0, "s to look for another sim on this ROS domain at start",
+              low=0.0),
         Param("<snake>.spawn", None, "[x, y, z, yaw] of <snake>_link_0 at start (default: "
               "side by side)", type="double[]")),
     "recorder": _table(
@@ -329,7 +340,7 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("host", "127.0.0.1", "address to serve on (0.0.0.0: other machines too)"),
         Param("port", 8765, "WebSocket port", low=0, high=65535),
         Param("batch_period", 0.05, "wall s between takes", **_POSITIVE),
-        Param("depth", 100, "messages kept per topic between takes"),
+        Param("depth", 100, "messages kept per topic between takes", low=1),
         *_TAP),
 }
 
@@ -428,6 +439,10 @@ def parameters_page() -> str:
 
 # -- main ------------------------------------------------------------------------------
 
+class _StartError(Exception):
+    """A node that could not be made (its reason: a ValueError's)."""
+
+
 def after_sigint(timeout: float = 2.0) -> None:
     """Call on KeyboardInterrupt, before anything of rclpy is torn down: wait (up to
     ``timeout`` s) until rclpy's signal thread has shut the context down.
@@ -462,24 +477,33 @@ def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple 
     from rclpy.logging import get_logger
     from rclpy.signals import SignalHandlerOptions
 
-    if stop is None:
-        rclpy.init(args=args)
-    else:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=(
+            None if stop is None else SignalHandlerOptions.NO))
+    except Exception as e:  # noqa: BLE001 - e.g. RCLError of a malformed --ros-args
+        get_logger(name).fatal(f"{what}: rclpy cannot start with these arguments: {e}")
+        return exit_code
+    if stop is not None:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda signum, frame: stop.set())
     node = None
     code = 0
     try:
-        node = make_node()
+        try:
+            node = make_node()
+        except ValueError as e:  # also rclpy's own, e.g. an empty list for a parameter
+            raise _StartError(str(e)) from None
         (spin or rclpy.spin)(node)
     except KeyboardInterrupt:
         after_sigint()
     except ExternalShutdownException:
         pass
-    except errors as e:
+    except (_StartError, *errors) as e:
         if rclpy.ok():
-            get_logger(name).fatal(f"{what}: {e}")
+            text = str(e)  # bounded: a reason may hold a value given (show() cuts those)
+            if len(text) > 1000:
+                text = f"{text[:1000]}... ({len(text)} characters)"
+            get_logger(name).fatal(f"{what}: {text}")
             code = exit_code
     except Exception:
         if rclpy.ok():

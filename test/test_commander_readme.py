@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 import os
 import re
 import signal
@@ -67,7 +68,7 @@ def test_an_unknown_mode_is_refused_with_the_nodes_reason(robot):
         mg.plan(mg.RobotState.initial(list(robot.modes())), "dance")
     assert r == Result(False, f"refused: {e.value}")
     assert robot.set_mode("snake") == Result(True, "already snake")
-    with pytest.raises(commander.Refused, match="dance refused: refused: unknown mode"):
+    with pytest.raises(commander.Refused, match="dance: refused: unknown mode"):
         r.check("dance")
 
 
@@ -103,6 +104,31 @@ def test_no_stack_is_a_clear_error_not_a_hang():
             alone.wait_sim(1.0)
     finally:
         alone.close()
+
+
+def test_bad_arguments_and_a_closed_commander_are_clear_errors():
+    """What a script gets wrong is a ValueError naming it, before anything is sent; a
+    closed commander says so (it gave rclpy's InvalidHandle, or stale readings)."""
+    with pytest.raises(ValueError, match="ROS domain must be an integer in 0..232"):
+        Commander(domain=999)
+    alone = Commander(domain=int(rosproc.other_domain_env(os.environ)["ROS_DOMAIN_ID"]))
+    try:
+        with pytest.raises(ValueError, match="timeout must be a finite"):
+            alone.spin_until(lambda: False, math.nan)
+        with pytest.raises(ValueError, match="start must be a sim time"):
+            alone.set_gait("snake_a", "linear_progression", start=math.inf)
+        with pytest.raises(ValueError, match="not an agent's name"):
+            alone.cmd_vel("a b", 0.01)
+        with pytest.raises(ValueError, match="not a topic name"):
+            alone.ground_truth("bad name!")
+    finally:
+        alone.close()
+    alone.close()  # twice: nothing
+    for call in (lambda: alone.sim_time(), lambda: alone.modes(),
+                 lambda: alone.cmd_vel("snake_a"), lambda: alone.wait_sim(1.0),
+                 lambda: alone.set_gait("snake_a", "stop")):
+        with pytest.raises(StackError, match="this commander is closed"):
+            call()
 
 
 def test_a_dead_stack_is_a_clear_error_not_a_hang(robot):

@@ -130,6 +130,9 @@ class SimBridgeBackend(ServoBackend):
                                   f"{self.snake}-sim-bridge")
         deadline = time.monotonic() + self.connect_timeout
         while not (self._seq or self._bad_names) and time.monotonic() < deadline:
+            if not context.ok():  # Ctrl-C while waiting for the sim
+                self.close()
+                raise BackendError("interrupted while waiting for the sim")
             self._waiter.spin_once(deadline - time.monotonic())
         got = self._seq > 0
         if self._bad_names:
@@ -208,7 +211,9 @@ class SimBridgeBackend(ServoBackend):
         deadline = time.monotonic() + self.state_timeout
         while self._seq == self._taken:
             remaining = deadline - time.monotonic()
-            if self._woken or remaining <= 0 or not self._waiter.context.ok():
+            if not self._waiter.context.ok():  # shut down (Ctrl-C): not a silent sim
+                raise BackendError("interrupted: the node is shutting down")
+            if self._woken or remaining <= 0:
                 if not self._woken and not self._lost:
                     self._lost = True
                     with self._lock:
