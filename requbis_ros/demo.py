@@ -322,6 +322,9 @@ def main(argv=None) -> int:
 
         return demo_drive.main([a for a in argv if a != "--drive"])
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--drive", action="store_true",
+                    help="the drive demo instead (requbis_ros.demo_drive: cmd_vel in every "
+                         "mode; its own options: --drive --help)")
     ap.add_argument("--out", default="output/demo", help="output folder (default output/demo)")
     ap.add_argument("--fps", type=float, default=4.0, help="GIF frames per sim second")
     ap.add_argument("--real-time-factor", type=float, default=None,
