@@ -368,8 +368,17 @@ class TableNode:
     def declare_table(self) -> dict[str, Any]:
         """Declare every parameter of the table (the families are the node's to declare,
         :meth:`declare_member`); {name: checked value}; ConfigError with the reason."""
-        return {p.name: self.declare_member(p)
-                for p in PARAMETERS[self.TABLE].values() if not p.family}
+        values = {p.name: self.declare_member(p)
+                  for p in PARAMETERS[self.TABLE].values() if not p.family}
+        unknown = [n for n in getattr(self, "_parameter_overrides", {})
+                   if find(self.TABLE, n) is None and not self.has_parameter(n)]
+        if unknown:  # rclpy ignores an override nobody declares: say so
+            from requbis_ros.core.echo import show_list
+
+            self.get_logger().warning(
+                f"unknown parameter(s) {show_list(unknown)} ignored: not parameters of "
+                f"{self.TABLE} (docs/parameters.md)")
+        return values
 
     def declare_member(self, p: Param, name: str | None = None, default=None):
         """Declare ``p`` (or its family's member ``name``, with ``default``) and return its
