@@ -54,25 +54,9 @@ Namespace: ``ros2 run requbis_ros driver --ros-args -p snake:=snake_a`` (root na
 and ``... -r __ns:=/snake_a`` both give ``/snake_a/joint_trajectory`` etc.: in the root
 namespace the topics and services get the prefix ``<snake>/``.
 
-Parameters: ``snake`` (snake_a), ``backend`` (sim), ``rate`` (100 Hz control ticks with the
-dynamixel backend; with the sim backend the sim's states pace the ticks, at its
-``servo_rate``), ``autostart`` (true), ``diagnostics_rate`` (10 Hz), ``connect_timeout``
-(10 s); sim: ``state_timeout`` (2 s without a state from the sim: reported, the loop
-waits on); dynamixel: ``port`` (/dev/ttyUSB0),
-``baud_rate`` (1000000), ``servos`` (servo table file, "" = config/servos.yaml),
-``latency_timer`` (16 ms: the USB adapter latency the timeouts assume, as the SDK's
-LATENCY_TIMER; 1 with the FTDI udev rule), ``return_delay_time`` (0, 2 us units),
-``status_return_level`` (2), ``set_servo_settings`` (true: write those two when they
-differ), ``ping_retries`` (3), ``read_retries`` (1), ``drop_after`` (3 cycles),
-``reprobe_period`` (1 s), ``reconnect_max_backoff`` (2 s), ``busy_wait`` (0 = wait in
-select only; N = poll the port from N us before a reply is due: a few % more loop rate on
-a machine with a spare core, less on a loaded one), ``attachment_port`` ("" = no board),
-``attachment_timeout`` (10 s, backends.base.ATTACHMENT_TIMEOUT; also the sim's: wall s to
-wait for its answer);
-``watchdog_timeout`` (0.2 s: a gap between two ticks this long on the driver's clock and
-the wall clock both drops the running trajectory and holds the measured pose, logged); and
-the standard ``use_sim_time``. Every parameter is read at start and refused at runtime with
-the reason, but ``watchdog_timeout``.
+Parameters: the ``driver`` table of :data:`requbis_ros.node_glue.PARAMETERS` (type, default,
+range and description of each; docs/parameters.md prints it). Every parameter is read at
+start and refused at runtime with the reason, but ``watchdog_timeout``.
 
 Threads: the control loop runs in a thread of its own, paced by the backend (the sim's
 states) or by ``rate`` (steady clock); the node's executor (single-threaded: trajectories,

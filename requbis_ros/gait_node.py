@@ -32,15 +32,11 @@ drive's own odometry). No command for ``cmd_vel_timeout`` s stops the drive as `
 stop`` does (a snake holds its pose, a legged agent stops at its cycle's end, its rest
 pose); a refused command changes nothing and is not queued; a non-finite one is dropped.
 
-Parameters (read at start): ``snakes``, ``publish_period``, ``horizon``, ``point_period``,
-``start_lead`` (s from the start pose to the blend: what the first message may lag),
-``max_speed`` (0: derived per gait from the velocity limits; > 0: also at most this),
-``cmd_vel_timeout`` (0.5 s), ``drive_linear`` (crawl | undulation), ``drive_lateral``
-(roll), ``odom_frame`` (odom) and
-``gaits.<gait>.<key>`` as in config/gaits.yaml (their table, with the defaults:
-:data:`requbis_ros.node_glue.PARAMETERS`). The gaits of the installed config/gaits.yaml (or
-the repository's, when not installed) are the base layer of the ``gaits.*`` parameters;
-parameter overrides (params files, ``-p``) replace them key by key. A bad configuration
+Parameters: the ``gait`` table of :data:`requbis_ros.node_glue.PARAMETERS` (type, default,
+range and description of each; docs/parameters.md prints it), all read at start. The
+gaits of the installed config/gaits.yaml (or the repository's, when not installed) are the
+base layer of the ``gaits.<gait>.<key>`` parameters; parameter overrides (params files,
+``-p``) replace them key by key. A bad configuration
 exits with status 2 and the reason.
 """
 

@@ -14,9 +14,8 @@ panels (docs/recording.md). A client that subscribes to a latched topic
 topics nobody watches are not sent.
 
 A port that cannot be had (taken by another program) is refused at start, exit 1, with
-the host and port in the message. Parameters: ``host`` (127.0.0.1; 0.0.0.0 to let other
-machines connect), ``port`` (8765), ``batch_period`` (0.05 wall s), ``depth`` (100),
-``exclude``, ``snakes``, ``tf_rate`` (50 Hz of joint-state time without ground truth).
+the host and port in the message. Parameters: the ``live_view`` table of
+:data:`requbis_ros.node_glue.PARAMETERS` (docs/parameters.md prints it).
 """
 
 from __future__ import annotations

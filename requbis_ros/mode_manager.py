@@ -37,17 +37,10 @@ gets the present state) on every change and every second. ``/<snake>/stability``
 (requbis_msgs/msg/Stability) at ``stability_rate``: the model's CoM, support polygon and
 margin for the stance the joint angles rest in.
 
-Parameters: ``snakes`` ([snake_a, snake_b]), ``initial_mode`` (snake), ``settle_time``
-(0.5 s after a keyframe sequence), ``tracking_tolerance_deg`` (10), ``fall_tilt_deg`` (45),
-``upright_tilt_deg`` (30), ``joint_state_timeout`` (1.0 s, node and wall clock),
-``peer_timeout`` (1.5 s, steady clock), ``service_timeout`` (10 s, wall),
-``point_period`` (0.05 s between trajectory points), ``lead_time`` (0.1 s from the
-publication to the trajectory's start), ``stability_rate`` (2 Hz, 0 = off; the model
-costs up to 50 ms a snake),
-``keyframe_dir`` ('' = the installed share/requbis_ros/config/keyframes, else the
-repository's), and the standard ``use_sim_time``. ``snakes``, ``initial_mode``,
-``keyframe_dir`` and ``use_sim_time`` are read at start (refused at runtime with the
-reason); the others are checked and applied at once.
+Parameters: the ``mode_manager`` table of :data:`requbis_ros.node_glue.PARAMETERS` (type, default,
+range and description of each; docs/parameters.md prints it): ``snakes``,
+``initial_mode``, ``keyframe_dir`` and ``use_sim_time`` are read at start (refused at
+runtime with the reason); the others are checked and applied at once.
 """
 
 from __future__ import annotations

@@ -21,12 +21,8 @@ power loss): the file is readable up to its last complete chunk, at most ``chunk
 (wall) or ``chunk_bytes`` of messages before the kill is lost, and metadata.yaml counts
 up to that chunk (``python -m requbis_ros.bag info|recover``).
 
-Parameters: ``dir`` (required), ``name`` (run), ``chunk_period`` (1.0 wall s),
-``chunk_bytes`` (1 MB of messages), ``compression`` (zstd | lz4 | none),
-``batch_period`` (0.05 wall s between takes), ``depth`` (500 messages of history per
-topic), ``exclude`` (topics not to record), ``snakes``, ``tf`` (true: make /tf,
-/tf_static and /robot_description), ``tf_rate`` (50 Hz of joint-state time without
-ground truth), ``diagnostics_period`` (1.0 wall s).
+Parameters: the ``recorder`` table of :data:`requbis_ros.node_glue.PARAMETERS` (type, default,
+range and description of each; docs/parameters.md prints it); ``dir`` is required.
 """
 
 from __future__ import annotations

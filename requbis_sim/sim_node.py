@@ -43,20 +43,14 @@ next period, lockstep off) and lockstep timeouts; ``record_dir``: frames rendere
 TinyRenderer every 1/record_fps sim s (the demo's GIF; rendering costs wall time, never
 sim time).
 
-Parameters (config/sim.yaml), read at start (a change at runtime is refused): ``gui``,
-``physics_rate`` (240 Hz), ``servo_rate`` (120 Hz; physics_rate / servo_rate must be a
-whole number of steps), ``clock_rate`` (20 Hz), ``real_time_factor`` (1.0), ``lockstep``
-(true), ``lockstep_timeout`` (1.0 s), ``attachment_timeout`` (3.0 sim s), ``snakes``,
-``ground_truth_rate`` (50 Hz; 0 = off), ``lateral_friction``, ``anisotropic_friction``,
-``self_collision``, ``<snake>.spawn`` (see :mod:`requbis_sim.world`), ``record_dir``,
-``record_fps`` (5), ``record_size`` ([360, 240]), ``wait_for_drivers`` (none; bringup and
-the launch file name every snake they start a driver for: the clock holds at 0, the states
-of the first instant republished every control period, until each of those drivers takes
-part, so every driver starts from the world's first state and a run does not depend on
-when the processes came up), ``discovery_wait`` (1 s: at start the sim
-looks that long for an older sim on its ROS domain, by their start times on the latched
-``/sim/started`` (std_msgs/Float64, wall s), and refuses to run beside one, as a second
-suite there would mix both; it also stops when it discovers one later).
+Parameters: the ``sim`` table of :data:`requbis_ros.node_glue.PARAMETERS` (type, default,
+range and description of each; docs/parameters.md prints it); config/sim.yaml sets them
+for the launch; all are read at start (a change at runtime is refused). ``wait_for_drivers`` (bringup and the
+launch file name every snake they start a driver for): the clock holds at 0, the states of
+the first instant republished every control period, until each of those drivers takes
+part, so every driver starts from the world's first state. ``discovery_wait``: at start the
+sim looks that long for an older sim on its ROS domain (their start times on the latched
+``/sim/started``) and refuses to run beside one; it also stops when it discovers one later.
 
 Threads: the stepping loop (:meth:`SimNode.run`, the main thread) makes every PyBullet
 call and takes the drivers' commands itself (:class:`requbis_ros.waiting.SubscriptionWaiter`:
