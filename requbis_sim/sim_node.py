@@ -45,10 +45,11 @@ sim time).
 
 Parameters: the ``sim`` table of :data:`requbis_ros.node_glue.PARAMETERS` (type, default,
 range and description of each; docs/parameters.md prints it); config/sim.yaml sets them
-for the launch; all are read at start (a change at runtime is refused). ``wait_for_drivers`` (bringup and the
-launch file name every snake they start a driver for): the clock holds at 0, the states of
-the first instant republished every control period, until each of those drivers takes
-part, so every driver starts from the world's first state. ``discovery_wait``: at start the
+for the launch; all are read at start (a change at runtime is refused).
+``wait_for_drivers`` (bringup and the launch file name every snake they start a driver
+for): the clock holds at 0, the states of the first instant republished every control
+period, until each of those drivers takes part, so every driver starts from the world's
+first state. ``discovery_wait``: at start the
 sim looks that long for an older sim on its ROS domain (their start times on the latched
 ``/sim/started``) and refuses to run beside one; it also stops when it discovers one later.
 
