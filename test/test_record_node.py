@@ -257,7 +257,12 @@ def test_full_disk_stops_recording_with_a_closed_bag(ros, env, tmp_path):
             sent += 1
         return rec.status().get("level") == 2
 
-    ros.spin_until(publish_some, 60, "the recorder to stop on the full disk", [rec.proc])
+    try:
+        ros.spin_until(publish_some, 60, "the recorder to stop on the full disk", [rec.proc])
+    except rosproc.WaitTimeout as e:  # (once in a fresh-clone run, 2026-12-20: say more)
+        raise AssertionError(f"{e}\nsent {sent} images; the recorder's last /diagnostics: "
+                             f"{rec.diag}; subscribers {pub.get_subscription_count()}; "
+                             f"disk: {os.listdir(f'/proc/{rec.proc.pid}/root{disk}')}") from None
     rec.proc.wait_for_log(r"recording stopped: disk full", 10)
     assert rec.proc.alive()  # idle, not gone: bringup and the robot go on
     assert "disk full" in rec.status()["message"]
