@@ -493,8 +493,11 @@ class BagWriter:
             return
         try:
             self._write_metadata(flushed=True)
-        except OSError as e:
-            self.stop(f"cannot write {METADATA}: {e.strerror or e}")
+        except OSError as e:  # its own bytes, beside the space kept in the bag: on a disk
+            # that fills just then the bag is closed in that space, metadata.yaml after it
+            full = e.errno in (errno.ENOSPC, errno.EDQUOT)
+            self.stop(("disk full: " if full else "") + f"cannot write {METADATA}: "
+                      f"{e.strerror or e}")
 
     def stop(self, reason: str) -> BagSummary:
         """Stop taking messages and close the bag (``reason`` is kept in :attr:`stopped`)."""

@@ -543,8 +543,10 @@ def test_a_stopped_driver_drops_its_trajectory_instead_of_catching_up(own_pair):
         stopped_at = pair.sim_now()
         pair.spin_until(lambda: pair.sim_now() > stopped_at + 1.5, MOVE, "the sim to run on")
     finally:
+        # its log before it runs again: it says the stall within ms of SIGCONT, before
+        # this process looked (a fresh-clone run missed the line that way)
+        since = pair.driver.log_offset()
         pair.driver.proc.send_signal(signal.SIGCONT)
-    since = pair.driver.log_offset()
     pair.driver.wait_for_log(r"control loop stalled .* trajectory dropped, holding the "
                              r"measured pose", MOVE, since=since)
     n = pair.states.count

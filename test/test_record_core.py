@@ -299,3 +299,30 @@ def test_odometry_becomes_the_odom_to_base_transform():
     msg.child_frame_id = "snake_b_base"
     assert len(synth.feed("/snake_b/odom", bytes(serialize_message(msg)))) == 1
     assert synth.feed("/snake_c/odom", data) == []  # not an agent of these snakes
+
+
+def test_a_disk_that_fills_at_the_metadata_is_a_full_disk_too(tmp_path, monkeypatch):
+    """metadata.yaml needs its own bytes beside the space kept in the bag: the disk can
+    fill just then (seen in a fresh-clone run). It is the disk full, said so, and the bag
+    is closed in its kept space with a metadata.yaml that agrees."""
+    import errno as errno_
+
+    from rosbags.rosbag2 import Reader
+
+    calls = {"n": 0}
+    real = bag.BagWriter._write_metadata
+
+    def write_metadata(self, flushed):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third chunk's: no space left just then
+            raise OSError(errno_.ENOSPC, "No space left on device")
+        return real(self, flushed)
+
+    monkeypatch.setattr(bag.BagWriter, "_write_metadata", write_metadata)
+    w, _, _ = _write_bag(tmp_path / "full", n=400, chunk_bytes=4000, close=False)
+    assert w.stopped.startswith("disk full: cannot write metadata.yaml") and w.closed
+    s = w.summary()
+    with Reader(tmp_path / "full") as reader:
+        assert reader.message_count == s.messages > 0
+    info = bag.read_info(tmp_path / "full")
+    assert info.closed and sum(t.count for t in info.topics.values()) == s.messages
