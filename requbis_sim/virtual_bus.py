@@ -658,7 +658,9 @@ class VirtualBus:
 
     def timing_stats(self) -> dict:
         """How late the emulator wrote its replies against the modelled time (us)."""
-        late = sorted((written - due) * 1e6 for _, due, written, _, _ in self.timing_log)
+        log = list(self.timing_log)  # one C call under the GIL: the serving thread appends
+        # meanwhile, and iterating the deque itself raised "deque mutated during iteration"
+        late = sorted((written - due) * 1e6 for _, due, written, _, _ in log)
         if not late:
             return {"replies": 0}
         return {"replies": len(late), "late_median_us": round(late[len(late) // 2], 1),
