@@ -230,6 +230,11 @@ _DYNAMIXEL = [  # the dynamixel backend's, given to it as options (the driver's 
     Param("attachment_timeout", ATTACHMENT_TIMEOUT, "wall s for a rack motion (sim: for the "
           "sim's answer)"),
 ]
+#: below the sim's and the drivers' (0): a planner or a viewer never delays a control tick
+_NICE = Param("nice", 10, "CPU niceness of the process, 0..19 (the sim and the drivers run "
+              "at 0); a process that leads its own session (bringup starts every node so) "
+              "sets its scheduling autogroup's", low=0, high=19,
+              why="it is applied at start")
 _TAP = [  # the recorder's and the live view's
     Param("exclude", [""], "topics not to take"),
     Param("snakes", list(SNAKES), "snakes whose TF is made", choices=SNAKES),
@@ -268,6 +273,7 @@ PARAMETERS: dict[str, dict[str, Param]] = {
               "undulation"),
         Param("drive_lateral", "roll", "the snake drive's gait for linear.y: roll"),
         Param("odom_frame", "odom", "frame of the drive's odometry"),
+        _NICE,
         Param("gaits.<gait>.<key>", None, "a snake gait's parameter; the gaits of "
               "config/gaits.yaml are the base layer", type="any")),
     "mode_manager": _table(
@@ -296,7 +302,8 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("stability_rate", 2.0, "Hz of /<snake>/stability (up to 50 ms of model a "
               "snake); 0 = off", low=0.0, high=50.0, runtime=True),
         Param("keyframe_dir", "", "keyframe directory ('' = the installed "
-              "config/keyframes)", why="the keyframes are loaded from it at start")),
+              "config/keyframes)", why="the keyframes are loaded from it at start"),
+        _NICE),
     "sim": _table(
         Param("gui", False, "open the PyBullet GUI (needs a display)"),
         Param("physics_rate", 240.0, "physics steps per sim second", **_POSITIVE),
@@ -341,6 +348,7 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("port", 8765, "WebSocket port", low=0, high=65535),
         Param("batch_period", 0.05, "wall s between takes", **_POSITIVE),
         Param("depth", 100, "messages kept per topic between takes", low=1),
+        _NICE,
         *_TAP),
 }
 
@@ -354,6 +362,38 @@ def find(table: str, name: str) -> Param | None:
         if p.family and re.fullmatch(re.sub(r"<[^>]*>", r"[^.]+", re.escape(p.name)), name):
             return p
     return None
+
+
+def set_niceness(nice: int) -> str:
+    """Every thread of this process at niceness ``nice`` (threads started later inherit
+    it) and, when the process leads its own session, its scheduling autogroup too: with
+    autogroups (Linux's default) the kernel shares the CPU between sessions first, so a
+    thread's niceness only orders it among its own session's. bringup starts every node
+    in a session of its own; a node started from a shell shares the shell's autogroup,
+    which is left alone. '' when done, else what could not be done (e.g. a niceness
+    below the present one, which needs privileges)."""
+    problems = []
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except ProcessLookupError:
+            pass  # a thread that has ended
+        except OSError as e:
+            problems.append(f"thread niceness {nice}: {e.strerror}")
+            break
+    if os.getsid(0) == os.getpid():
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(nice))
+        except FileNotFoundError:
+            pass  # no autogroups (not Linux, or a kernel without them)
+        except OSError as e:
+            problems.append(f"autogroup niceness {nice}: {e.strerror}")
+    return "; ".join(problems)
 
 
 class TableNode:
@@ -370,6 +410,10 @@ class TableNode:
         :meth:`declare_member`); {name: checked value}; ConfigError with the reason."""
         values = {p.name: self.declare_member(p)
                   for p in PARAMETERS[self.TABLE].values() if not p.family}
+        if "nice" in values:
+            problem = set_niceness(values["nice"])
+            if problem:
+                self.get_logger().warning(f"parameter nice: {problem}")
         unknown = [n for n in getattr(self, "_parameter_overrides", {})
                    if find(self.TABLE, n) is None and not self.has_parameter(n)]
         if unknown:  # rclpy ignores an override nobody declares: say so

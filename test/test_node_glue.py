@@ -260,3 +260,44 @@ def test_the_readme_names_parameters_of_the_tables_with_their_defaults():
             else:
                 assert given == d, (node, name, given, d)
     assert checked >= 20
+
+
+_NICE_PROBE = """
+import os, sys
+from requbis_ros.node_glue import set_niceness
+import threading
+t = threading.Thread(target=threading.Event().wait, daemon=True)
+t.start()  # a thread started before: reniced too
+print(repr(set_niceness(int(sys.argv[1]))))
+print(max(os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir("/proc/self/task")),
+      min(os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir("/proc/self/task")))
+print(open("/proc/self/autogroup").read().split()[-1])
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="needs Linux autogroups")
+@pytest.mark.parametrize("own_session", [True, False])
+def test_set_niceness_renices_every_thread_and_only_its_own_autogroup(own_session):
+    """The nodes with a ``nice`` parameter: every thread at it; the autogroup only for a
+    process that leads its session (the caller's session, a shell's say, is left alone)."""
+    import os
+    import subprocess
+    import sys
+
+    mine = open("/proc/self/autogroup").read().split()[-1]
+    out = subprocess.run([sys.executable, "-c", _NICE_PROBE, "7"], capture_output=True,
+                         text=True, timeout=60, start_new_session=own_session,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    problem, threads, group = out.stdout.split("\n")[:3]
+    assert problem == "''"
+    assert threads == "7 7"
+    assert group == ("7" if own_session else mine)
+    assert open("/proc/self/autogroup").read().split()[-1] == mine
+
+
+def test_the_planners_and_the_viewer_run_below_the_control_loop():
+    for table in ("gait", "mode_manager", "live_view"):
+        assert PARAMETERS[table]["nice"].default == 10
+    for table in ("driver", "sim", "recorder"):  # the recorder: below, it would lose messages
+        assert "nice" not in PARAMETERS[table]
