@@ -9,7 +9,16 @@
 # y left, yaw counter-clockwise from above) in its frame at the cycle's start: dx_m,
 # dy_m, dyaw_deg; tipped: link_3 rolled or pitched past 60 deg (fell on its side);
 # spread_m: the standard deviation of the cycles' displacement. Read by
-# requbis_ros.core.drive.Calibration (the planner and the snake odometry).
+# requbis_ros.core.drive.Calibration (the planner and the snake odometry; the spread gives
+# the snake odometry's covariance).
+# biped: per drive gait of requbis_ros/core/biped_drive.py and direction (plus: linear.x,
+# linear.y or angular.z > 0) the slip of the biped's leg odometry (odometry.BipedSlip) at
+# each speed factor: yaw = world yaw / odometry yaw a cycle; translation and heading_deg:
+# the world's planar motion a cycle is the odometry's scaled by translation and turned by
+# heading_deg (least squares); drift_deg_s = the world's yaw in a gait that does not turn,
+# per second of gait time; what the cycles did (world / odometry per
+# cycle: dx_m, dy_m, dyaw_deg; residual_sd: the RMS planar (m) and yaw (deg) error left
+# per cycle after the correction).
 date: '2026-12-16'
 world:
   lateral_friction: 0.5
@@ -211,3 +220,71 @@ snake:
         - [0.00093]
         - [0.00251]
 dates: {roll: '2026-12-16'}
+biped:
+  date: '2026-12-20'
+  world:
+    lateral_friction: 0.5
+    physics_rate: 240.0
+    control_rate: 100.0
+    cycles: {turn: 6, twist_walk: 3, sidestep: 4}
+    lead_in: {turn: sidestep +1, twist_walk: sidestep +1, sidestep: turn +1}
+  gaits:
+    turn:
+      plus:
+        speeds: [0.5, 0.75, 1.0]
+        yaw: [1.0709, 1.1386, 1.1585]
+        translation: [0.5503, 0.6014, 0.4902]
+        heading_deg: [-16.127, -20.29, -13.679]
+        drift_deg_s: [0.0, 0.0, 0.0]
+        duration_s: 8.5
+        cycles: 18
+        world_per_cycle: [-0.00294, 0.00069, 11.214]
+        odometry_per_cycle: [-0.00551, -0.00035, 9.99]
+        residual_sd: [0.00155, 0.834]
+      minus:
+        speeds: [0.5, 0.75, 1.0]
+        yaw: [1.0509, 1.1937, 1.1789]
+        translation: [0.7005, 0.61, 0.5154]
+        heading_deg: [11.072, 9.236, 11.957]
+        drift_deg_s: [0.0, 0.0, 0.0]
+        duration_s: 8.5
+        cycles: 18
+        world_per_cycle: [0.00332, 0.00042, -11.409]
+        odometry_per_cycle: [0.00549, -0.00033, -9.998]
+        residual_sd: [0.00097, 0.623]
+    twist_walk:
+      plus:
+        speeds: [0.5, 0.75, 1.0]
+        yaw: [1.0, 1.0, 1.0]
+        translation: [0.4446, 0.5771, 0.519]
+        heading_deg: [-0.208, -1.532, -1.99]
+        drift_deg_s: [-0.20299, -0.13174, -0.06011]
+        duration_s: 17.0
+        cycles: 9
+        world_per_cycle: [0.00838, -0.00129, -2.351]
+        odometry_per_cycle: [0.01638, -0.00214, -0.114]
+        residual_sd: [0.00098, 0.953]
+      minus:
+        speeds: [0.5, 0.75, 1.0]
+        yaw: [1.0, 1.0, 1.0]
+        translation: [0.5286, 0.606, 0.5884]
+        heading_deg: [2.172, 0.871, 7.309]
+        drift_deg_s: [0.01982, 0.01282, -0.04958]
+        duration_s: 17.0
+        cycles: 9
+        world_per_cycle: [-0.00931, -0.00184, -0.114]
+        odometry_per_cycle: [-0.0164, -0.00222, -0.018]
+        residual_sd: [0.00087, 0.322]
+    sidestep:
+      plus:
+        speeds: [0.5, 0.75, 1.0]
+        yaw: [1.0, 1.0, 1.0]
+        translation: [0.9092, 0.9584, 1.0616]
+        heading_deg: [-1.769, -4.829, -2.001]
+        drift_deg_s: [0.04195, -0.03129, -0.09405]
+        duration_s: 9.2
+        cycles: 12
+        world_per_cycle: [0.00026, 0.00538, -0.264]
+        odometry_per_cycle: [-0.0, 0.00552, -0.008]
+        residual_sd: [0.00116, 0.626]
+  wall_s: 238.6

@@ -105,32 +105,177 @@ HEADER = """\
 # y left, yaw counter-clockwise from above) in its frame at the cycle's start: dx_m,
 # dy_m, dyaw_deg; tipped: link_3 rolled or pitched past 60 deg (fell on its side);
 # spread_m: the standard deviation of the cycles' displacement. Read by
-# requbis_ros.core.drive.Calibration (the planner and the snake odometry).
+# requbis_ros.core.drive.Calibration (the planner and the snake odometry; the spread gives
+# the snake odometry's covariance).
+# biped: per drive gait of requbis_ros/core/biped_drive.py and direction (plus: linear.x,
+# linear.y or angular.z > 0) the slip of the biped's leg odometry (odometry.BipedSlip) at
+# each speed factor: yaw = world yaw / odometry yaw a cycle; translation and heading_deg:
+# the world's planar motion a cycle is the odometry's scaled by translation and turned by
+# heading_deg (least squares); drift_deg_s = the world's yaw in a gait that does not turn,
+# per second of gait time; what the cycles did (world / odometry per
+# cycle: dx_m, dy_m, dyaw_deg; residual_sd: the RMS planar (m) and yaw (deg) error left
+# per cycle after the correction).
 """
 
 
-def calibrate(out: pathlib.Path, families=None, log=print) -> dict:
+def calibrate(out: pathlib.Path, families=None, biped: bool = True, snakes: bool = True,
+              log=print) -> dict:
+    """Write drive.yaml: the snake families (``families``, default all; none when not
+    ``snakes``) and the biped's slip (``biped``); what is not measured again is kept from
+    the file as it was."""
     t0 = time.time()
+    old = yaml.safe_load(out.read_text()) if out.exists() else {}
     data: dict = {"date": datetime.date.today().isoformat(),
                   "world": {"lateral_friction": 0.5, "anisotropic_for_undulation":
                             list(ANISOTROPIC), "physics_rate": 240.0, "control_rate": 100.0,
                             "cycles": 3, "settle_cycles": 1},
                   "snake": {}}
-    if families and out.exists():  # recalibrate some: keep the others as they were
-        old = yaml.safe_load(out.read_text())
-        data["snake"].update({k: v for k, v in old.get("snake", {}).items()
-                              if k not in families})
-        data["dates"] = dict(old.get("dates", {}))
-    data.setdefault("dates", {})
-    for name in families or dv.FAMILIES:
+    names = [] if not snakes else list(families or dv.FAMILIES)
+    # recalibrate some: keep the others as they were
+    data["snake"].update({k: v for k, v in (old.get("snake") or {}).items() if k not in names})
+    data["dates"] = dict(old.get("dates", {}))
+    if not names and old.get("date"):
+        data["date"] = old["date"]  # the snakes' (the biped has its own)
+    if not names and "wall_s" in (old.get("world") or {}):
+        data["world"]["wall_s"] = old["world"]["wall_s"]
+    for name in names:
         data["dates"][name] = data["date"]
         data["snake"][name] = calibrate_family(dv.FAMILIES[name], log=log)
-    data["world"]["wall_s"] = round(time.time() - t0, 1)  # of this (last) run
+    if names:
+        data["world"]["wall_s"] = round(time.time() - t0, 1)  # of this (last) snake run
+    if biped:
+        t1 = time.time()
+        data["biped"] = calibrate_biped(log)
+        data["biped"]["wall_s"] = round(time.time() - t1, 1)
+    elif old.get("biped") is not None:
+        data["biped"] = old["biped"]
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(HEADER + yaml.safe_dump(data, sort_keys=False, default_flow_style=None,
                                            width=100))
     log(f"written {out} in {time.time() - t0:.0f} s")
     return data
+
+
+# --- the biped's slip (the feet pivot more than the leg odometry sees) ---------------------
+
+BIPED_GAITS = (("turn", +1), ("turn", -1), ("twist_walk", +1), ("twist_walk", -1),
+               ("sidestep", +1))
+BIPED_SPEEDS = (0.5, 0.75, 1.0)
+BIPED_CYCLES = {"turn": 6, "twist_walk": 3, "sidestep": 4}  # per run (twist_walk: pairs)
+# every calibration run first plays one cycle of another gait, not measured: the DIRECT
+# world is deterministic (a spawn turned by any heading gives the same cycles to the last
+# digit), and a run straight from biped_ready at speed 1 would be the bench course's own
+# first cycles
+LEAD_IN = {"turn": ("sidestep", +1), "twist_walk": ("sidestep", +1), "sidestep": ("turn", +1)}
+YAW_MIN = math.radians(2.0)  # below this odometry yaw a cycle, the yaw factor is not fitted
+XY_MIN = 0.002  # m: likewise the translation factor
+
+
+def biped_cycles(gait: str, sign: int, speed: float, cycles: int, log=print) -> list:
+    """Per measured cycle of a biped drive gait at ``speed`` (from a fresh nominal world,
+    after one lead-in cycle of LEAD_IN[gait]): (world motion, odometry motion), each
+    (dx, dy, dyaw) in the frame at the cycle's start, yaw unwrapped; the odometry
+    uncorrected."""
+    from requbis_ros.core import biped_drive as bd
+    from requbis_ros.core import odometry as odo
+    from requbis_sim import drive_world as dw
+
+    c0, seqs, _, _ = bd.gait(gait, sign, False)
+    lead = bd.gait(*LEAD_IN[gait], False)[1]
+    c = p.connect(p.DIRECT)
+    try:
+        w = dw.biped_ready(c)
+        run = dw.BipedDriveRun()
+        o = odo.BipedOdometry(w.joint_positions(dw.BIPED), dw.biped_base(w))
+        dw.play_biped(w, lead, c0, speed=speed, run=run, odometry=o)
+        out = []
+        for _ in range(cycles):
+            i0 = len(run.truth) - 1
+            dw.play_biped(w, seqs, c0, speed=speed, run=run, odometry=o)
+            if run.fell:
+                raise RuntimeError(f"the biped fell in {gait} {sign:+d}: {run.fall_reason}")
+            t0, t1 = np.asarray(run.truth[i0]), np.asarray(run.truth[-1])
+            od = np.asarray(run.odom[i0:])
+            dt, do = odo.relative(t0, t1), odo.relative(od[0], od[-1])
+            dt[2], do[2] = t1[2] - t0[2], od[-1, 2] - od[0, 2]
+            out.append((dt, do))
+            log(f"biped {gait} {sign:+d} speed {speed:g}: world dx {dt[0] * 1e3:6.2f} dy "
+                f"{dt[1] * 1e3:6.2f} mm dyaw {math.degrees(dt[2]):6.2f} deg; odometry "
+                f"{do[0] * 1e3:6.2f} {do[1] * 1e3:6.2f} mm {math.degrees(do[2]):6.2f} deg")
+    finally:
+        p.disconnect(c)
+    return out
+
+
+def biped_factors(cycles, duration: float) -> tuple[float, float, float, float]:
+    """(yaw, translation, drift rad/s, heading rad) of
+    :class:`requbis_ros.core.odometry.BipedSlip` from cycles' (world, odometry, ...)
+    motions, a cycle ``duration`` s of gait time: the factors by least squares through 0
+    (translation and heading: the planar motions as complex numbers, world = k odometry),
+    1 (0) where the odometry's motion per cycle is too small to divide (YAW_MIN, XY_MIN);
+    a gait that does not turn gets the world's mean yaw per cycle as a drift instead (with
+    a yaw factor the two cannot be told apart)."""
+    wo = np.array([c[0] for c in cycles])
+    od = np.array([c[1] for c in cycles])
+    yaw, tr, drift, heading = 1.0, 1.0, 0.0, 0.0
+    if np.mean(np.abs(od[:, 2])) >= YAW_MIN:
+        yaw = float(np.sum(wo[:, 2] * od[:, 2]) / np.sum(od[:, 2] ** 2))
+    else:
+        drift = float(np.mean(wo[:, 2] - od[:, 2])) / duration
+    if np.mean(np.hypot(od[:, 0], od[:, 1])) >= XY_MIN:
+        zw, zo = wo[:, 0] + 1j * wo[:, 1], od[:, 0] + 1j * od[:, 1]
+        k = complex(np.sum(zw * np.conj(zo)) / np.sum(np.abs(zo) ** 2))
+        tr, heading = abs(k), float(np.angle(k))
+    return yaw, tr, drift, heading
+
+
+def calibrate_biped(log=print) -> dict:
+    """drive.yaml's ``biped:``: per gait and direction (the sidestep towards foot B only)
+    the slip factors at each of BIPED_SPEEDS and what the cycles did."""
+    gaits: dict = {}
+    for gait, sign in BIPED_GAITS:
+        from requbis_ros.core import biped_drive as bd
+
+        duration = bd.gait(gait, sign, False)[3]
+        per_speed = {sp: biped_cycles(gait, sign, sp, BIPED_CYCLES[gait], log)
+                     for sp in BIPED_SPEEDS}
+        fits = {sp: biped_factors(cs, duration) for sp, cs in per_speed.items()}
+        res, wos, ods = [], [], []
+        for sp, cs in per_speed.items():
+            yaw, tr, drift, heading = fits[sp]
+            c, s = math.cos(heading), math.sin(heading)
+            for wo, od in cs:
+                res.append(wo - np.array([tr * (c * od[0] - s * od[1]),
+                                          tr * (s * od[0] + c * od[1]),
+                                          yaw * od[2] + drift * duration]))
+                wos.append(wo)
+                ods.append(od)
+        res = np.array(res)
+        v_xy = float(np.mean(np.sum(res[:, :2] ** 2, axis=1)))
+        v_yaw = float(np.mean(res[:, 2] ** 2))
+        wm, om = np.mean(wos, axis=0), np.mean(ods, axis=0)
+        entry = {
+            "speeds": list(BIPED_SPEEDS),
+            "yaw": [round(fits[sp][0], 4) for sp in BIPED_SPEEDS],
+            "translation": [round(fits[sp][1], 4) for sp in BIPED_SPEEDS],
+            "heading_deg": [round(math.degrees(fits[sp][3]), 3) for sp in BIPED_SPEEDS],
+            "drift_deg_s": [round(math.degrees(fits[sp][2]), 5) for sp in BIPED_SPEEDS],
+            "duration_s": round(duration, 3),
+            "cycles": int(len(res)),
+            "world_per_cycle": [round(float(wm[0]), 5), round(float(wm[1]), 5),
+                                round(math.degrees(float(wm[2])), 3)],
+            "odometry_per_cycle": [round(float(om[0]), 5), round(float(om[1]), 5),
+                                   round(math.degrees(float(om[2])), 3)],
+            "residual_sd": [round(math.sqrt(v_xy), 5),
+                            round(math.degrees(math.sqrt(v_yaw)), 3)],
+        }
+        log(f"biped {gait} {sign:+d}: {entry}")
+        gaits.setdefault(gait, {})["plus" if sign > 0 else "minus"] = entry
+    return {"date": datetime.date.today().isoformat(),
+            "world": {"lateral_friction": 0.5, "physics_rate": 240.0, "control_rate": 100.0,
+                      "cycles": dict(BIPED_CYCLES),
+                      "lead_in": {k: f"{g} {s:+d}" for k, (g, s) in LEAD_IN.items()}},
+            "gaits": gaits}
 
 
 # --- why the families are what they are (docs/drive.md) -----------------------------------
@@ -426,11 +571,14 @@ def biped_measure(world, drive, twist, cycles: int = 1):
     return _velocity(d, r.times[-1] - r.times[0]), plan, r
 
 
-def bench_biped(runs: int, log=print) -> dict:
+def bench_biped(runs: int, log=print, slip: bool = True) -> dict:
+    """The biped's figures; ``slip``: the course's odometry corrected by drive.yaml's
+    biped slip (False: the leg odometry alone, as before 2026-12-20)."""
     from requbis_ros.core import biped_drive as bd
     from requbis_ros.core import odometry as odo
     from requbis_sim import drive_world as dw
 
+    cal = dv.Calibration.load() if slip else None
     out = {}
     d = bd.BipedDrive(check=False)
     c = p.connect(p.DIRECT)
@@ -461,7 +609,13 @@ def bench_biped(runs: int, log=print) -> dict:
             turn = d.plan(dv.Twist(0.0, 0.0, 1.0))
             walk = d.plan(dv.Twist(1.0, 0.0, 0.0))
             c0 = bd.gait("turn", 1, False)[0]
-            r = dw.play_biped(w, list(turn.sequences) * 9 + list(walk.sequences) * 2, c0)
+            seqs = list(turn.sequences) * 9 + list(walk.sequences) * 2
+            slips = None
+            if slip:
+                slips = [cal.biped_slip("turn", turn.sign, turn.speed)] * 9 * len(
+                    turn.sequences) + [cal.biped_slip("twist_walk", walk.sign, walk.speed)] \
+                    * 2 * len(walk.sequences)
+            r = dw.play_biped(w, seqs, c0, slips=slips)
             tr = np.asarray(r.truth)
             dist = float(np.sum(np.hypot(*np.diff(tr[::85, :2], axis=0).T)))
             err = float(np.hypot(*(np.asarray(r.odom[-1])[:2] - tr[-1, :2])))
@@ -483,11 +637,12 @@ def bench_biped(runs: int, log=print) -> dict:
 BENCHES = {"snake": bench_snake, "quadruped": bench_quadruped, "biped": bench_biped}
 
 
-def bench(only=None, runs: int = 2, log=print) -> dict:
+def bench(only=None, runs: int = 2, log=print, biped_slip: bool = True) -> dict:
     out = {}
     for name in only or BENCHES:
         t0 = time.time()
-        res = BENCHES[name](runs, log)
+        res = BENCHES[name](runs, log, slip=biped_slip) if name == "biped" else \
+            BENCHES[name](runs, log)
         for k, v in sorted(res.items()):
             log(f"  {k} = {v:.4g}")
         log(f"[bench_drive] {name}: {time.time() - t0:.0f} s")
@@ -499,22 +654,31 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("calibrate", help="measure the snake families into drive.yaml")
+    c = sub.add_parser("calibrate", help="measure the snake families and the biped's slip "
+                                         "into drive.yaml")
     c.add_argument("--out", default=str(dv.CONFIG))
-    c.add_argument("--families", nargs="+", choices=sorted(dv.FAMILIES))
+    c.add_argument("--families", nargs="+", choices=sorted(dv.FAMILIES),
+                   help="only these snake families (and the biped unless --no-biped)")
+    c.add_argument("--no-biped", action="store_true", help="keep the biped's slip as it is")
+    c.add_argument("--biped-only", action="store_true", help="only the biped's slip")
     sub.add_parser("explore", help="the alternatives docs/drive.md compares")
     b = sub.add_parser("bench", help="the drive and odometry figures")
     b.add_argument("--only", nargs="+", choices=sorted(BENCHES))
     b.add_argument("--runs", type=int, default=2, help="runs with friction and masses varied")
     b.add_argument("--out", default=str(RESULTS))
+    b.add_argument("--no-biped-slip", action="store_true",
+                   help="the biped's odometry without drive.yaml's slip correction")
     args = ap.parse_args(argv)
     if args.cmd == "calibrate":
-        calibrate(pathlib.Path(args.out), args.families)
+        if args.no_biped and args.biped_only:
+            ap.error("--no-biped and --biped-only exclude each other")
+        calibrate(pathlib.Path(args.out), args.families, biped=not args.no_biped,
+                  snakes=not args.biped_only)
         return 0
     if args.cmd == "explore":
         explore()
         return 0
-    results = bench(args.only, args.runs)
+    results = bench(args.only, args.runs, biped_slip=not args.no_biped_slip)
     path = pathlib.Path(args.out)
     old = json.loads(path.read_text()) if path.exists() else {}
     old.update(results)

@@ -247,6 +247,7 @@ class GaitNode(TableNode, Node):
             cal = Calibration.load(path) if path else Calibration.load()
             self._snake_drive = SnakeDrive(cal, linear=str(p["drive_linear"]),
                                            lateral=str(p["drive_lateral"]))
+            self._calibration = cal
         except (OSError, KeyError, ValueError, TypeError) as e:
             raise ConfigError(f"drive (drive_linear, drive_lateral, config/drive.yaml): "
                               f"{e}") from e
@@ -796,8 +797,10 @@ class GaitNode(TableNode, Node):
         name = f"drive_{plan.gait}" if kind == "biped" else "drive_creep"
         poses = {s: np.clip(self._snakes[s].measured, self._lo, self._hi)
                  for s in agent.snakes}
+        slip = self._calibration.biped_slip(plan.gait, plan.sign, plan.speed) \
+            if kind == "biped" else None
         try:
-            what = agent.legged.command(key, name, cycle, plan.speed, t, poses)
+            what = agent.legged.command(key, name, cycle, plan.speed, t, poses, slip)
         except ValueError as e:
             self._refuse(agent, str(e))
             if idle:

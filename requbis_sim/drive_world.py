@@ -160,11 +160,13 @@ class BipedDriveRun(QuadDriveRun):
 
 def play_biped(world, sequences, start, speed: float = 1.0, control_rate: float = 100.0,
                observe_every: float = 0.1, run: BipedDriveRun | None = None,
-               odometry: odo.BipedOdometry | None = None) -> BipedDriveRun:
+               odometry: odo.BipedOdometry | None = None, slips=None) -> BipedDriveRun:
     """Play each single-snake sequence from ``start`` (the pose it starts from) at
-    ``speed``, the biped's odometry fed the measured joint angles and the planned stance
-    every control tick; ground truth of the base beside it. Stops at a fall (a link other
-    than a foot on the ground, or the base's roll/pitch past 45 deg off the model's)."""
+    ``speed``, the biped's odometry fed the measured joint angles, the planned stance and
+    the sequence's :class:`~requbis_ros.core.odometry.BipedSlip` (``slips``: one per
+    sequence, or None: no correction) every control tick; ground truth of the base beside
+    it. Stops at a fall (a link other than a foot on the ground, or the base's roll/pitch
+    past 45 deg off the model's)."""
     run = BipedDriveRun() if run is None else run
     if odometry is None:
         odometry = odo.BipedOdometry(world.joint_positions(BIPED), biped_base(world))
@@ -175,14 +177,20 @@ def play_biped(world, sequences, start, speed: float = 1.0, control_rate: float 
         run.truth.append(biped_base(world))
         run.odom.append(odometry.pose.copy())
     t_off = run.times[-1]
-    for seq in sequences:
+    sequences = list(sequences)
+    slips = [None] * len(sequences) if slips is None else list(slips)
+    if len(slips) != len(sequences):
+        raise ValueError(f"{len(slips)} slips for {len(sequences)} sequences")
+    for seq, slip in zip(sequences, slips):
         n = int(math.ceil(seq.duration / speed * world.physics_rate))
+        t_last = 0.0  # gait time of the odometry's last update (for the slip's drift)
         for k in range(n + 1):
             t = min(k / world.physics_rate * speed, seq.duration)
             stance = biped_stance(*odo.seq_stance(seq, t, "both_feet"))
             if k % per_tick == 0:
                 kr.command(world, BIPED, seq.sample(t, start, kf.DEFAULT_SNAKE))
-                odometry.update(world.joint_positions(BIPED), stance)
+                odometry.update(world.joint_positions(BIPED), stance, slip, t - t_last)
+                t_last = t
             if k % obs_every == 0 or k == n:
                 obs = kr.observe(world, BIPED, t)
                 obs.tilt = kr.model_tilt(obs, (stance,))

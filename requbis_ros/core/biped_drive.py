@@ -52,6 +52,7 @@ class BipedPlan:
     expected: Twist
     limits: tuple = ()
     refused: str = ""
+    sign: int = 1  # the gait's direction (drive.yaml's plus / minus)
 
 
 def model_motion(c0, sequences) -> np.ndarray:
@@ -152,4 +153,4 @@ class BipedDrive:
                 limits = [lm for lm in limits if lm.axis != a]
                 limits.append(Limit(a, want[i], exp.as_tuple()[i],
                                     f"the {name} moves this way too (the model's plan)"))
-        return BipedPlan(name, seqs, speed, motion, duration, exp, tuple(limits))
+        return BipedPlan(name, seqs, speed, motion, duration, exp, tuple(limits), sign=sign)

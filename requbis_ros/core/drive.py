@@ -43,7 +43,7 @@ from typing import Mapping
 import numpy as np
 import yaml
 
-from .odometry import SnakeOdometry, se2_log_many
+from .odometry import NO_SLIP, BipedSlip, SnakeOdometry, se2_log_many
 from .steering import DriveMotion, WaveParams
 
 CONFIG = pathlib.Path(__file__).resolve().parents[2] / "config" / "drive.yaml"
@@ -188,13 +188,43 @@ def _cell(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return i, (x - grid[i]) / (grid[i + 1] - grid[i])
 
 
+BIPED_GAITS = ("turn", "twist_walk", "sidestep")  # biped_drive's gaits
+
+
+@dataclass(frozen=True)
+class SlipTable:
+    """A biped gait's slip factors (:class:`~requbis_ros.core.odometry.BipedSlip`) over
+    the calibrated speed factors; between them linear, outside them the nearest."""
+
+    speeds: tuple
+    yaw: tuple
+    translation: tuple
+    drift: tuple  # rad per second of gait time
+    heading: tuple  # rad
+
+    def at(self, speed: float) -> BipedSlip:
+        s = float(speed)
+        return BipedSlip(float(np.interp(s, self.speeds, self.yaw)),
+                         float(np.interp(s, self.speeds, self.translation)),
+                         float(np.interp(s, self.speeds, self.drift)),
+                         float(np.interp(s, self.speeds, self.heading)))
+
+
 @dataclass
 class Calibration:
-    """config/drive.yaml, read: per family its definition and a table per direction."""
+    """config/drive.yaml, read: per snake family its definition and a table per
+    direction; per biped gait and direction its slip factors over speed (``biped``)."""
 
     families: dict = field(default_factory=dict)  # name -> Family
     tables: dict = field(default_factory=dict)  # (name, sign) -> Table
     meta: dict = field(default_factory=dict)
+    biped: dict = field(default_factory=dict)  # (gait, sign) -> SlipTable
+
+    def biped_slip(self, gait: str, sign: int, speed: float = 1.0) -> BipedSlip:
+        """The slip of biped ``gait`` in direction ``sign`` at ``speed``; none (factors 1)
+        for a gait the calibration does not have."""
+        t = self.biped.get((gait, 1 if sign >= 0 else -1))
+        return NO_SLIP if t is None else t.at(speed)
 
     @classmethod
     def load(cls, path=CONFIG) -> "Calibration":
@@ -203,7 +233,7 @@ class Calibration:
 
     @classmethod
     def from_mapping(cls, data: Mapping) -> "Calibration":
-        out = cls(meta={k: v for k, v in data.items() if k != "snake"})
+        out = cls(meta={k: v for k, v in data.items() if k not in ("snake", "biped")})
         for name, fam in (data.get("snake") or {}).items():
             wave = _wave_from(fam["wave"])
             steer = {int(k): {_key(f): _unit(f, v) for f, v in s.items()}
@@ -224,7 +254,59 @@ class Calibration:
                     if getattr(tb, what).shape != shape:
                         raise ValueError(f"drive.yaml: {name}.{key}.{what} is not "
                                          f"{shape[0]} x {shape[1]}")
+        if data.get("biped") is not None:
+            out.biped = _biped_from(data["biped"])
         return out
+
+
+def _number_list(where: str, v, n: int | None = None) -> tuple:
+    if not isinstance(v, (list, tuple)) or not v or (n is not None and len(v) != n):
+        want = f"a list of {n} numbers" if n else "a non-empty list of numbers"
+        raise ValueError(f"drive.yaml: {where}: {want}, not {v!r}")
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise ValueError(f"drive.yaml: {where}: {x!r} is not a finite number")
+    return tuple(float(x) for x in v)
+
+
+def _biped_from(d) -> dict:
+    """drive.yaml's ``biped:`` (bench_drive.calibrate's): {(gait, sign): SlipTable};
+    ValueError naming the entry that is malformed."""
+    if not isinstance(d, Mapping) or not isinstance(d.get("gaits"), Mapping):
+        raise ValueError("drive.yaml: biped: expected a mapping with 'gaits'")
+    out = {}
+    for gait, dirs in d["gaits"].items():
+        if gait not in BIPED_GAITS:
+            raise ValueError(f"drive.yaml: biped.gaits.{gait}: not a biped gait "
+                             f"({', '.join(BIPED_GAITS)})")
+        if not isinstance(dirs, Mapping) or not dirs or set(dirs) - {"plus", "minus"}:
+            raise ValueError(f"drive.yaml: biped.gaits.{gait}: expected 'plus' and/or "
+                             f"'minus', not {dirs!r}")
+        for key, e in dirs.items():
+            where = f"biped.gaits.{gait}.{key}"
+            if not isinstance(e, Mapping):
+                raise ValueError(f"drive.yaml: {where}: expected a mapping, not {e!r}")
+            for f in ("speeds", "yaw", "translation", "heading_deg", "drift_deg_s"):
+                if f not in e:
+                    raise ValueError(f"drive.yaml: {where}: no {f!r}")
+            speeds = _number_list(f"{where}.speeds", e["speeds"])
+            if list(speeds) != sorted(set(speeds)) or speeds[0] <= 0:
+                raise ValueError(f"drive.yaml: {where}.speeds: not increasing and > 0: "
+                                 f"{list(speeds)}")
+            yaw = _number_list(f"{where}.yaw", e["yaw"], len(speeds))
+            tr = _number_list(f"{where}.translation", e["translation"], len(speeds))
+            drift = tuple(math.radians(v) for v in _number_list(
+                f"{where}.drift_deg_s", e["drift_deg_s"], len(speeds)))
+            heading = tuple(math.radians(v) for v in _number_list(
+                f"{where}.heading_deg", e["heading_deg"], len(speeds)))
+            for a, b, c, h in zip(yaw, tr, drift, heading):
+                try:
+                    BipedSlip(a, b, c, h)
+                except ValueError as err:
+                    raise ValueError(f"drive.yaml: {where}: {err}") from None
+            out[(gait, +1 if key == "plus" else -1)] = SlipTable(speeds, yaw, tr, drift,
+                                                                 heading)
+    return out
 
 
 _ANGLE_FIELDS = ("ax", "ay", "dx", "dy", "phi", "phx", "bias")

@@ -65,6 +65,8 @@ class LeggedDriver:
         self.next: tuple | None = None  # (switch time, LeggedMotion, key) at the cycle's end
         self.pose = np.asarray(pose, float).copy()
         self._odom = None
+        self._slips: dict = {}  # cycle key -> the biped's BipedSlip for its cycle
+        self._gait_t: tuple | None = None  # (motion, its gait time) at the last odometry
 
     # -- queries --
 
@@ -122,10 +124,13 @@ class LeggedDriver:
         return LeggedGait(name, cycle, self.start, self.roles, self.entry)
 
     def command(self, key, name: str, cycle: kf.KeyframeSequence, speed: float, now: float,
-                poses: Mapping[str, np.ndarray]) -> str:
+                poses: Mapping[str, np.ndarray], slip: odo.BipedSlip | None = None) -> str:
         """Play ``cycle`` (identified by ``key``) at ``speed``; ``poses``: the measured
-        joint angles (used when nothing plays). Returns what happens, for the log.
-        Raises ValueError (nothing changed) when the poses are not a pose of the gait."""
+        joint angles (used when nothing plays); ``slip``: a biped's calibrated slip of the
+        cycle at that speed (its odometry applies it while the cycle plays, not in the
+        entry). Returns what happens, for the log. Raises ValueError (nothing changed)
+        when the poses are not a pose of the gait."""
+        self._slips[key] = odo.NO_SLIP if slip is None else slip
         if self.motion is None:
             self.motion = LeggedMotion(self._gait(name, cycle), speed, now, poses)
             self.key, self.next = key, None
@@ -186,10 +191,30 @@ class LeggedDriver:
             (snake,) = self.snakes
             if self._odom is None:
                 self._odom = odo.BipedOdometry(q[snake], self.pose)
-            self.pose = self._odom.update(q[snake], self.stance(now))
+            slip, dt = self._slip_now(now)
+            self.pose = self._odom.update(q[snake], self.stance(now), slip, dt)
         else:
             if self._odom is None:
                 self._odom = odo.QuadOdometry(self.pose)
             by_role = {self.roles[s]: np.asarray(v, float) for s, v in q.items()}
             self.pose = self._odom.update(by_role, self.planted(now))
         return self.pose.copy()
+
+    def _slip_now(self, now: float) -> tuple[odo.BipedSlip, float]:
+        """The slip of the cycle playing at ``now`` (none in the entry and the blend) and
+        the gait time it played since the last call (0 at a switch of cycle)."""
+        m, key = self.motion, self.key
+        if self.next is not None and now >= self.next[0]:
+            _, m, key = self.next
+        if m is None:
+            self._gait_t = None
+            return odo.NO_SLIP, 0.0
+        t = min(now, m.end) if m.end is not None else now
+        tau = m.tau(t)
+        e = m.gait.entry.duration if m.gait.entry is not None else 0.0
+        last = self._gait_t
+        self._gait_t = (m, tau)
+        if tau <= e or t < m.t0 + m.blend_time:
+            return odo.NO_SLIP, 0.0
+        dt = max(0.0, tau - max(last[1], e)) if last is not None and last[0] is m else 0.0
+        return self._slips.get(key, odo.NO_SLIP), dt

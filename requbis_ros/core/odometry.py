@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -304,14 +305,69 @@ def biped_base(foot_a, foot_b) -> np.ndarray:
     return np.array([mid[0], mid[1], math.atan2(y[1], y[0]) - math.pi / 2])
 
 
+@dataclass(frozen=True)
+class BipedSlip:
+    """What the world does beyond the biped's leg odometry in one drive gait (the feet
+    pivot and slip more than the kinematics sees), as factors on the odometry's motion:
+    ``yaw`` = world yaw per cycle / odometry yaw per cycle; ``translation`` and
+    ``heading``: the world's planar displacement per cycle is the odometry's scaled by
+    ``translation`` and turned by ``heading`` (rad; least squares over the calibration's
+    cycles, the displacements as complex numbers: the pivots push the turn's drift
+    sideways too); ``drift``: the yaw the world adds in a
+    gait that does not turn (the twisting walk, the sidestep), in rad per second of gait
+    time (the gait's own clock: played at speed factor s, s seconds a second). Measured
+    in the DIRECT world by ``python -m requbis_ros.bench_drive calibrate`` into
+    config/drive.yaml (``biped:``), read by :class:`requbis_ros.core.drive.Calibration`.
+    The default corrects nothing."""
+
+    yaw: float = 1.0
+    translation: float = 1.0
+    drift: float = 0.0
+    heading: float = 0.0
+
+    def __post_init__(self):
+        for name in ("yaw", "translation"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or not 0.0 < v <= 5.0:
+                raise ValueError(f"biped slip {name} factor {v!r}: not a number in (0, 5]")
+        v = self.drift
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or abs(v) > 0.1:
+            raise ValueError(f"biped slip drift {v!r} rad/s: not a number in [-0.1, 0.1]")
+        v = self.heading
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                or abs(v) > math.pi / 2:
+            raise ValueError(f"biped slip heading {v!r} rad: not a number in [-pi/2, pi/2]")
+
+
+NO_SLIP = BipedSlip()
+
+
+def apply_slip(pose, raw_before, raw_after, slip: BipedSlip, gait_dt: float = 0.0) -> np.ndarray:
+    """``pose`` moved by the raw odometry's motion from ``raw_before`` to ``raw_after``
+    (in raw_before's frame), its translation scaled by ``slip.translation`` and turned by
+    ``slip.heading``, its turn (unwrapped) scaled by ``slip.yaw``, plus ``slip.drift`` x
+    ``gait_dt`` (s of gait time)."""
+    d = relative(raw_before, raw_after)
+    d[2] = float(raw_after[2]) - float(raw_before[2])
+    c, s = math.cos(slip.heading), math.sin(slip.heading)
+    k = slip.translation
+    return compose(pose, (k * (c * d[0] - s * d[1]), k * (s * d[0] + c * d[1]),
+                          slip.yaw * d[2] + slip.drift * float(gait_dt)))
+
+
 class BipedOdometry:
     """Leg odometry of a biped (module doc): the pose of the *anchor* foot (the one
     standing, or of two standing the one that landed last) is known in ``odom``; the other
     foot's from the joint angles (forward kinematics); the base (:func:`biped_base`)
-    from both. ``update(q, stance)`` with the plan's stance (``foot_a``, ``foot_b`` or
-    ``both_feet``). The turn in place lets an unloading foot pivot in double support
+    from both. ``update(q, stance, slip, gait_dt)`` with the plan's stance (``foot_a``,
+    ``foot_b`` or ``both_feet``), the calibrated :class:`BipedSlip` of the gait being
+    played (default none) and the gait time played since the last update (for its
+    drift). The turn in place lets an unloading foot pivot in double support
     (:mod:`biped_turn`): anchoring on the foot that landed last follows the one that does
-    not."""
+    not. ``raw`` is the kinematics' pose; ``pose`` integrates its motion tick by tick,
+    scaled by the slip factors (:func:`apply_slip`)."""
 
     def __init__(self, q0, base=(0.0, 0.0, 0.0)):
         rel = _biped_feet_planar(q0)
@@ -320,6 +376,7 @@ class BipedOdometry:
         self.anchor = "a"
         self.anchor_pose = compose(np.asarray(base, float), relative(base0, np.zeros(3)))
         self.pose = np.asarray(base, float).copy()
+        self.raw = self.pose.copy()
         self._last_single: str | None = None
 
     def feet(self, q) -> tuple[np.ndarray, np.ndarray]:
@@ -330,7 +387,8 @@ class BipedOdometry:
         inv = relative(rel, np.zeros(3))  # foot A in foot B's ground frame
         return compose(self.anchor_pose, inv), self.anchor_pose
 
-    def update(self, q, stance: str | None) -> np.ndarray:
+    def update(self, q, stance: str | None, slip: BipedSlip | None = None,
+               gait_dt: float = 0.0) -> np.ndarray:
         fa, fb = self.feet(q)
         # the foot that stands alone is the anchor; in double support the one that stood
         # alone last (the other has just landed: it is put where it is and becomes the
@@ -347,6 +405,11 @@ class BipedOdometry:
             self._last_single = stance
         fa, fb = self.feet(q)
         base = biped_base(fa, fb)
-        base[2] = self.pose[2] + wrap(base[2] - self.pose[2])
-        self.pose = base
+        base[2] = self.raw[2] + wrap(base[2] - self.raw[2])
+        slip = NO_SLIP if slip is None else slip
+        if slip == NO_SLIP and np.array_equal(self.pose, self.raw):
+            self.pose = base.copy()  # never corrected: the kinematics' pose as it is
+        else:
+            self.pose = apply_slip(self.pose, self.raw, base, slip, gait_dt)
+        self.raw = base
         return self.pose.copy()

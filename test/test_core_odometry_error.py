@@ -1,0 +1,150 @@
+"""What the odometry knows of its own error (no ROS, no world): the biped's slip correction
+(odometry.BipedSlip, its drive.yaml entry)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from requbis_ros.core import biped_drive as bd
+from requbis_ros.core import drive as dv
+from requbis_ros.core import keyframes as kf
+from requbis_ros.core import odometry as odo
+from requbis_ros.core.drive_agent import LeggedDriver
+
+D = math.radians
+
+
+# --- the slip's application, by hand ---------------------------------------------------
+
+
+def test_apply_slip_scales_the_raw_motion_in_the_corrected_frame():
+    slip = odo.BipedSlip(yaw=1.2, translation=0.5)
+    # raw: 10 mm forward and 0.1 rad left; the corrected pose heads +y (pi/2), so its
+    # 5 mm forward are +y, and it turns by 0.12
+    out = odo.apply_slip((1.0, 2.0, math.pi / 2), (0.0, 0.0, 0.0), (0.01, 0.0, 0.1), slip)
+    assert out == pytest.approx([1.0, 2.005, math.pi / 2 + 0.12])
+    # the raw motion is taken in the raw pose's own frame: heading pi, 20 mm to -x is
+    # 20 mm forward
+    out = odo.apply_slip((0.0, 0.0, 0.0), (5.0, 5.0, math.pi), (4.98, 5.0, math.pi), slip)
+    assert out == pytest.approx([0.01, 0.0, 0.0])
+    # the heading turns the scaled displacement: 10 mm forward, 0.5 and 90 deg: 5 mm left
+    out = odo.apply_slip((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.01, 0.0, 0.0),
+                         odo.BipedSlip(translation=0.5, heading=math.pi / 2))
+    assert out == pytest.approx([0.0, 0.005, 0.0], abs=1e-15)
+
+
+def test_apply_slip_turns_by_the_unwrapped_yaw_and_adds_the_drift():
+    slip = odo.BipedSlip(yaw=1.5)
+    out = odo.apply_slip((0.0, 0.0, 0.0), (0.0, 0.0, 3.1), (0.0, 0.0, 3.2), slip)
+    assert out[2] == pytest.approx(0.15)  # not -2pi + ...: the raw yaw is unwrapped
+    drift = odo.BipedSlip(drift=0.01)  # rad per second of gait time
+    out = odo.apply_slip((0.0, 0.0, 0.3), (1.0, 1.0, 0.0), (1.0, 1.0, 0.0), drift, gait_dt=2.0)
+    assert out == pytest.approx([0.0, 0.0, 0.32])
+
+
+@pytest.mark.parametrize("bad", [{"yaw": 0.0}, {"yaw": -1.0}, {"translation": math.nan},
+                                 {"yaw": 6.0}, {"drift": 0.5}, {"yaw": True},
+                                 {"heading": 2.0}])
+def test_a_slip_out_of_range_is_refused(bad):
+    with pytest.raises(ValueError, match="biped slip"):
+        odo.BipedSlip(**bad)
+
+
+def _turn_played(slip, gait_dt_per_tick=0.0):
+    c0, seqs, motion, _ = bd.gait("turn", 1, False)
+    o = odo.BipedOdometry(c0)
+    (seq,) = seqs
+    for t in np.arange(0.0, seq.duration + 1e-9, 0.05):
+        q = seq.sample(float(t), c0, kf.DEFAULT_SNAKE)
+        o.update(q, bd.stance_between(*odo.seq_stance(seq, float(t), "both_feet")), slip,
+                 gait_dt_per_tick)
+    return o, motion
+
+
+def test_biped_odometry_applies_the_factors_to_a_played_turn():
+    o, motion = _turn_played(None)
+    assert o.pose == pytest.approx(o.raw)  # no slip: the kinematics' pose itself
+    assert o.pose[2] == pytest.approx(motion[2])
+    o2, _ = _turn_played(odo.BipedSlip(yaw=1.2, translation=1.0))
+    assert o2.pose[2] == pytest.approx(1.2 * motion[2], abs=1e-9)  # 12 deg for the 10
+    assert o2.raw == pytest.approx(o.raw)  # the raw odometry is the same
+    # the same turns with the translation halved: every step's translation halved
+    o3, _ = _turn_played(odo.BipedSlip(yaw=1.0, translation=0.5))
+    assert o3.pose[:2] == pytest.approx(0.5 * o.pose[:2], abs=1e-12)
+    assert o3.pose[2] == pytest.approx(o.pose[2])
+    # a drift of 0.002 rad per gait second over 171 ticks of 0.05 s
+    o4, _ = _turn_played(odo.BipedSlip(drift=0.002), 0.05)
+    n = len(np.arange(0.0, bd.gait("turn", 1, False)[1][0].duration + 1e-9, 0.05))
+    assert o4.pose[2] - o.pose[2] == pytest.approx(0.002 * 0.05 * n)
+
+
+def test_legged_driver_gives_the_playing_cycle_its_slip():
+    c0, seqs, motion, _ = bd.gait("turn", 1, False)
+    (seq,) = seqs
+    drv = LeggedDriver("biped", {"s": kf.DEFAULT_SNAKE}, {"s": c0})
+    drv.command("turn", "drive_turn", seq, 1.0, 0.0, {"s": c0},
+                slip=odo.BipedSlip(yaw=1.25, drift=0.001))
+    m = drv.motion
+    start = m.t0 + m.blend_time
+    for t in np.arange(0.0, start + seq.duration + 1e-9, 0.05):
+        tau = max(0.0, min(m.tau(t), seq.duration))
+        drv.odometry(float(t), {"s": seq.sample(tau, c0, kf.DEFAULT_SNAKE)})
+    # the factor on the cycle's turn and the drift over its gait time (the blend has none)
+    assert drv.pose[2] == pytest.approx(1.25 * motion[2] + 0.001 * seq.duration, abs=2e-3)
+
+
+# --- drive.yaml's biped section ---------------------------------------------------------
+
+
+def _biped(**entry):
+    e = {"speeds": [0.5, 1.0], "yaw": [1.1, 1.2], "translation": [0.5, 0.6],
+         "heading_deg": [0.0, 20.0], "drift_deg_s": [0.0, -0.1]}
+    e.update(entry)
+    return {"snake": {}, "biped": {"gaits": {"turn": {"plus": e}}}}
+
+
+def test_the_biped_slip_loads_and_interpolates_over_speed():
+    cal = dv.Calibration.from_mapping(_biped())
+    s = cal.biped_slip("turn", +1, 0.75)
+    assert (s.yaw, s.translation, s.drift, s.heading) == pytest.approx(
+        (1.15, 0.55, D(-0.05), D(10)))
+    assert cal.biped_slip("turn", +1, 2.0).yaw == pytest.approx(1.2)  # the nearest outside
+    assert cal.biped_slip("turn", +1, 0.1).yaw == pytest.approx(1.1)
+    assert cal.biped_slip("turn", -1, 1.0) == odo.NO_SLIP  # not calibrated: uncorrected
+    assert "biped" not in cal.meta
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"yaw": [1.1]}, r"biped\.gaits\.turn\.plus\.yaw: a list of 2 numbers"),
+    ({"yaw": [1.1, "x"]}, r"biped\.gaits\.turn\.plus\.yaw: 'x' is not a finite number"),
+    ({"translation": [0.5, -0.2]}, r"biped\.gaits\.turn\.plus: biped slip translation"),
+    ({"speeds": [1.0, 0.5]}, r"biped\.gaits\.turn\.plus\.speeds: not increasing"),
+    ({"drift_deg_s": None}, r"biped\.gaits\.turn\.plus\.drift_deg_s: a list of 2"),
+])
+def test_the_loader_refuses_a_malformed_biped_entry(entry, message):
+    with pytest.raises(ValueError, match=message):
+        dv.Calibration.from_mapping(_biped(**entry))
+
+
+def test_the_loader_refuses_a_missing_field_an_unknown_gait_or_direction():
+    data = _biped()
+    del data["biped"]["gaits"]["turn"]["plus"]["yaw"]
+    with pytest.raises(ValueError, match=r"biped\.gaits\.turn\.plus: no 'yaw'"):
+        dv.Calibration.from_mapping(data)
+    data = _biped()
+    data["biped"]["gaits"]["hop"] = data["biped"]["gaits"]["turn"]
+    with pytest.raises(ValueError, match=r"biped\.gaits\.hop: not a biped gait"):
+        dv.Calibration.from_mapping(data)
+    data = _biped()
+    data["biped"]["gaits"]["turn"]["left"] = data["biped"]["gaits"]["turn"]["plus"]
+    with pytest.raises(ValueError, match=r"biped\.gaits\.turn: expected 'plus'"):
+        dv.Calibration.from_mapping(data)
+
+
+def test_the_shipped_calibration_has_every_biped_gait():
+    cal = dv.Calibration.load()
+    for gait, sign in (("turn", 1), ("turn", -1), ("twist_walk", 1), ("twist_walk", -1),
+                       ("sidestep", 1)):
+        assert (gait, sign) in cal.biped
+    assert cal.biped_slip("turn", 1).yaw > 1.0  # the world turns more than the kinematics
