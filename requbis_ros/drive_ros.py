@@ -16,6 +16,7 @@ import signal
 import numpy as np
 
 from requbis_ros.core.drive import AXES, Limit, Twist
+from requbis_ros.core.odometry import BIPED_NOISE, QUAD_NOISE
 
 UNUSED_AXES = ("linear.z", "angular.x", "angular.y")
 
@@ -60,6 +61,14 @@ def body_velocity(p0, p1, dt: float) -> np.ndarray:
     return np.array([c * dx + s * dy, -s * dx + c * dy, dth]) / dt
 
 
+def noise_rates(cal, linear: str, lateral: str) -> dict:
+    """The odometry's random-walk rates per kind of agent: ``snake`` from the calibration's
+    spread of the families it drives, the legged agents' from their measured courses
+    (odometry.BIPED_NOISE, QUAD_NOISE)."""
+    return {"snake": cal.snake_noise((linear, lateral)), "biped": BIPED_NOISE,
+            "quadruped": QUAD_NOISE}
+
+
 def plan_worker(conn) -> None:
     """The drive's planning process: receives (agent, kind, twist tuple), plans the latest
     request per agent, sends (agent, kind, twist tuple, plan, sequence, error)."""
@@ -98,4 +107,4 @@ def plan_worker(conn) -> None:
 
 
 __all__ = ["AXES", "twist_of", "fill_twist", "describe", "yaw_quaternion", "body_velocity",
-           "plan_worker"]
+           "noise_rates", "plan_worker"]

@@ -48,7 +48,7 @@ import re
 import signal
 import sys
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import yaml
@@ -81,6 +81,7 @@ from requbis_ros.core.gait_motion import (
     max_speed,
 )
 from requbis_ros.core.gaits import GaitError, SinusoidGait, load_gaits
+from requbis_ros.core.odometry import OdometryCovariance
 from requbis_ros.core.peers import HEARTBEAT
 from requbis_ros.node_glue import LATCHED, PARAMETERS, ConfigError, TableNode, config_path
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
@@ -176,6 +177,7 @@ class _Agent:
     status: str = ""
     pose: np.ndarray | None = None
     odom_t: float | None = None
+    cov: OdometryCovariance = field(default_factory=OdometryCovariance)  # of the odometry
     planning: bool = False
     refused: str = ""  # the last refusal logged (a repeated one is not logged again)
 
@@ -248,6 +250,8 @@ class GaitNode(TableNode, Node):
             self._snake_drive = SnakeDrive(cal, linear=str(p["drive_linear"]),
                                            lateral=str(p["drive_lateral"]))
             self._calibration = cal
+            self._noise = drive_ros.noise_rates(cal, self._snake_drive.linear,
+                                                self._snake_drive.lateral)
         except (OSError, KeyError, ValueError, TypeError) as e:
             raise ConfigError(f"drive (drive_linear, drive_lateral, config/drive.yaml): "
                               f"{e}") from e
@@ -890,9 +894,14 @@ class GaitNode(TableNode, Node):
             if all(self._snakes[s].measured is not None for s in agent.snakes):
                 agent.pose = agent.legged.odometry(
                     t, {s: self._snakes[s].measured for s in agent.snakes})
-        vel = drive_ros.body_velocity(before, agent.pose, t - agent.odom_t) \
+        dt = t - agent.odom_t if agent.odom_t is not None else 0.0
+        vel = drive_ros.body_velocity(before, agent.pose, dt) \
             if agent.odom_t is not None else np.zeros(3)
         agent.odom_t = t
+        kind = QUADRUPED if agent.name == QUADRUPED else (
+            "biped" if agent.legged is not None and agent.legged.motion is not None
+            else "snake")
+        agent.cov.add(before, agent.pose, self._noise[kind])
         msg = Odometry()
         msg.header.stamp = Time(nanoseconds=ns).to_msg()
         msg.header.frame_id = self._odom_frame
@@ -904,6 +913,8 @@ class GaitNode(TableNode, Node):
         o.x, o.y, o.z, o.w = q
         msg.twist.twist.linear.x, msg.twist.twist.linear.y = float(vel[0]), float(vel[1])
         msg.twist.twist.angular.z = float(vel[2])
+        msg.pose.covariance = agent.cov.pose()
+        msg.twist.covariance = agent.cov.twist(dt)
         agent.odom_pub.publish(msg)
 
     # --- motion --------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """What the odometry knows of its own error (no ROS, no world): the biped's slip correction
-(odometry.BipedSlip, its drive.yaml entry)."""
+(odometry.BipedSlip, its drive.yaml entry) and the covariance's random walk
+(odometry.OdometryCovariance, NoiseRates, Calibration.snake_noise)."""
 
 import math
 
@@ -148,3 +149,59 @@ def test_the_shipped_calibration_has_every_biped_gait():
                        ("sidestep", 1)):
         assert (gait, sign) in cal.biped
     assert cal.biped_slip("turn", 1).yaw > 1.0  # the world turns more than the kinematics
+
+
+# --- the covariance ---------------------------------------------------------------------
+
+
+def test_covariance_grows_with_distance_and_angle_by_hand():
+    rates = odo.NoiseRates(xy_per_m=1e-4, xy_per_rad=2e-5, yaw_per_m=3e-4, yaw_per_rad=1e-3)
+    c = odo.OdometryCovariance()
+    p0 = c.pose()
+    assert len(p0) == 36 and 0.0 < p0[0] == p0[7] < 1e-9  # nothing moved: not exactly 0
+    assert p0[14] == p0[21] == p0[28] == odo.UNOBSERVED
+    c.add((0.0, 0.0, 0.0), (3.0, 4.0, 0.0), rates)  # 5 m
+    c.add((3.0, 4.0, 0.0), (3.0, 4.0, math.pi / 2), rates)  # a quarter turn in place
+    c.add((3.0, 4.0, math.pi / 2), (3.0, 3.0, math.pi / 2), rates)  # 1 m backwards
+    assert c.distance == pytest.approx(6.0) and c.angle == pytest.approx(math.pi / 2)
+    p = c.pose()
+    assert p[0] == p[7] == pytest.approx(6 * 1e-4 + math.pi / 2 * 2e-5)
+    assert p[35] == pytest.approx(6 * 3e-4 + math.pi / 2 * 1e-3)
+    assert p[14] == p[21] == p[28] == odo.UNOBSERVED
+    assert sum(v for i, v in enumerate(p) if i % 7) == 0.0  # diagonal
+    # the twist of the last step (1 m in 0.5 s): its variance / dt^2
+    t = c.twist(0.5)
+    assert t[0] == t[7] == pytest.approx(1e-4 / 0.25)
+    assert t[35] == pytest.approx(3e-4 / 0.25)
+    assert t[14] == t[21] == t[28] == odo.UNOBSERVED
+    assert c.twist(0.0)[0] == odo.UNOBSERVED  # no interval: nothing known of a motion
+    assert odo.OdometryCovariance().twist(0.0)[0] == odo.FLOOR  # (at rest: no motion)
+
+
+def test_covariance_rates_may_change_between_steps():
+    c = odo.OdometryCovariance()
+    c.add((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), odo.NoiseRates(xy_per_m=1e-4))
+    c.add((1.0, 0.0, 0.0), (2.0, 0.0, 0.0), odo.NoiseRates(xy_per_m=1e-2))
+    assert c.pose()[0] == pytest.approx(1e-4 + 1e-2)
+
+
+def test_noise_rates_refuse_negative_or_nan():
+    with pytest.raises(ValueError, match="xy_per_m"):
+        odo.NoiseRates(xy_per_m=-1.0)
+    with pytest.raises(ValueError, match="yaw_per_rad"):
+        odo.NoiseRates(yaw_per_rad=math.nan)
+
+
+def test_snake_noise_is_the_calibration_spread_per_metre():
+    # two cells: 50 mm a cycle with a spread of 1 mm, and one that tipped (not counted)
+    tb = dv.Table(np.array([1.0]), np.array([0.0, 1.0]), np.array([[0.03, 0.04]]),
+                  np.array([[0.04, 0.03]]), np.zeros((1, 2)), np.array([[False, True]]))
+    cal = dv.Calibration(tables={("x", 1): tb}, spread={("x", 1): np.array([[0.001, 0.5]])})
+    n = cal.snake_noise(("x",))
+    assert n.xy_per_m == pytest.approx(0.001 ** 2 / 2 / 0.05)  # half on each axis
+    assert n.yaw_per_m == pytest.approx(dv.SNAKE_YAW_PER_M) and "spread" in n.source
+    with pytest.raises(ValueError, match="no spread_m"):
+        cal.snake_noise(("y",))
+    # the shipped calibration: the worst of the families the drive uses
+    shipped = dv.Calibration.load().snake_noise(("crawl", "roll"))
+    assert 1e-6 < shipped.xy_per_m < 1e-3 and "roll" in shipped.source

@@ -187,6 +187,11 @@ def test_odometry_at_rest_has_the_frames_and_stays(robot):
     assert m.header.frame_id == "odom" and m.child_frame_id == "snake_a_base"
     assert robot.odom["snake_b"].last.child_frame_id == "snake_b_base"
     assert (m.pose.pose.position.x, m.pose.pose.position.y, yaw(m)) == (0.0, 0.0, 0.0)
+    # covariances: nothing driven yet, so x, y, yaw all but 0; z, roll, pitch unobserved
+    for cov in (m.pose.covariance, m.twist.covariance):
+        assert [cov[i] for i in (14, 21, 28)] == [1e6] * 3
+        assert 0.0 < cov[0] == cov[7] < 1e-9 and 0.0 < cov[35] < 1e-9
+        assert all(v == 0.0 for i, v in enumerate(cov) if i % 7)
     assert robot.odom["quadruped"].count == 0  # not joined: no quadruped odometry
     assert robot.trajs["snake_a"].count == robot.trajs["snake_b"].count == 0
 
@@ -273,12 +278,20 @@ def test_drive_blends_a_turn_in_within_a_cycle_and_odometry_follows(robot):
     p_straight, p_turn = drive.plan(straight), drive.plan(turn)
     assert p_turn.params.bias > np.radians(5)  # the hand-picked command steers clearly
     x0 = robot.odom["snake_a"].last.pose.pose.position.x
+    var0 = robot.odom["snake_a"].last.pose.covariance[0]
     n_start = len(robot.first_points["snake_a"])
     robot.keep_driving("snake_a", twist(vx=0.03), 3.0)
     o = robot.odom["snake_a"].last
     assert o.pose.pose.position.x - x0 > 0.02, o.pose.pose  # forward: +x (REP 103)
     assert abs(o.pose.pose.position.y) < 0.02 and abs(yaw(o)) < 0.05
     assert o.twist.twist.linear.x > 0.01
+    # the variance grew by the calibration's rate per metre driven (straight: the path is
+    # about the displacement); the twist's is that of its last step
+    rate = dv.Calibration.load().snake_noise(("crawl", "roll")).xy_per_m
+    grown = (o.pose.covariance[0] - var0) / (rate * (o.pose.pose.position.x - x0))
+    assert 0.99 < grown < 1.3, grown
+    assert o.pose.covariance[7] == o.pose.covariance[0] and o.pose.covariance[14] == 1e6
+    assert 0.0 < o.twist.covariance[0] < 1.0 and o.twist.covariance[21] == 1e6
     n_change = len(robot.first_points["snake_a"])
     t_change = robot.ros.node.get_clock().now().nanoseconds * 1e-9
     yaw0 = yaw(o)
@@ -308,6 +321,7 @@ def test_drive_blends_a_turn_in_within_a_cycle_and_odometry_follows(robot):
     o = robot.odom["snake_a"].last
     assert yaw(o) - yaw0 > 0.1, (yaw(o), yaw0)
     assert o.twist.twist.angular.z > 0.02
+    assert o.pose.covariance[35] > 1e-9  # the yaw's variance grew with the distance
     robot.spin_until(lambda: robot.gait["snake_a"] == "stop", 10, "the timeout's stop")
 
 

@@ -43,7 +43,7 @@ from typing import Mapping
 import numpy as np
 import yaml
 
-from .odometry import NO_SLIP, BipedSlip, SnakeOdometry, se2_log_many
+from .odometry import NO_SLIP, BipedSlip, NoiseRates, SnakeOdometry, se2_log_many
 from .steering import DriveMotion, WaveParams
 
 CONFIG = pathlib.Path(__file__).resolve().parents[2] / "config" / "drive.yaml"
@@ -218,6 +218,7 @@ class Calibration:
     families: dict = field(default_factory=dict)  # name -> Family
     tables: dict = field(default_factory=dict)  # (name, sign) -> Table
     meta: dict = field(default_factory=dict)
+    spread: dict = field(default_factory=dict)  # (name, sign) -> spread_m table or None
     biped: dict = field(default_factory=dict)  # (gait, sign) -> SlipTable
 
     def biped_slip(self, gait: str, sign: int, speed: float = 1.0) -> BipedSlip:
@@ -225,6 +226,31 @@ class Calibration:
         for a gait the calibration does not have."""
         t = self.biped.get((gait, 1 if sign >= 0 else -1))
         return NO_SLIP if t is None else t.at(speed)
+
+    def snake_noise(self, families) -> NoiseRates:
+        """Noise rates of the snake odometry playing ``families``: x and y from the
+        calibration's spread (the standard deviation of a cycle's planar displacement,
+        half its square on each axis, per metre of the cycles' displacement: sum
+        spread^2 / 2 / sum |displacement| over the cells that did not tip), the worst of
+        the families and directions; the yaw's from the measured odometry error (the
+        calibration keeps no yaw spread)."""
+        rates, used = [], []
+        for name in families:
+            for sign in (+1, -1):
+                sp, tb = self.spread.get((name, sign)), self.tables.get((name, sign))
+                if sp is None or tb is None:
+                    continue
+                ok = ~tb.tipped
+                dist = np.hypot(tb.dx, tb.dy)[ok]
+                if dist.sum() > 0:
+                    rates.append(float((sp[ok] ** 2).sum() / 2 / dist.sum()))
+                    used.append(f"{name} {'plus' if sign > 0 else 'minus'}")
+        if not rates:
+            raise ValueError(f"drive.yaml: no spread_m for {list(families)}")
+        k = int(np.argmax(rates))
+        return NoiseRates(xy_per_m=rates[k], yaw_per_m=SNAKE_YAW_PER_M, source=(
+            f"x, y: config/drive.yaml's spread of {used[k]} (the worst of {', '.join(used)}); "
+            "yaw: the 1 m square's worst yaw error (docs/drive.md)"))
 
     @classmethod
     def load(cls, path=CONFIG) -> "Calibration":
@@ -254,9 +280,20 @@ class Calibration:
                     if getattr(tb, what).shape != shape:
                         raise ValueError(f"drive.yaml: {name}.{key}.{what} is not "
                                          f"{shape[0]} x {shape[1]}")
+                if "spread_m" in t:
+                    sp = np.asarray(t["spread_m"], float)
+                    if sp.shape != shape:
+                        raise ValueError(f"drive.yaml: {name}.{key}.spread_m is not "
+                                         f"{shape[0]} x {shape[1]}")
+                    out.spread[(name, sign)] = sp
         if data.get("biped") is not None:
             out.biped = _biped_from(data["biped"])
         return out
+
+
+# the snake odometry's yaw rate: the 1 m square's worst varied run (docs/drive.md), 2.6 deg
+# off after 6.45 m; the calibration has no yaw spread (its cycles' sd of dyaw is not kept)
+SNAKE_YAW_PER_M = math.radians(2.6) ** 2 / 6.45
 
 
 def _number_list(where: str, v, n: int | None = None) -> tuple:

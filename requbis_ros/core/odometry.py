@@ -129,6 +129,98 @@ class SnakeOdometry:
         return self.pose.copy()
 
 
+# --- how uncertain the odometry is (nav_msgs/Odometry's covariances) ---------------------
+
+UNOBSERVED = 1e6  # variance of an axis a planar odometry does not estimate (z, roll, pitch)
+FLOOR = 1e-12  # variance of an estimated axis before anything moved (not exactly known 0)
+
+
+@dataclass(frozen=True)
+class NoiseRates:
+    """Random-walk rates of a planar odometry's error: the variance of x and of y grows
+    by ``xy_per_m`` m^2 per metre driven and ``xy_per_rad`` m^2 per radian turned, the
+    yaw's by ``yaw_per_m`` rad^2 per metre and ``yaw_per_rad`` rad^2 per radian;
+    ``source`` says where the numbers come from."""
+
+    xy_per_m: float = 0.0
+    xy_per_rad: float = 0.0
+    yaw_per_m: float = 0.0
+    yaw_per_rad: float = 0.0
+    source: str = ""
+
+    def __post_init__(self):
+        for f in ("xy_per_m", "xy_per_rad", "yaw_per_m", "yaw_per_rad"):
+            v = getattr(self, f)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"noise rate {f} = {v!r}: not a finite number >= 0")
+
+
+def _diag6(values) -> list[float]:
+    out = [0.0] * 36
+    for i, v in enumerate(values):
+        out[7 * i] = float(v)
+    return out
+
+
+class OdometryCovariance:
+    """The covariance of a planar odometry's pose and twist under a random-walk model
+    (:class:`NoiseRates`): every motion adds to the pose's variance in proportion to its
+    length and its turn, from the odometry's start (x and y alike, so the estimate does
+    not depend on the frame; no cross terms). :meth:`add` each step of the pose; the rates
+    may change between steps (a snake that stands up as a biped). 6x6 row-major over
+    (x, y, z, roll, pitch, yaw), z, roll and pitch :data:`UNOBSERVED`."""
+
+    def __init__(self):
+        self.distance = 0.0  # m driven since the start
+        self.angle = 0.0  # rad turned (either way) since the start
+        self.var_xy = 0.0  # m^2, each of x and y
+        self.var_yaw = 0.0  # rad^2
+        self._step = (0.0, 0.0)  # the last step's (variance xy, yaw) added
+
+    def add(self, before, after, rates: NoiseRates) -> None:
+        """The pose moved from ``before`` to ``after`` (x, y, yaw; yaw unwrapped or not)."""
+        d = relative(before, after)
+        ds, da = float(math.hypot(d[0], d[1])), abs(float(d[2]))
+        self.distance += ds
+        self.angle += da
+        vxy = rates.xy_per_m * ds + rates.xy_per_rad * da
+        vyaw = rates.yaw_per_m * ds + rates.yaw_per_rad * da
+        self.var_xy += vxy
+        self.var_yaw += vyaw
+        self._step = (vxy, vyaw)
+
+    def pose(self) -> list[float]:
+        """pose.covariance: 36 numbers, row-major."""
+        xy, yaw = max(self.var_xy, FLOOR), max(self.var_yaw, FLOOR)
+        return _diag6((xy, xy, UNOBSERVED, UNOBSERVED, UNOBSERVED, yaw))
+
+    def twist(self, dt: float) -> list[float]:
+        """twist.covariance of a twist that is the last step's motion over ``dt`` s: the
+        random walk's variance of that step, / dt^2 (vx, vy, wz; vz, wx, wy unobserved).
+        Without an interval (the first message) a step that moved is unknown, one that did
+        not (the odometry at rest) as good as a still one."""
+        if not dt > 0:
+            xy = yaw = UNOBSERVED if any(self._step) else FLOOR
+        else:
+            xy, yaw = (max(v / (dt * dt), FLOOR) for v in self._step)
+        return _diag6((xy, xy, UNOBSERVED, UNOBSERVED, UNOBSERVED, yaw))
+
+
+# The legged agents' rates: their worst measured course (docs/drive.md, "Odometry
+# covariances"), a planar error e after a path s of the odometry at 10 Hz (the sway
+# included: what OdometryCovariance sums) giving e^2 / 2 / s on each axis, a yaw error
+# after an angle turned the yaw's.
+QUAD_NOISE = NoiseRates(
+    xy_per_m=0.12 ** 2 / 2 / 0.96, yaw_per_rad=math.radians(7.6) ** 2 / (math.pi / 2),
+    source="the quadruped's worst course through the stack (2026-12-16 run 1): 120 mm off "
+           "after a path of 0.96 m, yaw 7.6 deg off after a 90 deg turn in place")
+BIPED_NOISE = NoiseRates(
+    xy_per_m=0.0077 ** 2 / 2 / 0.126, yaw_per_rad=math.radians(5.2) ** 2 / math.radians(237),
+    source="the biped's bench course with the slip correction (2026-12-20, bench_drive "
+           "bench --only biped --runs 2): at worst 7.7 mm off after 126 mm of odometry "
+           "path, yaw 5.2 deg off after 237 deg turned")
+
+
 def fit_planar(local: np.ndarray, world: np.ndarray) -> tuple[float, np.ndarray]:
     """The rigid planar motion (yaw, t) with R(yaw) local + t closest to ``world`` (least
     squares, Kabsch in 2-D) for k >= 1 point pairs; with one point the yaw is None."""
