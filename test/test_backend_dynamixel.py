@@ -198,6 +198,22 @@ def test_activate_holds_the_present_positions(bus):
         be.close()
 
 
+def test_activation_survives_one_damaged_reply(bus):
+    """A servo whose reply is lost once while it is activated is asked again
+    (``read_retries``), not dropped from the loop."""
+    be = make_backend(bus)
+    be.open()
+    try:
+        for dxl_id in (3, 5):
+            bus.corrupt_next(1, dxl_id=dxl_id)
+        be.torque(True)
+        assert all(reg(bus, i, "torque_enable") == 1 for i in range(1, 8))
+        assert be.read().fresh.all()
+        assert servo_diag(be, 3).level == DIAG_OK and servo_diag(be, 5).level == DIAG_OK
+    finally:
+        be.close()
+
+
 def test_goals_follow_by_one_sync_write(bus, backend):
     goal = np.array([0.5, -0.4, 0.3, 0.0, -1.0, 1.2, -0.6])
     before = bus.stats["packets"]

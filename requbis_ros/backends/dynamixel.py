@@ -441,23 +441,28 @@ class DynamixelBackend(ServoBackend):
                            f"attempt in {max(0.0, self._next_reconnect - now):.1f} s")
 
     def _restore(self, servos: list[_Servo]) -> None:
-        """After a servo (or the port) came back: goal = present, the torque as it was."""
+        """After a servo (or the port) came back, and at activation: goal = present, the
+        torque as it was. Each exchange is tried ``read_retries`` + 1 times, as the loop
+        re-reads a damaged reply: one lost status packet does not drop a servo (it did, at
+        activation, in a streamed bench run whose emulator was starved for a moment)."""
+        tries = self.read_retries + 1
         for s in servos:
             if not s.in_loop:
                 continue
             try:
-                st = self.bus.read(s.cfg.id, READ_ADDR, READ_LEN)
+                st = self._retry(lambda: self.bus.read(s.cfg.id, READ_ADDR, READ_LEN), tries)
             except (DxlTimeout, DxlCorrupt) as e:
                 self._drop(s, time.monotonic(), f"did not answer after coming back: {e}")
                 continue
             self._decode(s, st)
             data = s.position.to_bytes(2, "little") + s.cfg.speed_units(
                 s.cfg.max_velocity).to_bytes(2, "little")
-            try:
-                self._write_one(s, ct.ADDR_GOAL_POSITION, data)
+            try:  # both writes set a value: sending one again is harmless
+                self._retry(lambda: self._write_one(s, ct.ADDR_GOAL_POSITION, data), tries)
                 s.goal = s.position
                 if self._torque_on:
-                    self._write_one(s, ct.ADDR_TORQUE_ENABLE, b"\x01")
+                    self._retry(lambda: self._write_one(s, ct.ADDR_TORQUE_ENABLE, b"\x01"),
+                                tries)
             except (DxlTimeout, DxlCorrupt) as e:
                 self._drop(s, time.monotonic(), f"did not take its goal after coming back: {e}")
                 continue
