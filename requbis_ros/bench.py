@@ -27,7 +27,8 @@ its own; ``bench.load_avg_1min`` records the machine's load at the end.
   whose goals reached the sim more than one control period (wall) after its states, or
   never (the sim's counters on /diagnostics; goal <= 0.01); then, snake_a stopped and
   snake_b crawling on, ``latency.trajectory_to_motor_p50_ms`` / ``_p99_ms``: from
-  publishing a one-point JointTrajectory (zero stamp: now) to the goal for that joint
+  publishing a one-point JointTrajectory (zero stamp: now; at a uniformly random phase of
+  the control period) to the goal for that joint
   arriving on ``/snake_a/sim/joint_command`` (taken there by this process without an
   executor; the sim applies a goal as it arrives), ``latency.control_period_ms``.
 - ``gaits`` (``--cycles``, ``--gait-rtf``): per snake gait, ground truth of the snake's
@@ -203,11 +204,16 @@ def bench_realtime(seconds: float, samples: int) -> dict:
         c.spin_until(lambda: pub.get_subscription_count() > 0, 30.0, "the driver")
         c.spin_until(lambda: waiter.spin_once(0.05) or len(got) > 10, 30.0, "commands")
         lat, target = [], 0.3
+        phase = np.random.default_rng(0)
         for k in range(samples + 5):
             target = -target
             msg = JointTrajectory(joint_names=[name])
             msg.points = [JointTrajectoryPoint(positions=[target],
                                                time_from_start=Duration())]
+            # this loop wakes on the goals, which leave right after each tick: publishing
+            # at once would always just miss a tick (the worst phase); a client's
+            # trajectory comes at any time of the control period
+            time.sleep(phase.uniform(0.0, 1.0 / 120.0))
             got.clear()
             t_pub = time.perf_counter()
             pub.publish(msg)
