@@ -1,0 +1,48 @@
+"""A/B of the planners' CPU priority: ``bench_realtime`` with the gait node's and the mode
+manager's autogroup niceness set to N (docs/DESIGN.md, "CPU priority", 2026-12-20).
+
+    python tools/priority_ab.py N [WINDOW_S]      # e.g. 0 then 10, alternating, same load
+
+Starts the stack as ``make bench ARGS="--only realtime"`` does, then writes N into
+``/proc/<pid>/autogroup`` of those two processes (each leads its session under bringup; a
+user may raise the niceness of their own processes, and lower it back as far as
+RLIMIT_NICE allows), and prints the realtime figures.
+"""
+import json
+import os
+import sys
+
+from requbis_ros import bench, commander
+
+NICE = int(sys.argv[1])
+WHO = ("gait", "mode_manager")
+_start = commander.Commander.start.__func__
+
+
+def _tree(pid: int) -> list[int]:
+    try:
+        kids = [int(k) for k in open(f"/proc/{pid}/task/{pid}/children").read().split()]
+    except OSError:
+        return []
+    return kids + [g for k in kids for g in _tree(k)]
+
+
+def _exe(pid: int) -> str:
+    cmd = open(f"/proc/{pid}/cmdline").read().split("\0")
+    exe = os.path.basename(cmd[0])
+    return os.path.basename(cmd[1]) if exe.startswith("python") and len(cmd) > 1 else exe
+
+
+def _start_reniced(cls, **kw):
+    c = _start(cls, **kw)
+    for pid in _tree(c.suite.proc.pid):
+        if _exe(pid) in WHO:
+            with open(f"/proc/{pid}/autogroup", "w") as f:
+                f.write(str(NICE))
+    return c
+
+
+commander.Commander.start = classmethod(_start_reniced)
+out = bench.bench_realtime(float(sys.argv[2]) if len(sys.argv) > 2 else 60.0, 200)
+print(json.dumps({"nice": NICE, "load_avg": os.getloadavg()[0],
+                  **{k: round(v, 4) for k, v in out.items()}}))
