@@ -230,7 +230,9 @@ _DYNAMIXEL = [  # the dynamixel backend's, given to it as options (the driver's 
     Param("attachment_timeout", ATTACHMENT_TIMEOUT, "wall s for a rack motion (sim: for the "
           "sim's answer)"),
 ]
-#: below the sim's and the drivers' (0): a planner or a viewer never delays a control tick
+#: the live view's: below the sim's and the drivers' (0), so that a viewer never delays a
+#: control tick (not the gait node's nor the mode manager's: their trajectories must reach
+#: the drivers before they start; docs/DESIGN.md, "CPU priority")
 _NICE = Param("nice", 10, "CPU niceness of the process, 0..19 (the sim and the drivers run "
               "at 0); a process that leads its own session (bringup starts every node so) "
               "sets its scheduling autogroup's", low=0, high=19,
@@ -273,7 +275,6 @@ PARAMETERS: dict[str, dict[str, Param]] = {
               "undulation"),
         Param("drive_lateral", "roll", "the snake drive's gait for linear.y: roll"),
         Param("odom_frame", "odom", "frame of the drive's odometry"),
-        _NICE,
         Param("gaits.<gait>.<key>", None, "a snake gait's parameter; the gaits of "
               "config/gaits.yaml are the base layer", type="any")),
     "mode_manager": _table(
@@ -302,8 +303,7 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("stability_rate", 2.0, "Hz of /<snake>/stability (up to 50 ms of model a "
               "snake); 0 = off", low=0.0, high=50.0, runtime=True),
         Param("keyframe_dir", "", "keyframe directory ('' = the installed "
-              "config/keyframes)", why="the keyframes are loaded from it at start"),
-        _NICE),
+              "config/keyframes)", why="the keyframes are loaded from it at start")),
     "sim": _table(
         Param("gui", False, "open the PyBullet GUI (needs a display)"),
         Param("physics_rate", 240.0, "physics steps per sim second", **_POSITIVE),

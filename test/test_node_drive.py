@@ -161,11 +161,8 @@ class Robot:
 @pytest.fixture(scope="module")
 def robot(tmp_path_factory):
     proc = rosproc.start_node(
-        # nice 0: the quadruped's first stride is model-checked in the node's planning
-        # process, a minute of CPU beside two busy processes; at the default niceness
-        # (10, below the drivers') a loaded machine would make that several minutes
         "gait", params={"snakes": list(SNAKES), "cmd_vel_timeout": TIMEOUT,
-                        "publish_period": PERIOD, "nice": 0},
+                        "publish_period": PERIOD},
         log_dir=tmp_path_factory.mktemp("drive"))
     r = Robot()
     r.procs = [proc]

@@ -296,8 +296,9 @@ def test_set_niceness_renices_every_thread_and_only_its_own_autogroup(own_sessio
     assert open("/proc/self/autogroup").read().split()[-1] == mine
 
 
-def test_the_planners_and_the_viewer_run_below_the_control_loop():
-    for table in ("gait", "mode_manager", "live_view"):
-        assert PARAMETERS[table]["nice"].default == 10
-    for table in ("driver", "sim", "recorder"):  # the recorder: below, it would lose messages
+def test_only_the_viewer_runs_below_the_control_loop():
+    """The gait node's and the mode manager's trajectories feed the drivers: at a lower
+    priority they arrived after their start on a busy machine and were refused."""
+    assert PARAMETERS["live_view"]["nice"].default == 10
+    for table in ("driver", "sim", "gait", "mode_manager", "recorder"):
         assert "nice" not in PARAMETERS[table]
