@@ -147,6 +147,11 @@ class Param:
             if isinstance(value, float) and not math.isfinite(value) and self.bounded:
                 raise ValueError(f"parameter {self.name} must be a finite number, "
                                  f"got {show(value)}")
+        # a node that declares from its overrides (the gait node) gets the override's type
+        if self.kind == "int" and (isinstance(value, bool) or not isinstance(value, int)):
+            raise ValueError(f"parameter {self.name} must be an integer, got {show(value)}")
+        if self.kind == "bool" and not isinstance(value, bool):
+            raise ValueError(f"parameter {self.name} must be true or false, got {show(value)}")
         if isinstance(value, (int, float)) and not isinstance(value, bool) and (
                 (self.low is not None and (value < self.low or
                                            (self.low_open and value == self.low)))
@@ -221,7 +226,8 @@ _DYNAMIXEL = [  # the dynamixel backend's, given to it as options (the driver's 
     Param("status_return_level", 2, "dynamixel: wanted status return level (1 or 2)"),
     Param("set_servo_settings", True, "dynamixel: write those two when they differ"),
     Param("ping_retries", 3, "dynamixel: PINGs per servo at configure"),
-    Param("read_retries", 1, "dynamixel: re-reads of a damaged reply per cycle"),
+    Param("read_retries", 1, "dynamixel: re-reads of a damaged reply per cycle; also the "
+          "retries of each exchange when a servo is activated or comes back"),
     Param("drop_after", 3, "dynamixel: missed cycles before a servo is dropped"),
     Param("reprobe_period", 1.0, "dynamixel: s between PINGs of a dropped servo"),
     Param("reconnect_max_backoff", 2.0, "dynamixel: longest wait between reconnects (s)"),
@@ -386,14 +392,31 @@ def set_niceness(nice: int) -> str:
             problems.append(f"thread niceness {nice}: {e.strerror}")
             break
     if os.getsid(0) == os.getpid():
-        try:
-            with open("/proc/self/autogroup", "w") as f:
-                f.write(str(nice))
-        except FileNotFoundError:
-            pass  # no autogroups (not Linux, or a kernel without them)
-        except OSError as e:
-            problems.append(f"autogroup niceness {nice}: {e.strerror}")
+        problem = write_autogroup("self", nice)
+        if problem:
+            problems.append(problem)
     return "; ".join(problems)
+
+
+def write_autogroup(pid, nice: int, wait: float = 2.0) -> str:
+    """Set the autogroup niceness of process ``pid`` ('self' or a number); '' when done,
+    else why not. Without CAP_SYS_ADMIN the kernel takes one such write every 100 ms,
+    machine-wide, and refuses the others with EAGAIN: tried again for up to ``wait`` s."""
+    deadline = time.monotonic() + wait
+    while True:
+        try:
+            with open(f"/proc/{pid}/autogroup", "w") as f:
+                f.write(str(nice))
+            return ""
+        except FileNotFoundError:
+            return ""  # no autogroups (not Linux, or a kernel without them)
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                return (f"autogroup niceness {nice}: the kernel's limit of one change every "
+                        f"100 ms (without CAP_SYS_ADMIN) still refused it after {wait:g} s")
+            time.sleep(0.05)
+        except OSError as e:
+            return f"autogroup niceness {nice}: {e.strerror}"
 
 
 class TableNode:

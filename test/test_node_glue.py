@@ -302,3 +302,39 @@ def test_only_the_viewer_runs_below_the_control_loop():
     assert PARAMETERS["live_view"]["nice"].default == 10
     for table in ("driver", "sim", "gait", "mode_manager", "recorder"):
         assert "nice" not in PARAMETERS[table]
+
+
+def test_integer_and_boolean_parameters_are_type_checked():
+    """A node that declares from its overrides gets the override's type: the check says."""
+    n, b = node_glue.Param("n", 10, "an int", low=0, high=19), node_glue.Param("b", True, "a bool")
+    assert n.check(7) == 7 and b.check(False) is False
+    for bad in ("abc", 3.5, True, [1, 2]):
+        with pytest.raises(ValueError, match="parameter n must be an integer"):
+            n.check(bad)
+    for bad in (1, "true", 0.0):
+        with pytest.raises(ValueError, match="parameter b must be true or false"):
+            b.check(bad)
+
+
+def test_write_autogroup_waits_out_the_kernels_rate_limit(monkeypatch):
+    """Without CAP_SYS_ADMIN the kernel takes one autogroup change every 100 ms."""
+    import builtins
+    import os
+
+    real_open, refusals = builtins.open, []
+
+    def fake_open(path, *args, **kwargs):
+        if str(path).endswith("/autogroup") and len(refusals) < 2:
+            refusals.append(path)
+            raise BlockingIOError(11, "Resource temporarily unavailable")
+        if str(path).endswith("/autogroup"):
+            return real_open(os.devnull, *args, **kwargs)
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", fake_open)
+    assert node_glue.write_autogroup("self", 10) == ""
+    assert len(refusals) == 2
+    refusals.clear()
+    monkeypatch.setattr(builtins, "open", lambda *a, **k: (_ for _ in ()).throw(
+        BlockingIOError(11, "Resource temporarily unavailable")))
+    assert "100 ms" in node_glue.write_autogroup("self", 10, wait=0.2)

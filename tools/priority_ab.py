@@ -5,15 +5,19 @@ manager's autogroup niceness set to N (docs/DESIGN.md, "CPU priority", 2026-12-2
 
 Starts the stack as ``make bench ARGS="--only realtime"`` does, then writes N into
 ``/proc/<pid>/autogroup`` of those two processes (each leads its session under bringup; a
-user may raise the niceness of their own processes, and lower it back as far as
-RLIMIT_NICE allows), and prints the realtime figures.
+user may set a niceness of 0 or more on their own processes' autogroups), and prints the
+realtime figures. The gait node and the mode manager run at 0: at 10 their trajectories
+came late on a busy machine (docs/DESIGN.md, "CPU priority").
 """
 import json
 import os
 import sys
 
 from requbis_ros import bench, commander
+from requbis_ros.node_glue import write_autogroup
 
+if len(sys.argv) < 2:
+    sys.exit(__doc__)
 NICE = int(sys.argv[1])
 WHO = ("gait", "mode_manager")
 _start = commander.Commander.start.__func__
@@ -35,10 +39,16 @@ def _exe(pid: int) -> str:
 
 def _start_reniced(cls, **kw):
     c = _start(cls, **kw)
-    for pid in _tree(c.suite.proc.pid):
-        if _exe(pid) in WHO:
-            with open(f"/proc/{pid}/autogroup", "w") as f:
-                f.write(str(NICE))
+    found = {_exe(pid): pid for pid in _tree(c.suite.proc.pid)}
+    missing = [w for w in WHO if w not in found]
+    if missing:
+        c.close()
+        sys.exit(f"no {missing} among the stack's processes {sorted(found)}")
+    for w in WHO:
+        problem = write_autogroup(found[w], NICE)
+        if problem:
+            c.close()
+            sys.exit(f"{w}: {problem}")
     return c
 
 
