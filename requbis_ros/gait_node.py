@@ -253,8 +253,8 @@ class GaitNode(TableNode, Node):
             self._noise = drive_ros.noise_rates(cal, self._snake_drive.linear,
                                                 self._snake_drive.lateral)
         except (OSError, KeyError, ValueError, TypeError) as e:
-            raise ConfigError(f"drive (drive_linear, drive_lateral, config/drive.yaml): "
-                              f"{e}") from e
+            raise ConfigError(f"drive (drive_linear, drive_lateral, "
+                              f"{path or 'config/drive.yaml'}): {e}") from e
         self._horizon = p["horizon"]
         self._point_period = p["point_period"]
         if self._horizon <= self._publish_period:

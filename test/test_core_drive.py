@@ -332,3 +332,11 @@ def test_virtual_chassis():
     cx, cy, cyaw = odo.chassis_of_points(moved)
     assert cyaw == pytest.approx(D(30))
     assert (cx, cy) == pytest.approx((1.0 + c * x, 2.0 + s * x))
+
+
+@pytest.mark.parametrize("text", ["a: [", "", "- 1\n- 2\n", "snake: 3\n", "snake:\n  crawl: {}\n"])
+def test_a_broken_calibration_file_is_a_value_error_naming_it(tmp_path, text):
+    path = tmp_path / "drive.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=str(path)):
+        dv.Calibration.load(path)

@@ -254,8 +254,20 @@ class Calibration:
 
     @classmethod
     def load(cls, path=CONFIG) -> "Calibration":
+        """The file at ``path``; ValueError (with the path) if it is no calibration."""
         loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # the C parser: 20x faster
-        return cls.from_mapping(yaml.load(pathlib.Path(path).read_text(), Loader=loader))
+        try:
+            data = yaml.load(pathlib.Path(path).read_text(), Loader=loader)
+        except yaml.YAMLError as e:
+            raise ValueError(f"{path}: not YAML: {e}") from None
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{path}: not a mapping (snake:, biped:, ...), "
+                             f"got {type(data).__name__}")
+        try:
+            return cls.from_mapping(data)
+        except (KeyError, ValueError, TypeError, AttributeError) as e:
+            raise ValueError(f"{path}: {e!r}" if isinstance(e, (KeyError, AttributeError))
+                             else f"{path}: {e}") from None
 
     @classmethod
     def from_mapping(cls, data: Mapping) -> "Calibration":
