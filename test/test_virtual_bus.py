@@ -721,10 +721,12 @@ def test_wire_timing(tmp_path, monkeypatch):
             c.send("timing", usb_latency_ms=0.0)
             without = fastest_rtt()
             c.send("timing", usb_latency_ms=16.0)
-            slow = fastest_rtt(5)
+            # the fastest of 20: of 5 the fastest took 28 ms in a run beside two busy
+            # processes (every 16 ms sleep woke a scheduler slice or more late)
+            slow = fastest_rtt(20)
         assert theory <= without < theory + 0.0008
         assert theory + 0.001 <= with_latency < theory + 0.001 + 0.0008
-        assert theory + 0.016 <= slow < theory + 0.016 + 0.008
+        assert theory + 0.016 <= slow < theory + 0.016 + 0.012
         port.closePort()
     finally:
         stop_executable(proc)
