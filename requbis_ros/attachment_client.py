@@ -288,9 +288,12 @@ class AttachmentClient:
                     continue
                 try:
                     reply = ap.decode_reply(frame)
-                except ap.ProtocolError as exc:
-                    raise AttachmentProtocolError(
-                        f'attachment board on {self.port}: {exc}') from None
+                except ap.ProtocolError:
+                    # a frame that is no reply is line noise that framed (once in a
+                    # loaded test run, in garbage sent before a reply): resend at once
+                    self.stats['corrupt'] += 1
+                    resend = 'not a reply frame'
+                    continue
                 if isinstance(reply, ap.Nack) and reply.error == Err.BAD_CRC:
                     # Our request arrived damaged (its echoed seq is unverified): resend.
                     self.stats['corrupt'] += 1

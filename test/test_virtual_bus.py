@@ -416,8 +416,10 @@ def test_status_return_level_and_return_delay(bus, client):
         times = []
         for _ in range(15):
             t0 = time.perf_counter()
-            read2(pk, port, dxl_id, ct.ADDR_PRESENT_POSITION)
-            times.append(time.perf_counter() - t0)
+            data, result, _ = pk.readTxRx(port, dxl_id, ct.ADDR_PRESENT_POSITION, 2)
+            if result == COMM_SUCCESS and len(data) == 2:  # not a late reply taken for
+                times.append(time.perf_counter() - t0)  # this one (the SDK's hazard)
+        assert len(times) >= 10, f"{15 - len(times)} of 15 reads of ID {dxl_id} failed"
         return min(times)
 
     pk.write1ByteTxRx(port, 4, ct.ADDR_RETURN_DELAY_TIME, 250)
