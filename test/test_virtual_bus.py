@@ -4,11 +4,13 @@ The client is dynamixel-sdk 4.1.0 itself (PortHandler on the pty slave, Protocol
 PacketHandler), so these tests also pin down the SDK behaviour the real driver relies on:
 
 * ``LATENCY_TIMER`` is a module global of ``dynamixel_sdk.port_handler`` read by
-  ``PortHandler.setPacketTimeout``. The tests set it to 100 (202 ms timeouts instead of
+  ``PortHandler.setPacketTimeout``. The tests set it to 400 (802 ms timeouts instead of
   34 ms): a timed-out transaction leaves its late reply to be taken as the answer to the next
   one (a real SDK hazard), so on a loaded 2-core machine a margin matters more than speed
   (at 25, 52 ms, eight tests in a row timed out in a fresh-clone run while a colcon build
-  and a quadruped's model checks shared the cores); only the ~12 deliberate timeouts pay.
+  and a quadruped's model checks shared the cores; at 100, 202 ms, a write's reply came
+  later than that beside two busy processes and the next read took it, with no data, and
+  the SDK raised IndexError); only the ~12 deliberate timeouts pay.
 * ``GroupBulkRead`` raises TypeError with Protocol 1.0 (it passes one argument too many to
   ``bulkReadTx``): the tests use a direct ``bulkReadTx`` + ``readRx`` helper and a
   two-line subclass, ``GroupBulkReadP1``, that the driver can copy.
@@ -64,7 +66,7 @@ PORT_ERRORS = (OSError, termios.error, serial.SerialException)
 
 @pytest.fixture(autouse=True)
 def fast_sdk(monkeypatch):
-    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 100)
+    monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 400)
     old = sys.getswitchinterval()
     sys.setswitchinterval(1e-4)
     yield
@@ -728,7 +730,9 @@ def test_wire_timing(tmp_path, monkeypatch):
             slow = fastest_rtt(20)
         assert theory <= without < theory + 0.0008
         assert theory + 0.001 <= with_latency < theory + 0.001 + 0.0008
-        assert theory + 0.016 <= slow < theory + 0.016 + 0.012
+        # above: under twice the latency (a sleep of 16 ms woke 16 ms late in every one of
+        # 20 round trips beside two busy processes and a test run)
+        assert theory + 0.016 <= slow < theory + 0.016 + 0.024
         port.closePort()
     finally:
         stop_executable(proc)
