@@ -762,7 +762,8 @@ def test_latency_timer_model_against_the_executable(tmp_path, monkeypatch):
     """Against the executable, requests at random phases: with the timer model a reply
     comes at the timer's next tick, so some round trips are far shorter than the period
     (never shorter than the bytes); with the fixed model none is shorter than the period
-    plus the bytes. 30 phases: the chance that none falls in the first half is 2^-30."""
+    plus the bytes. Idle, 30 phases would leave a chance of 2^-30 that none falls in the
+    first half."""
     import random
 
     monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 40)
@@ -772,7 +773,7 @@ def test_latency_timer_model_against_the_executable(tmp_path, monkeypatch):
         port, pk = open_client(link)
         rng = random.Random(5)
 
-        def round_trips(n=30):
+        def round_trips(n=30, until=None):
             out = []
             for _ in range(n):
                 time.sleep(rng.uniform(0.0, period))  # a random phase against the timer
@@ -780,10 +781,14 @@ def test_latency_timer_model_against_the_executable(tmp_path, monkeypatch):
                 _, result, _ = pk.readTxRx(port, 1, ct.ADDR_PRESENT_POSITION, 6)
                 out.append(time.perf_counter() - t0)
                 assert result == COMM_SUCCESS
+                if until is not None and out[-1] < until:
+                    break
             return out
 
         theory = 20 * 10e-6
-        timer = round_trips()
+        # up to 200 phases, to the first short one: beside two busy processes and a test
+        # run, all of 30 took 14 ms or more (every wake-up of the emulator late)
+        timer = round_trips(200, until=period / 2)
         with ControlClient(sock) as c:
             c.send("timing", usb_latency_model="fixed")
             fixed = round_trips(10)
