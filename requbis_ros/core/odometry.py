@@ -418,19 +418,16 @@ class BipedSlip:
     heading: float = 0.0
 
     def __post_init__(self):
-        for name in ("yaw", "translation"):
+        for name, what, within, text in (
+                ("yaw", "factor", lambda v: 0.0 < v <= 5.0, "(0, 5]"),
+                ("translation", "factor", lambda v: 0.0 < v <= 5.0, "(0, 5]"),
+                ("drift", "rad/s", lambda v: abs(v) <= 0.1, "[-0.1, 0.1]"),
+                ("heading", "rad", lambda v: abs(v) <= math.pi / 2, "[-pi/2, pi/2]")):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or not 0.0 < v <= 5.0:
-                raise ValueError(f"biped slip {name} factor {v!r}: not a number in (0, 5]")
-        v = self.drift
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                or abs(v) > 0.1:
-            raise ValueError(f"biped slip drift {v!r} rad/s: not a number in [-0.1, 0.1]")
-        v = self.heading
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                or abs(v) > math.pi / 2:
-            raise ValueError(f"biped slip heading {v!r} rad: not a number in [-pi/2, pi/2]")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                    or not math.isfinite(v) or not within(v):
+                order = f"{name} {what} {v!r}" if what == "factor" else f"{name} {v!r} {what}"
+                raise ValueError(f"biped slip {order}: not a number in {text}")
 
 
 NO_SLIP = BipedSlip()
