@@ -403,6 +403,12 @@ def write_autogroup(pid, nice: int, wait: float = 2.0) -> str:
     else why not. Without CAP_SYS_ADMIN the kernel takes one such write every 100 ms,
     machine-wide, and refuses the others with EAGAIN: tried again for up to ``wait`` s."""
     deadline = time.monotonic() + wait
+    try:
+        with open(f"/proc/{pid}/autogroup") as f:
+            if not f.read().strip():
+                return ""  # in no autogroup (a cgroup of its own, as in a container)
+    except FileNotFoundError:
+        return ""  # no autogroups (not Linux, or a kernel without them)
     while True:
         try:
             with open(f"/proc/{pid}/autogroup", "w") as f:

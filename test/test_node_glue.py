@@ -263,15 +263,16 @@ def test_the_readme_names_parameters_of_the_tables_with_their_defaults():
 
 
 _NICE_PROBE = """
-import os, sys
+import json, os, sys
 from requbis_ros.node_glue import set_niceness
 import threading
 t = threading.Thread(target=threading.Event().wait, daemon=True)
 t.start()  # a thread started before: reniced too
+before = open("/proc/self/autogroup").read().split()[-1:]
 print(repr(set_niceness(int(sys.argv[1]))))
 print(max(os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir("/proc/self/task")),
       min(os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir("/proc/self/task")))
-print(open("/proc/self/autogroup").read().split()[-1])
+print(json.dumps([before, open("/proc/self/autogroup").read().split()[-1:]]))
 """
 
 
@@ -280,11 +281,14 @@ print(open("/proc/self/autogroup").read().split()[-1])
 def test_set_niceness_renices_every_thread_and_only_its_own_autogroup(own_session):
     """The nodes with a ``nice`` parameter: every thread at it; the autogroup only for a
     process that leads its session (the caller's session, a shell's say, is left alone)."""
+    import json
     import os
     import subprocess
     import sys
 
-    mine = open("/proc/self/autogroup").read().split()[-1]
+    # [] where the process is in no autogroup of its own (e.g. in a container whose
+    # processes never started a session: they share the kernel's default group)
+    mine = open("/proc/self/autogroup").read().split()[-1:]
     out = subprocess.run([sys.executable, "-c", _NICE_PROBE, "7"], capture_output=True,
                          text=True, timeout=60, start_new_session=own_session,
                          env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
@@ -292,8 +296,12 @@ def test_set_niceness_renices_every_thread_and_only_its_own_autogroup(own_sessio
     problem, threads, group = out.stdout.split("\n")[:3]
     assert problem == "''"
     assert threads == "7 7"
-    assert group == ("7" if own_session else mine)
-    assert open("/proc/self/autogroup").read().split()[-1] == mine
+    before, after = json.loads(group)
+    if own_session:  # the probe's own group, from its setsid(): set when there is one
+        assert after == (["7"] if before else [])
+    else:
+        assert before == after == mine
+    assert open("/proc/self/autogroup").read().split()[-1:] == mine
 
 
 def test_only_the_viewer_runs_below_the_control_loop():
@@ -316,25 +324,46 @@ def test_integer_and_boolean_parameters_are_type_checked():
             b.check(bad)
 
 
-def test_write_autogroup_waits_out_the_kernels_rate_limit(monkeypatch):
-    """Without CAP_SYS_ADMIN the kernel takes one autogroup change every 100 ms."""
+def _fake_autogroup(monkeypatch, shown, refusals):
+    """/proc/<pid>/autogroup reading ``shown`` and refusing the first ``refusals`` writes
+    with EAGAIN; returns the list of the writes that went through."""
     import builtins
-    import os
+    import io
 
-    real_open, refusals = builtins.open, []
+    real_open, written = builtins.open, []
 
-    def fake_open(path, *args, **kwargs):
-        if str(path).endswith("/autogroup") and len(refusals) < 2:
-            refusals.append(path)
+    class Sink(io.StringIO):
+        def close(self):
+            written.append(self.getvalue())
+            super().close()
+
+    def fake_open(path, mode="r", *args, **kwargs):
+        if not str(path).endswith("/autogroup"):
+            return real_open(path, mode, *args, **kwargs)
+        if "w" not in mode:
+            return io.StringIO(shown)
+        if refusals[0] > 0:
+            refusals[0] -= 1
             raise BlockingIOError(11, "Resource temporarily unavailable")
-        if str(path).endswith("/autogroup"):
-            return real_open(os.devnull, *args, **kwargs)
-        return real_open(path, *args, **kwargs)
+        return Sink()
 
     monkeypatch.setattr(builtins, "open", fake_open)
+    return written
+
+
+def test_write_autogroup_waits_out_the_kernels_rate_limit(monkeypatch):
+    """Without CAP_SYS_ADMIN the kernel takes one autogroup change every 100 ms."""
+    written = _fake_autogroup(monkeypatch, "/autogroup-12 nice 0\n", refusals := [2])
     assert node_glue.write_autogroup("self", 10) == ""
-    assert len(refusals) == 2
-    refusals.clear()
-    monkeypatch.setattr(builtins, "open", lambda *a, **k: (_ for _ in ()).throw(
-        BlockingIOError(11, "Resource temporarily unavailable")))
+    assert refusals == [0] and written == ["10"]
+    written = _fake_autogroup(monkeypatch, "/autogroup-12 nice 0\n", [10 ** 6])
     assert "100 ms" in node_glue.write_autogroup("self", 10, wait=0.2)
+    assert written == []
+
+
+def test_write_autogroup_leaves_a_process_in_no_autogroup_alone(monkeypatch):
+    """In a cgroup of its own (a container) the file reads empty: the autogroup is not in
+    effect and nothing is written."""
+    written = _fake_autogroup(monkeypatch, "", [0])
+    assert node_glue.write_autogroup("self", 10) == ""
+    assert written == []
