@@ -169,13 +169,26 @@ def test_covariance_grows_with_distance_and_angle_by_hand():
     assert p[35] == pytest.approx(6 * 3e-4 + math.pi / 2 * 1e-3)
     assert p[14] == p[21] == p[28] == odo.UNOBSERVED
     assert sum(v for i, v in enumerate(p) if i % 7) == 0.0  # diagonal
-    # the twist of the last step (1 m in 0.5 s): its variance / dt^2
+    # the twist of the last step (1 m in 0.5 s): its variance and two encoder readings' / dt^2
+    exy, eyaw = odo.ENCODER_POSE_VAR
     t = c.twist(0.5)
-    assert t[0] == t[7] == pytest.approx(1e-4 / 0.25)
-    assert t[35] == pytest.approx(3e-4 / 0.25)
+    assert t[0] == t[7] == pytest.approx((1e-4 + 2 * exy) / 0.25)
+    assert t[35] == pytest.approx((3e-4 + 2 * eyaw) / 0.25)
     assert t[14] == t[21] == t[28] == odo.UNOBSERVED
-    assert c.twist(0.0)[0] == odo.UNOBSERVED  # no interval: nothing known of a motion
-    assert odo.OdometryCovariance().twist(0.0)[0] == odo.FLOOR  # (at rest: no motion)
+    assert c.twist(0.0)[0] == odo.UNOBSERVED  # no interval: no velocity measured
+    assert odo.OdometryCovariance().twist(0.0)[0] == odo.UNOBSERVED
+
+
+def test_a_twist_at_rest_is_known_to_the_encoders_step():
+    """Not exactly: a pose read through the encoders is off by up to half a step."""
+    from requbis_ros.backends.dxl_protocol import AX12A
+
+    assert odo.ENCODER_STEP == pytest.approx(
+        math.radians(AX12A.position_range_deg) / AX12A.position_resolution)
+    t = odo.OdometryCovariance().twist(0.1)  # the odometry's 10 Hz
+    sd_v, sd_w = math.sqrt(t[0]), math.sqrt(t[35])
+    assert 0.003 < sd_v < 0.01 and t[7] == t[0]  # m/s: 0.34 m x 0.29 deg, twice, in 0.1 s
+    assert math.radians(0.5) < sd_w < math.radians(2.0)  # rad/s
 
 
 def test_covariance_rates_may_change_between_steps():

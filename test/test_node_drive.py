@@ -24,6 +24,7 @@ from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from requbis_ros.core import creep, model  # noqa: E402
 from requbis_ros.core import drive as dv  # noqa: E402
+from requbis_ros.core import odometry as odo  # noqa: E402
 from requbis_ros.core import quadruped as qd  # noqa: E402
 
 SNAKES = ("snake_a", "snake_b")
@@ -180,15 +181,21 @@ def robot(tmp_path_factory):
 
 
 def test_odometry_at_rest_has_the_frames_and_stays(robot):
-    m = robot.odom["snake_a"].last
+    robot.spin_until(lambda: robot.odom["snake_a"].count >= 2, what="two odometry messages")
+    m = robot.odom["snake_a"].last  # (the first has no interval, so no velocity measured)
     assert m.header.frame_id == "odom" and m.child_frame_id == "snake_a_base"
     assert robot.odom["snake_b"].last.child_frame_id == "snake_b_base"
     assert (m.pose.pose.position.x, m.pose.pose.position.y, yaw(m)) == (0.0, 0.0, 0.0)
-    # covariances: nothing driven yet, so x, y, yaw all but 0; z, roll, pitch unobserved
+    # covariances: nothing driven yet, so the pose's x, y, yaw all but 0, the twist's what
+    # the encoders resolve; z, roll, pitch unobserved
     for cov in (m.pose.covariance, m.twist.covariance):
         assert [cov[i] for i in (14, 21, 28)] == [1e6] * 3
-        assert 0.0 < cov[0] == cov[7] < 1e-9 and 0.0 < cov[35] < 1e-9
         assert all(v == 0.0 for i, v in enumerate(cov) if i % 7)
+    assert 0.0 < m.pose.covariance[0] == m.pose.covariance[7] < 1e-9
+    assert 0.0 < m.pose.covariance[35] < 1e-9
+    exy, eyaw = odo.ENCODER_POSE_VAR  # over an interval of at most 0.2 s
+    assert 2 * exy / 0.2 ** 2 <= m.twist.covariance[0] == m.twist.covariance[7] < 1.0
+    assert 2 * eyaw / 0.2 ** 2 <= m.twist.covariance[35] < 1.0
     assert robot.odom["quadruped"].count == 0  # not joined: no quadruped odometry
     assert robot.trajs["snake_a"].count == robot.trajs["snake_b"].count == 0
 

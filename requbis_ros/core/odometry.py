@@ -133,6 +133,12 @@ class SnakeOdometry:
 
 UNOBSERVED = 1e6  # variance of an axis a planar odometry does not estimate (z, roll, pitch)
 FLOOR = 1e-12  # variance of an estimated axis before anything moved (not exactly known 0)
+# What the joint encoders resolve of a pose: the AX-12A's step (300 deg over 1024, the
+# coarser of the two servos; backends/dxl_protocol.py), a uniform error of +-1/2 step,
+# over a lever of half the snake (foot to centre link) for x and y.
+ENCODER_STEP = math.radians(300.0) / 1024  # rad
+ENCODER_POSE_VAR = ((m.TERMINAL_LINK + 3 * m.NORMAL_LINK) ** 2 * ENCODER_STEP ** 2 / 12,
+                    ENCODER_STEP ** 2 / 12)  # (m^2 each of x and y, rad^2 yaw)
 
 
 @dataclass(frozen=True)
@@ -196,13 +202,13 @@ class OdometryCovariance:
 
     def twist(self, dt: float) -> list[float]:
         """twist.covariance of a twist that is the last step's motion over ``dt`` s: the
-        random walk's variance of that step, / dt^2 (vx, vy, wz; vz, wx, wy unobserved).
-        Without an interval (the first message) a step that moved is unknown, one that did
-        not (the odometry at rest) as good as a still one."""
+        random walk's variance of that step plus that of two poses read through the
+        encoders (:data:`ENCODER_POSE_VAR`, also at rest), / dt^2 (vx, vy, wz; vz, wx, wy
+        unobserved). Without an interval (the first message) no velocity is measured."""
         if not dt > 0:
-            xy = yaw = UNOBSERVED if any(self._step) else FLOOR
+            xy = yaw = UNOBSERVED
         else:
-            xy, yaw = (max(v / (dt * dt), FLOOR) for v in self._step)
+            xy, yaw = ((v + 2 * e) / (dt * dt) for v, e in zip(self._step, ENCODER_POSE_VAR))
         return _diag6((xy, xy, UNOBSERVED, UNOBSERVED, UNOBSERVED, yaw))
 
 
