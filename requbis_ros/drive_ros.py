@@ -69,16 +69,18 @@ def noise_rates(cal, linear: str, lateral: str) -> dict:
             "quadruped": QUAD_NOISE}
 
 
-def plan_worker(conn) -> None:
+def plan_worker(conn, cache_dir: str | None) -> None:
     """The drive's planning process: receives (agent, kind, twist tuple), plans the latest
-    request per agent, sends (agent, kind, twist tuple, plan, sequence, error)."""
+    request per agent, sends (agent, kind, twist tuple, plan, sequence, error). The biped's
+    checked gaits are kept in ``cache_dir`` across runs (None: not kept)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     from requbis_ros.core import biped, quad_turn
     from requbis_ros.core.biped_drive import BipedDrive
     from requbis_ros.core.drive_agent import cycle_of
+    from requbis_ros.core.plan_cache import PlanCache
     from requbis_ros.core.quad_drive import QuadDrive
 
-    bd, qdr, entry = BipedDrive(check=True), QuadDrive(), None
+    bd, qdr, entry = BipedDrive(check=True, cache=PlanCache(cache_dir)), QuadDrive(), None
     while True:
         try:
             reqs = [conn.recv()]

@@ -42,8 +42,10 @@ exits with status 2 and the reason.
 
 from __future__ import annotations
 
+import functools
 import math
 import multiprocessing
+import os
 import re
 import signal
 import sys
@@ -83,6 +85,7 @@ from requbis_ros.core.gait_motion import (
 from requbis_ros.core.gaits import GaitError, SinusoidGait, load_gaits
 from requbis_ros.core.odometry import OdometryCovariance
 from requbis_ros.core.peers import HEARTBEAT
+from requbis_ros.core.plan_cache import PlanCache
 from requbis_ros.node_glue import LATCHED, PARAMETERS, ConfigError, TableNode, config_path
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
@@ -109,17 +112,29 @@ def plan_legged(name: str):
     return creep.creep_sequence(creep.CreepParams(), strides=2)[0]
 
 
-def _plan_worker(conn) -> None:
-    """The planning process: sends (gait, plan or the exception) for every legged gait.
-    A Ctrl-C in the terminal reaches the whole process group: the node stops this process
-    (a daemon) itself, so it ignores SIGINT rather than print a traceback."""
+def _plan_worker(conn, cache_dir: str | None) -> None:
+    """The planning process: sends (gait, plan or the exception) for every legged gait,
+    kept in ``cache_dir`` across runs (None: not kept). A Ctrl-C in the terminal reaches
+    the whole process group: the node stops this process (a daemon) itself, so it ignores
+    SIGINT rather than print a traceback."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cache = PlanCache(cache_dir)
     for name in LEGGED:
         try:
-            conn.send((name, plan_legged(name)))
+            conn.send((name, cache.get("legged", (name,), functools.partial(plan_legged, name))))
         except Exception as e:  # noqa: BLE001 - the node reports it
             conn.send((name, RuntimeError(str(e))))
     conn.close()
+
+
+def plan_cache_dir(value: str) -> str | None:
+    """The plan cache's directory for parameter plan_cache_dir (None: not kept)."""
+    if value.strip().lower() == "none":
+        return None
+    if value.strip():
+        return os.path.expanduser(value)
+    home = os.environ.get("ROS_HOME") or os.path.join(os.path.expanduser("~"), ".ros")
+    return os.path.join(home, "requbis_ros", "plans")
 
 
 def gait_definitions() -> dict:
@@ -242,6 +257,12 @@ class GaitNode(TableNode, Node):
         self._publish_period = p["publish_period"]
         self._cmd_vel_timeout = p["cmd_vel_timeout"]
         self._odom_frame = str(p["odom_frame"])
+        self._plan_cache = plan_cache_dir(str(p["plan_cache_dir"]))
+        if self._plan_cache is not None:
+            problem = PlanCache(self._plan_cache).problem
+            if problem:
+                self.get_logger().warning(f"plans are not kept across runs: {problem}")
+                self._plan_cache = None
         if not _NAME_RE.match(self._odom_frame):
             raise ConfigError(f"parameter odom_frame: not a frame name: {self._odom_frame!r}")
         path = config_path("drive.yaml")
@@ -342,7 +363,8 @@ class GaitNode(TableNode, Node):
         refused with the reason."""
         ctx = multiprocessing.get_context("spawn")  # no fork of a process running rclpy
         receiver, sender = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_plan_worker, args=(sender,), name="plan_legged", daemon=True)
+        proc = ctx.Process(target=_plan_worker, args=(sender, self._plan_cache), name="plan_legged",
+                           daemon=True)
         proc.start()
         sender.close()
         try:
@@ -743,8 +765,8 @@ class GaitNode(TableNode, Node):
         if self._planner is None:
             ctx = multiprocessing.get_context("spawn")
             mine, theirs = ctx.Pipe(duplex=True)
-            proc = ctx.Process(target=drive_ros.plan_worker, args=(theirs,), name="plan_drive",
-                               daemon=True)
+            proc = ctx.Process(target=drive_ros.plan_worker, args=(theirs, self._plan_cache),
+                               name="plan_drive", daemon=True)
             proc.start()
             theirs.close()
             self._planner = (proc, mine)

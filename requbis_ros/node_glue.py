@@ -281,6 +281,9 @@ PARAMETERS: dict[str, dict[str, Param]] = {
               "undulation"),
         Param("drive_lateral", "roll", "the snake drive's gait for linear.y: roll"),
         Param("odom_frame", "odom", "frame of the drive's odometry"),
+        Param("plan_cache_dir", "", "where the legged gaits' checked plans are kept across "
+              "runs ('' = $ROS_HOME/requbis_ros/plans, ROS_HOME defaulting to ~/.ros; "
+              "'none' = not kept)"),
         Param("gaits.<gait>.<key>", None, "a snake gait's parameter; the gaits of "
               "config/gaits.yaml are the base layer", type="any")),
     "mode_manager": _table(

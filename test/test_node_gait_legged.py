@@ -80,9 +80,12 @@ class Robot:
 
 @pytest.fixture(scope="module")
 def robot(tmp_path_factory):
-    proc = rosproc.start_node("gait", params={"snakes": list(SNAKES)},
+    cache = tmp_path_factory.mktemp("plans")
+    proc = rosproc.start_node("gait", params={"snakes": list(SNAKES),
+                                              "plan_cache_dir": str(cache)},
                               log_dir=tmp_path_factory.mktemp("legged"))
     r = Robot()
+    r.plan_cache = cache
     try:
         r.ros.spin_until(r.cli.service_is_ready, 30, "/set_gait", procs=[proc])
         for pub in r.js.values():  # the node hears the joint states (discovery can lag)
@@ -93,6 +96,12 @@ def robot(tmp_path_factory):
     finally:
         r.ros.close()
         assert proc.stop() == 0, proc.describe()
+
+
+def test_the_planned_gaits_are_kept_for_the_next_run(robot):
+    """Planned at start, in the planning process; a next run reads them (test_core_plan_cache)."""
+    robot.ros.spin_until(lambda: len(list(robot.plan_cache.glob("legged-*.pickle"))) == 2, 90,
+                         "biped_walk's and quadruped_creep's plans in plan_cache_dir")
 
 
 def test_legged_gaits_need_their_mode(robot):

@@ -104,13 +104,17 @@ def gait(name: str, sign: int = 1, check: bool = True):
 
 class BipedDrive:
     """Twist -> :class:`BipedPlan` for one biped (module doc). ``check``: run the model
-    checks of a gait the first time it is planned (seconds; cached)."""
+    checks of a gait the first time it is planned (seconds; kept in memory, and across
+    runs in ``cache``, a :class:`requbis_ros.core.plan_cache.PlanCache`)."""
 
-    def __init__(self, check: bool = True):
+    def __init__(self, check: bool = True, cache=None):
         self.check = check
+        self.cache = cache
 
     def _rate(self, name: str, sign: int) -> tuple[np.ndarray, tuple]:
-        c0, seqs, motion, duration = gait(name, sign, self.check)
+        args = (name, sign, self.check)
+        c0, seqs, motion, duration = (gait(*args) if self.cache is None else
+                                      self.cache.get("biped_gait", args, lambda: gait(*args)))
         return np.asarray(motion) / duration, (c0, seqs, motion, duration)
 
     def reach(self, axis: str) -> float:
