@@ -158,11 +158,32 @@ class SimCounters:
         return {k: int(v[k]) for k in ("ticks", "late", "missed", "timeouts") if k in v}
 
 
+@contextmanager
+def instrument_priority(priority: int = 50):
+    """This process's threads at SCHED_FIFO ``priority`` meanwhile (yields True), so that
+    the bench's own wake-ups are not counted in a latency it times; the normal scheduler
+    after. Yields False where the privilege is missing (then the figure includes them)."""
+    tids = [int(t) for t in os.listdir("/proc/self/task")]
+    try:
+        for tid in tids:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        applied = True
+    except OSError:
+        applied = False
+    try:
+        yield applied
+    finally:
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
+
+
 def bench_realtime(seconds: float, samples: int) -> dict:
-    from builtin_interfaces.msg import Duration
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
-    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+    from trajectory_msgs.msg import JointTrajectory
 
     from requbis_ros.waiting import ManualCallbackGroup, SubscriptionWaiter
 
@@ -203,36 +224,46 @@ def bench_realtime(seconds: float, samples: int) -> dict:
             callback_group=ManualCallbackGroup()))
         c.spin_until(lambda: pub.get_subscription_count() > 0, 30.0, "the driver")
         c.spin_until(lambda: waiter.spin_once(0.05) or len(got) > 10, 30.0, "commands")
-        lat, target = [], 0.3
-        phase = np.random.default_rng(0)
-        for k in range(samples + 5):
-            target = -target
-            msg = JointTrajectory(joint_names=[name])
-            msg.points = [JointTrajectoryPoint(positions=[target],
-                                               time_from_start=Duration())]
-            # this loop wakes on the goals, which leave right after each tick: publishing
-            # at once would always just miss a tick (the worst phase); a client's
-            # trajectory comes at any time of the control period
-            time.sleep(phase.uniform(0.0, 1.0 / 120.0))
-            got.clear()
-            t_pub = time.perf_counter()
-            pub.publish(msg)
-            deadline = t_pub + 2.0
-            while not any(abs(q - target) < 1e-9 for _, q in got):
-                if time.perf_counter() > deadline:
-                    raise TimeoutError("no goal for the trajectory within 2 s")
-                waiter.spin_once(0.05)
-            t_goal = next(t for t, q in got if abs(q - target) < 1e-9)
-            if k >= 5:  # the first few warm up discovery and caches
-                lat.append((t_goal - t_pub) * 1e3)
-            t_wait = time.perf_counter() + 0.05  # the joint moves a little
-            while time.perf_counter() < t_wait:
-                waiter.spin_once(0.01)
+        with instrument_priority() as fifo:
+            lat = _latency_samples(pub, waiter, got, name, joint, samples)
         waiter.destroy()
         out["latency.trajectory_to_motor_p50_ms"] = float(np.percentile(lat, 50))
         out["latency.trajectory_to_motor_p99_ms"] = float(np.percentile(lat, 99))
         out["latency.control_period_ms"] = 1e3 / 120.0
+        out["latency.instrument_fifo"] = float(fifo)
     return out
+
+
+def _latency_samples(pub, waiter, got: list, name: str, joint: int, samples: int) -> list:
+    """ms from publishing a one-point trajectory for ``name`` to its goal in ``got``."""
+    from builtin_interfaces.msg import Duration
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    lat, target = [], 0.3
+    phase = np.random.default_rng(0)
+    for k in range(samples + 5):
+        target = -target
+        msg = JointTrajectory(joint_names=[name])
+        msg.points = [JointTrajectoryPoint(positions=[target], time_from_start=Duration())]
+        # this loop wakes on the goals, which leave right after each tick: publishing
+        # at once would always just miss a tick (the worst phase); a client's
+        # trajectory comes at any time of the control period
+        time.sleep(phase.uniform(0.0, 1.0 / 120.0))
+        got.clear()
+        t_pub = time.perf_counter()
+        pub.publish(msg)
+        deadline = t_pub + 2.0
+        while not any(abs(q - target) < 1e-9 for _, q in got):
+            if time.perf_counter() > deadline:
+                raise TimeoutError("no goal for the trajectory within 2 s")
+            waiter.spin_once(0.05)
+        t_goal = next(t for t, q in got if abs(q - target) < 1e-9)
+        if k >= 5:  # the first few warm up discovery and caches
+            lat.append((t_goal - t_pub) * 1e3)
+        t_wait = time.perf_counter() + 0.05  # the joint moves a little
+        while time.perf_counter() < t_wait:
+            waiter.spin_once(0.01)
+    return lat
 
 
 # --- gaits: displacement per cycle at real time, slowed, and loaded ---------------------

@@ -115,6 +115,7 @@ from requbis_ros.node_glue import LATCHED, TableNode
 from requbis_ros.waiting import SWITCH_INTERVAL, SpinThread
 
 THROTTLE_S = 2.0  # s between repeats of the same backend error in the log
+READ_RETRY_S = 0.01  # wall s before a read that failed is tried again
 ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachment state
 LOOP_WINDOW = 2.0  # wall s over which the control loop's rate and missed ticks are judged
 MISSED_WARN = 0.01  # fraction of missed ticks in that window that makes it a WARN
@@ -123,7 +124,8 @@ SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
 
 # the driver's own parameters; the others of its table are options of the backend
-OWN_PARAMETERS = ("backend", "rate", "autostart", "diagnostics_rate", "watchdog_timeout")
+OWN_PARAMETERS = ("backend", "rate", "autostart", "diagnostics_rate", "watchdog_timeout",
+                  "thread_priority")
 
 
 class StartupError(RuntimeError):
@@ -201,6 +203,7 @@ class DriverNode(TableNode, LifecycleNode):
         """``backend``: use this one instead of making it from the parameters (tests)."""
         super().__init__("driver", **kwargs)
         p = self.declare_table()
+        node_glue.set_thread_priority(self, p["thread_priority"])
         self.snake = str(p["snake"])
         self.backend_name = str(p["backend"])
         self.rate = p["rate"]
@@ -429,10 +432,15 @@ class DriverNode(TableNode, LifecycleNode):
                     try:
                         reading = backend.read()
                     except BackendError as e:
-                        if self._running and self.context.ok():  # not at shutdown
+                        if not self.context.ok():
+                            return  # shutting down: the read fails at once from now on
+                        if self._running:
                             self._log_events()
                             self.get_logger().error(f"read failed: {e}",
                                                     throttle_duration_sec=THROTTLE_S)
+                        # never again at once: a read that fails without waiting would
+                        # spin (at a real-time priority, a core nothing else gets)
+                        self._stop.wait(READ_RETRY_S)
                         continue
                     t1 = time.monotonic()
                     self._tick(reading)

@@ -30,7 +30,7 @@ import re
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -243,6 +243,13 @@ _NICE = Param("nice", 10, "CPU niceness of the process, 0..19 (the sim and the d
               "at 0); a process that leads its own session (bringup starts every node so) "
               "sets its scheduling autogroup's", low=0, high=19,
               why="it is applied at start")
+#: the control loop's (the sim's and the drivers'): a real-time priority, as ros2_control's
+#: controller manager takes for its loop (its thread_priority, 50), so that no other
+#: process on the machine delays a tick (docs/DESIGN.md, "CPU priority")
+_PRIORITY = Param("thread_priority", 50, "SCHED_FIFO priority of every thread of the "
+                  "process, 1..99; 0 = the normal scheduler. Needs CAP_SYS_NICE or an "
+                  "rtprio limit (docs/real_robot.md); without it a warning and the normal "
+                  "scheduler", low=0, high=99, why="it is applied at start")
 _TAP = [  # the recorder's and the live view's
     Param("exclude", [""], "topics not to take"),
     Param("snakes", list(SNAKES), "snakes whose TF is made", choices=SNAKES),
@@ -263,6 +270,7 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("watchdog_timeout", 0.2, "s between two ticks, on the driver's clock and the "
               "wall clock both, after which the running trajectory is dropped",
               runtime=True, **_POSITIVE),
+        _PRIORITY,
         *_DYNAMIXEL),
     "gait": _table(
         Param("snakes", ["snake_a", "snake_b"], "snakes the node plays gaits for (a list, "
@@ -323,6 +331,8 @@ PARAMETERS: dict[str, dict[str, Param]] = {
               "possible", low=0.0),
         Param("lockstep", True, "step on only when every driver has answered"),
         Param("lockstep_timeout", 1.0, "wall s to wait for a driver's answer", **_POSITIVE),
+        replace(_PRIORITY, description=_PRIORITY.description + "; only when paced "
+                "(real_time_factor > 0) without the GUI: a free-running sim is a batch job"),
         Param("attachment_timeout", 3.0, "sim s for the rack's joint to form or go",
               **_POSITIVE),
         Param("snakes", list(SNAKES), "URDF prefixes of the snakes", choices=SNAKES),
@@ -382,11 +392,7 @@ def set_niceness(nice: int) -> str:
     which is left alone. '' when done, else what could not be done (e.g. a niceness
     below the present one, which needs privileges)."""
     problems = []
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
-    for tid in tids:
+    for tid in _threads():
         try:
             os.setpriority(os.PRIO_PROCESS, tid, nice)
         except ProcessLookupError:
@@ -399,6 +405,78 @@ def set_niceness(nice: int) -> str:
         if problem:
             problems.append(problem)
     return "; ".join(problems)
+
+
+RT_RUNAWAY_S = 1.0  # CPU s a real-time thread may run without blocking (RLIMIT_RTTIME)
+
+
+def _threads() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
+def set_thread_priority(node, priority: int, why_not: str = "",
+                        runaway_s: float = RT_RUNAWAY_S) -> bool:
+    """Every thread of this process at SCHED_FIFO ``priority`` (threads started later
+    inherit it); 0, or ``why_not`` given, leaves the normal scheduler. Logged either way;
+    a refusal (no privilege) is a warning, not an error. True when applied.
+
+    A thread at that priority that never blocks would keep its core from every ordinary
+    process (and a second one the machine): a thread that runs ``runaway_s`` of CPU
+    without blocking gets the process SIGXCPU from the kernel (RLIMIT_RTTIME), whose
+    handler puts every thread back at the normal scheduler and says so. node_glue.main
+    also goes back to it when the node stops."""
+    log = node.get_logger()
+    if priority <= 0 or why_not:
+        if priority > 0:
+            log.info(f"parameter thread_priority {priority} not applied: {why_not}")
+        return False
+    problem = ""
+    try:
+        import resource
+
+        hard = resource.getrlimit(resource.RLIMIT_RTTIME)[1]
+        soft = int(runaway_s * 1e6)
+        resource.setrlimit(resource.RLIMIT_RTTIME,
+                           (soft if hard == resource.RLIM_INFINITY else min(soft, hard), hard))
+
+        def runaway(signum, frame):
+            normal_scheduling()
+            log.error(f"a thread ran {runaway_s:g} s of CPU at a real-time priority without "
+                      "blocking (a bug: please report it): every thread is back at the "
+                      "normal scheduler")
+        signal.signal(signal.SIGXCPU, runaway)
+    except (ImportError, AttributeError, ValueError, OSError) as e:
+        problem = f"no RLIMIT_RTTIME safety ({e})"
+    for tid in [] if problem else _threads():
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except ProcessLookupError:
+            pass  # a thread that has ended
+        except (OSError, AttributeError) as e:
+            problem = getattr(e, "strerror", None) or str(e)
+            normal_scheduling()
+            break
+    if problem:
+        log.warning(f"parameter thread_priority {priority}: SCHED_FIFO refused ({problem}): "
+                    "the control loop runs at the normal priority, and other processes can "
+                    "delay its ticks; give the user an rtprio limit (docs/real_robot.md) or "
+                    "set thread_priority 0 to silence this")
+        return False
+    log.info(f"every thread at SCHED_FIFO priority {priority} (parameter thread_priority)")
+    return True
+
+
+def normal_scheduling() -> None:
+    """Every thread of this process at SCHED_OTHER (a no-op where none is real-time)."""
+    for tid in _threads():
+        try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except (OSError, AttributeError):
+            pass
 
 
 def write_autogroup(pid, nice: int, wait: float = 2.0) -> str:
@@ -595,6 +673,7 @@ def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple 
             raise
         # else: SIGINT / SIGTERM shut the context down in the middle: a clean stop
     finally:
+        normal_scheduling()  # a shutdown that loops must not hold a core at real time
         if node is not None:
             if close is not None:
                 close(node)

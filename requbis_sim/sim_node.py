@@ -243,6 +243,11 @@ class SimNode(TableNode, Node):
             f"world up: {', '.join(self.snakes)}, {self.physics_rate:g} Hz physics, servos "
             f"at {self.servo_rate:g} Hz, real_time_factor {self.real_time_factor:g}, "
             f"lockstep {'on' if self.lockstep else 'off'}")
+        # after the world is loaded (seconds of CPU that RLIMIT_RTTIME would take for a
+        # runaway thread); every thread, the services' too
+        node_glue.set_thread_priority(self, prm["thread_priority"], why_not=(
+            "the sim runs free (real_time_factor 0)" if self.real_time_factor <= 0 else
+            "the GUI renders in the sim's thread" if self.gui else ""))
 
     def _watch_for_another_sim(self, wait: float) -> None:
         """Two sims on one domain make two clocks and two worlds answer the same drivers.

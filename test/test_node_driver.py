@@ -247,6 +247,21 @@ MALFORMED = {
 }
 
 
+def test_the_control_loop_runs_at_a_real_time_priority_or_says_why_not(system):
+    """thread_priority 50 (the default): every thread of the paced sim and of the driver
+    at SCHED_FIFO 50, where the privilege allows; otherwise the log says it was refused."""
+    import os
+
+    for proc in (system.sim, system.driver):
+        log = proc.log_text()
+        if "SCHED_FIFO refused" in log:
+            continue  # an unprivileged user: the warning is the behaviour
+        assert "every thread at SCHED_FIFO priority 50" in log, proc.describe()
+        for tid in os.listdir(f"/proc/{proc.pid}/task"):
+            assert os.sched_getscheduler(int(tid)) == os.SCHED_FIFO, (proc.label, tid)
+            assert os.sched_getparam(int(tid)).sched_priority == 50
+
+
 @pytest.fixture(scope="module")
 def at_rest(system):
     system.home()

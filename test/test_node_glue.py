@@ -6,6 +6,7 @@ range in ``describe``, its checks and, read at start, its refusal at runtime."""
 from __future__ import annotations
 
 import math
+import os
 import re
 from pathlib import Path
 
@@ -367,3 +368,118 @@ def test_write_autogroup_leaves_a_process_in_no_autogroup_alone(monkeypatch):
     written = _fake_autogroup(monkeypatch, "", [0])
     assert node_glue.write_autogroup("self", 10) == ""
     assert written == []
+
+
+_FIFO_PROBE = """
+import json, os, sys, threading
+from requbis_ros.node_glue import set_thread_priority
+
+class Log:
+    said = []
+    def info(self, m): self.said.append(("info", m))
+    def warning(self, m): self.said.append(("warning", m))
+
+class Node:
+    log = Log()
+    def get_logger(self): return self.log
+
+before = threading.Thread(target=threading.Event().wait, daemon=True)
+before.start()
+applied = set_thread_priority(Node(), int(sys.argv[1]), sys.argv[2] if len(sys.argv) > 2 else "")
+after = threading.Thread(target=threading.Event().wait, daemon=True)
+after.start()  # started later: inherits it
+policies = sorted({(os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)
+                   for t in os.listdir("/proc/self/task")})
+print(json.dumps({"applied": applied, "policies": policies, "said": Node.log.said}))
+"""
+
+
+def _fifo_probe(*args):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _FIFO_PROBE, *args], capture_output=True,
+                         text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="POSIX scheduling")
+def test_thread_priority_puts_every_thread_at_sched_fifo_or_says_why_not():
+    """The sim's and the drivers' loop: every thread, also those started later. Where the
+    privilege is missing (an unprivileged user, a container without real-time runtime)
+    a warning says so and nothing changes."""
+    r = _fifo_probe("7")
+    if r["applied"]:
+        assert r["policies"] == [[os.SCHED_FIFO, 7]]
+        assert r["said"] == [["info", "every thread at SCHED_FIFO priority 7 (parameter "
+                              "thread_priority)"]]
+    else:
+        assert r["policies"] == [[os.SCHED_OTHER, 0]]
+        assert r["said"][0][0] == "warning" and "SCHED_FIFO refused" in r["said"][0][1]
+    off = _fifo_probe("0")
+    assert off == {"applied": False, "policies": [[os.SCHED_OTHER, 0]], "said": []}
+    free = _fifo_probe("50", "the sim runs free (real_time_factor 0)")
+    assert not free["applied"] and free["policies"] == [[os.SCHED_OTHER, 0]]
+    assert free["said"] == [["info", "parameter thread_priority 50 not applied: the sim runs "
+                             "free (real_time_factor 0)"]]
+
+
+def test_thread_priority_refused_is_a_warning_not_an_error(monkeypatch):
+    said = []
+
+    class Node:
+        def get_logger(self):
+            return type("L", (), {"warning": lambda _, m: said.append(m),
+                                  "info": lambda _, m: said.append(m)})()
+
+    def refuse(*_):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    assert node_glue.set_thread_priority(Node(), 50) is False
+    assert len(said) == 1 and "SCHED_FIFO refused (Operation not permitted)" in said[0]
+    assert "rtprio" in said[0]
+
+
+_RUNAWAY_PROBE = """
+import os, time
+from requbis_ros.node_glue import set_thread_priority
+
+said = []
+class Node:
+    def get_logger(self):
+        return type("L", (), {"info": lambda _, m: said.append(m),
+                              "warning": lambda _, m: said.append(m),
+                              "error": lambda _, m: said.append(m)})()
+
+if not set_thread_priority(Node(), 10, runaway_s=0.2):
+    print("refused")
+else:
+    end = time.monotonic() + 5.0
+    while os.sched_getscheduler(0) == os.SCHED_FIFO and time.monotonic() < end:
+        pass  # a loop that never blocks, at a real-time priority
+    print(os.sched_getscheduler(0) == os.SCHED_OTHER, round(5.0 - (end - time.monotonic()), 1))
+    print(said[-1])
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="POSIX scheduling")
+def test_a_real_time_thread_that_never_blocks_is_put_back_at_the_normal_scheduler():
+    """A 100 % loop at SCHED_FIFO keeps a core from every ordinary process (two of them,
+    the machine): RLIMIT_RTTIME's SIGXCPU after 0.2 s of it puts the process back."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _RUNAWAY_PROBE], capture_output=True,
+                         text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    if out.stdout.strip() == "refused":
+        pytest.skip("no privilege for SCHED_FIFO here (the refusal is tested above)")
+    back, took = out.stdout.split("\n")[0].split()
+    assert back == "True" and float(took) < 3.0, out.stdout
+    assert "without blocking" in out.stdout and "normal scheduler" in out.stdout
