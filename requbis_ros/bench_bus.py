@@ -22,7 +22,7 @@
 - ``bus.hz_median`` (1 / the median cycle time: the rate without the cycles that other
   processes on the machine delayed), ``bus.cycle_ms_p99``, ``bus.cpu_cores`` (CPU time of
   the loop / wall time), ``bus.load_avg_1min`` (of the machine, at the end).
-- ``bus.emulator_fifo`` (1: the emulator ran under SCHED_FIFO priority 20, which the bench
+- ``bus.emulator_fifo`` (1: the emulator ran under SCHED_FIFO priority 60, which the bench
   asks for when the user may: an adapter is hardware and never waits for a CPU, so an
   emulator delayed by other processes would charge latency no adapter has) and
   ``bus.emulator_late_median_us`` / ``_p99_us`` (how late it wrote replies against the
@@ -120,7 +120,8 @@ def naive_wire_limit(n: int = 7, baud: int = BAUD, latency: float = USB_LATENCY,
     return 1.0 / cycle_time([9 + 6, 8 + 12] * n, model, baud, latency)
 
 
-EMULATOR_FIFO = 20  # SCHED_FIFO priority of the emulator, above the loop's (--fifo 10)
+EMULATOR_FIFO = 60  # SCHED_FIFO priority of the emulator: above the bench loop's (--fifo 10)
+# and the drivers' (thread_priority 50), as an adapter is hardware that no process delays
 
 
 def _emulator_priority() -> None:

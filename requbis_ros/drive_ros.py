@@ -80,7 +80,8 @@ def plan_worker(conn, cache_dir: str | None) -> None:
     from requbis_ros.core.plan_cache import PlanCache
     from requbis_ros.core.quad_drive import QuadDrive
 
-    bd, qdr, entry = BipedDrive(check=True, cache=PlanCache(cache_dir)), QuadDrive(), None
+    cache = PlanCache(cache_dir)
+    bd, qdr, entry = BipedDrive(check=True, cache=cache), QuadDrive(), None
     while True:
         try:
             reqs = [conn.recv()]
@@ -96,7 +97,8 @@ def plan_worker(conn, cache_dir: str | None) -> None:
                 if kind == "biped":
                     plan = bd.plan(Twist(*tw))
                     if entry is None:
-                        entry = biped.walk_sequence(biped.WalkParams(steps=1))[0]
+                        entry = cache.get("biped_entry", (), lambda: biped.walk_sequence(
+                            biped.WalkParams(steps=1))[0])
                     seq = None if plan.refused or not plan.sequences else (
                         cycle_of(plan.sequences, f"drive_{plan.gait}"), entry)
                 else:

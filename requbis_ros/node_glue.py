@@ -29,6 +29,7 @@ import os
 import re
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -247,9 +248,9 @@ _NICE = Param("nice", 10, "CPU niceness of the process, 0..19 (the sim and the d
 #: controller manager takes for its loop (its thread_priority, 50), so that no other
 #: process on the machine delays a tick (docs/DESIGN.md, "CPU priority")
 _PRIORITY = Param("thread_priority", 50, "SCHED_FIFO priority of every thread of the "
-                  "process, 1..99; 0 = the normal scheduler. Needs CAP_SYS_NICE or an "
+                  "process, 1..98; 0 = the normal scheduler. Needs CAP_SYS_NICE or an "
                   "rtprio limit (docs/real_robot.md); without it a warning and the normal "
-                  "scheduler", low=0, high=99, why="it is applied at start")
+                  "scheduler", low=0, high=98, why="it is applied at start")
 _TAP = [  # the recorder's and the live view's
     Param("exclude", [""], "topics not to take"),
     Param("snakes", list(SNAKES), "snakes whose TF is made", choices=SNAKES),
@@ -407,7 +408,8 @@ def set_niceness(nice: int) -> str:
     return "; ".join(problems)
 
 
-RT_RUNAWAY_S = 1.0  # CPU s a real-time thread may run without blocking (RLIMIT_RTTIME)
+RUNAWAY_SHARE = 0.9  # of one core, over RUNAWAY_WINDOW: a real-time process that spins
+RUNAWAY_WINDOW = 2.0  # s (wall)
 
 
 def _threads() -> list[int]:
@@ -418,39 +420,24 @@ def _threads() -> list[int]:
 
 
 def set_thread_priority(node, priority: int, why_not: str = "",
-                        runaway_s: float = RT_RUNAWAY_S) -> bool:
+                        window: float = RUNAWAY_WINDOW) -> bool:
     """Every thread of this process at SCHED_FIFO ``priority`` (threads started later
     inherit it); 0, or ``why_not`` given, leaves the normal scheduler. Logged either way;
     a refusal (no privilege) is a warning, not an error. True when applied.
 
-    A thread at that priority that never blocks would keep its core from every ordinary
-    process (and a second one the machine): a thread that runs ``runaway_s`` of CPU
-    without blocking gets the process SIGXCPU from the kernel (RLIMIT_RTTIME), whose
-    handler puts every thread back at the normal scheduler and says so. node_glue.main
-    also goes back to it when the node stops."""
+    A thread at that priority that never waits would keep its core from every ordinary
+    process (two of them, the machine; a thread of the same priority in the same process
+    too, so the node could not even stop it): a watchdog thread one priority above
+    (:func:`_watch_runaway`) puts every thread back at the normal scheduler, and says so,
+    when the process uses more than RUNAWAY_SHARE of a core over ``window`` s.
+    node_glue.main also goes back to the normal scheduler when the node stops."""
     log = node.get_logger()
     if priority <= 0 or why_not:
         if priority > 0:
             log.info(f"parameter thread_priority {priority} not applied: {why_not}")
         return False
     problem = ""
-    try:
-        import resource
-
-        hard = resource.getrlimit(resource.RLIMIT_RTTIME)[1]
-        soft = int(runaway_s * 1e6)
-        resource.setrlimit(resource.RLIMIT_RTTIME,
-                           (soft if hard == resource.RLIM_INFINITY else min(soft, hard), hard))
-
-        def runaway(signum, frame):
-            normal_scheduling()
-            log.error(f"a thread ran {runaway_s:g} s of CPU at a real-time priority without "
-                      "blocking (a bug: please report it): every thread is back at the "
-                      "normal scheduler")
-        signal.signal(signal.SIGXCPU, runaway)
-    except (ImportError, AttributeError, ValueError, OSError) as e:
-        problem = f"no RLIMIT_RTTIME safety ({e})"
-    for tid in [] if problem else _threads():
+    for tid in _threads():
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         except ProcessLookupError:
@@ -465,8 +452,33 @@ def set_thread_priority(node, priority: int, why_not: str = "",
                     "delay its ticks; give the user an rtprio limit (docs/real_robot.md) or "
                     "set thread_priority 0 to silence this")
         return False
+    watchdog = threading.Thread(target=_watch_runaway, args=(log, window), daemon=True,
+                                name="rt-watchdog")
+    watchdog.start()
+    for above in (priority + 1, priority):  # above the loop's, where the limit allows
+        try:
+            os.sched_setscheduler(watchdog.native_id, os.SCHED_FIFO, os.sched_param(above))
+            break
+        except OSError:
+            continue
     log.info(f"every thread at SCHED_FIFO priority {priority} (parameter thread_priority)")
     return True
+
+
+def _watch_runaway(log, window: float) -> None:
+    """Until the process is back at the normal scheduler: every ``window`` s, its CPU time
+    over the window; more than RUNAWAY_SHARE of a core is a loop that does not wait."""
+    last = time.process_time()
+    while True:
+        time.sleep(window)
+        now = time.process_time()
+        share, last = (now - last) / window, now
+        if share > RUNAWAY_SHARE:
+            normal_scheduling()
+            log.error(f"this process used {share:.0%} of a core for {window:g} s at a "
+                      "real-time priority (a loop that does not wait?): every thread is back "
+                      "at the normal scheduler, so that the machine's other processes run")
+            return
 
 
 def normal_scheduling() -> None:

@@ -47,10 +47,26 @@ def test_a_torn_file_is_planned_again_and_replaced(tmp_path):
     cache = pc.PlanCache(tmp_path)
     cache.get("g", (1,), lambda: "good")
     path = cache.path("g", (1,))
-    path.write_bytes(pickle.dumps("good")[:5])  # a write cut short (not by us: ours rename)
+    path.write_bytes(path.read_bytes()[:5])  # a write cut short (not by us: ours rename)
     assert cache.get("g", (1,), lambda: "again") == "again"
     assert pc.PlanCache(tmp_path).get("g", (1,), lambda: "third") == "again"
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+def test_a_file_that_holds_something_else_is_planned_again(tmp_path):
+    """A foreign pickle (another value, another plan's key) is not taken for the plan."""
+    cache = pc.PlanCache(tmp_path)
+    cache.get("g", (1,), lambda: ("plan", 1))
+    path = cache.path("g", (1,))
+    for foreign in (42, ("another key", ("plan", 9)), (cache.key("g", (2,)), "other")):
+        path.write_bytes(pickle.dumps(foreign))
+        assert pc.PlanCache(tmp_path).get("g", (1,), lambda: ("plan", 2)) == ("plan", 2)
+    assert pc.PlanCache(tmp_path).get("g", (1,), lambda: "unused") == ("plan", 2)
+
+
+def test_a_path_that_is_a_file_says_so(tmp_path):
+    (tmp_path / "plans").write_text("")
+    assert pc.PlanCache(tmp_path / "plans").problem == f"{tmp_path / 'plans'} is not a directory"
 
 
 @pytest.mark.skipif(not hasattr(os, "getuid"), reason="POSIX permissions")

@@ -257,9 +257,11 @@ def test_the_control_loop_runs_at_a_real_time_priority_or_says_why_not(system):
         if "SCHED_FIFO refused" in log:
             continue  # an unprivileged user: the warning is the behaviour
         assert "every thread at SCHED_FIFO priority 50" in log, proc.describe()
+        prios = []
         for tid in os.listdir(f"/proc/{proc.pid}/task"):
             assert os.sched_getscheduler(int(tid)) == os.SCHED_FIFO, (proc.label, tid)
-            assert os.sched_getparam(int(tid)).sched_priority == 50
+            prios.append(os.sched_getparam(int(tid)).sched_priority)
+        assert sorted(prios) == [50] * (len(prios) - 1) + [51]  # and the runaway watchdog
 
 
 @pytest.fixture(scope="module")

@@ -413,8 +413,8 @@ def test_thread_priority_puts_every_thread_at_sched_fifo_or_says_why_not():
     privilege is missing (an unprivileged user, a container without real-time runtime)
     a warning says so and nothing changes."""
     r = _fifo_probe("7")
-    if r["applied"]:
-        assert r["policies"] == [[os.SCHED_FIFO, 7]]
+    if r["applied"]:  # (and the runaway watchdog one above)
+        assert r["policies"] == [[os.SCHED_FIFO, 7], [os.SCHED_FIFO, 8]]
         assert r["said"] == [["info", "every thread at SCHED_FIFO priority 7 (parameter "
                               "thread_priority)"]]
     else:
@@ -446,7 +446,7 @@ def test_thread_priority_refused_is_a_warning_not_an_error(monkeypatch):
 
 
 _RUNAWAY_PROBE = """
-import os, time
+import os, sys, threading, time
 from requbis_ros.node_glue import set_thread_priority
 
 said = []
@@ -456,25 +456,35 @@ class Node:
                               "warning": lambda _, m: said.append(m),
                               "error": lambda _, m: said.append(m)})()
 
-if not set_thread_priority(Node(), 10, runaway_s=0.2):
+def spin(until):  # a loop that never waits, at a real-time priority
+    while os.sched_getscheduler(0) == os.SCHED_FIFO and time.monotonic() < until:
+        pass
+
+if not set_thread_priority(Node(), 10, window=0.3):
     print("refused")
 else:
-    end = time.monotonic() + 5.0
-    while os.sched_getscheduler(0) == os.SCHED_FIFO and time.monotonic() < end:
-        pass  # a loop that never blocks, at a real-time priority
-    print(os.sched_getscheduler(0) == os.SCHED_OTHER, round(5.0 - (end - time.monotonic()), 1))
+    t0 = time.monotonic()
+    if sys.argv[1] == "main":
+        spin(t0 + 5.0)
+    else:  # in a thread of its own, the main thread waiting (as in rclpy.spin)
+        t = threading.Thread(target=spin, args=(t0 + 5.0,))
+        t.start()
+        t.join()
+    print(os.sched_getscheduler(0) == os.SCHED_OTHER, round(time.monotonic() - t0, 1))
     print(said[-1])
 """
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="POSIX scheduling")
-def test_a_real_time_thread_that_never_blocks_is_put_back_at_the_normal_scheduler():
+@pytest.mark.parametrize("where", ["main", "thread"])
+def test_a_real_time_process_that_spins_is_put_back_at_the_normal_scheduler(where):
     """A 100 % loop at SCHED_FIFO keeps a core from every ordinary process (two of them,
-    the machine): RLIMIT_RTTIME's SIGXCPU after 0.2 s of it puts the process back."""
+    the machine), and from the node's own threads of that priority: the watchdog one
+    priority above puts the process back after a window (0.3 s here) of it."""
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", _RUNAWAY_PROBE], capture_output=True,
+    out = subprocess.run([sys.executable, "-c", _RUNAWAY_PROBE, where], capture_output=True,
                          text=True, timeout=60,
                          env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     assert out.returncode == 0, out.stderr
@@ -482,4 +492,4 @@ def test_a_real_time_thread_that_never_blocks_is_put_back_at_the_normal_schedule
         pytest.skip("no privilege for SCHED_FIFO here (the refusal is tested above)")
     back, took = out.stdout.split("\n")[0].split()
     assert back == "True" and float(took) < 3.0, out.stdout
-    assert "without blocking" in out.stdout and "normal scheduler" in out.stdout
+    assert "of a core" in out.stdout and "normal scheduler" in out.stdout

@@ -4,9 +4,10 @@ core's code and the arguments, so a run keeps what it planned and the next one r
 
 A plan is filed under a digest of its name, its arguments and every source file of this
 package (:func:`code_digest`): a changed core is a new key, never a stale plan. Files are
-pickles, written whole or not at all (a temporary file renamed), read only from a
-directory that the user owns and nobody else can write (a pickle runs code when read);
-a file that does not read is planned again and replaced.
+pickles of (key, plan), written whole or not at all (a temporary file renamed), read
+only from a directory that the user owns and nobody else can write (a pickle runs code
+when read); a file that does not read, or holds anything else, is planned again and
+replaced.
 """
 
 from __future__ import annotations
@@ -53,25 +54,33 @@ class PlanCache:
             try:
                 self.directory.mkdir(mode=0o700, parents=True, exist_ok=True)
                 self.problem = unsafe(self.directory)
+            except FileExistsError:
+                self.problem = f"{self.directory} is not a directory"
             except OSError as e:
                 self.problem = f"{self.directory}: {e.strerror}"
             if self.problem:
                 self.directory = None
 
+    @staticmethod
+    def key(name: str, args: tuple) -> str:
+        return hashlib.sha256(repr((name, args, code_digest())).encode()).hexdigest()
+
     def path(self, name: str, args: tuple) -> pathlib.Path | None:
         if self.directory is None:
             return None
-        key = hashlib.sha256(repr((name, args, code_digest())).encode()).hexdigest()
-        return self.directory / f"{name}-{key[:20]}.pickle"
+        return self.directory / f"{name}-{self.key(name, args)[:20]}.pickle"
 
     def get(self, name: str, args: tuple, compute: Callable[[], object]):
         path = self.path(name, args)
         if path is not None:
             try:
                 with open(path, "rb") as f:
-                    value = pickle.load(f)
-                self.hits += 1
-                return value
+                    kept = pickle.load(f)
+                # (key, plan): a file that holds anything else is not ours
+                if isinstance(kept, tuple) and len(kept) == 2 and \
+                        kept[0] == self.key(name, args):
+                    self.hits += 1
+                    return kept[1]
             except FileNotFoundError:
                 pass
             except Exception:  # noqa: BLE001 - a torn or foreign file: plan again
@@ -79,15 +88,15 @@ class PlanCache:
         self.misses += 1
         value = compute()
         if path is not None:
-            self._keep(path, value)
+            self._keep(path, (self.key(name, args), value))
         return value
 
-    def _keep(self, path: pathlib.Path, value) -> None:
+    def _keep(self, path: pathlib.Path, kept: tuple) -> None:
         try:
             fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".tmp")
             try:
                 with os.fdopen(fd, "wb") as f:
-                    pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
+                    pickle.dump(kept, f, protocol=pickle.HIGHEST_PROTOCOL)
                 os.replace(tmp, path)
             except BaseException:
                 os.unlink(tmp)
