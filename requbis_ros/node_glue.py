@@ -332,8 +332,9 @@ PARAMETERS: dict[str, dict[str, Param]] = {
               "possible", low=0.0),
         Param("lockstep", True, "step on only when every driver has answered"),
         Param("lockstep_timeout", 1.0, "wall s to wait for a driver's answer", **_POSITIVE),
-        replace(_PRIORITY, description=_PRIORITY.description + "; only when paced "
-                "(real_time_factor > 0) without the GUI: a free-running sim is a batch job"),
+        replace(_PRIORITY, description=_PRIORITY.description + "; only when paced at "
+                "real time or slower (0 < real_time_factor <= 1) without the GUI: a faster "
+                "sim is a batch job"),
         Param("attachment_timeout", 3.0, "sim s for the rack's joint to form or go",
               **_POSITIVE),
         Param("snakes", list(SNAKES), "URDF prefixes of the snakes", choices=SNAKES),

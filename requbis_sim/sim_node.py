@@ -247,6 +247,8 @@ class SimNode(TableNode, Node):
         # runaway thread); every thread, the services' too
         node_glue.set_thread_priority(self, prm["thread_priority"], why_not=(
             "the sim runs free (real_time_factor 0)" if self.real_time_factor <= 0 else
+            f"real_time_factor {self.real_time_factor:g}: faster than real time is a batch "
+            "job" if self.real_time_factor > 1 else
             "the GUI renders in the sim's thread" if self.gui else ""))
 
     def _watch_for_another_sim(self, wait: float) -> None:
