@@ -623,13 +623,18 @@ def test_control_commands(bus):
 # --- the executable ----------------------------------------------------------------------
 
 
-def start_executable(tmp_path, *extra):
+def start_executable(tmp_path, *extra, realtime=False):
+    """The emulator in a process; ``realtime``: at the bench's SCHED_FIFO priority where the
+    user may (an adapter is hardware, which no other process delays)."""
+    from requbis_ros.bench_bus import _emulator_priority
+
     link, sock = str(tmp_path / "tty"), str(tmp_path / "ctl.sock")
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen(
         [sys.executable, "-m", "requbis_sim.virtual_bus", "--snake", "snake_a", "--link", link,
          "--control", sock, "--return-delay", "0", *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=str(REPO))
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=str(REPO),
+        preexec_fn=_emulator_priority if realtime else None)
     lines = []
     deadline = time.monotonic() + 20
     while not any(line.startswith("virtual_bus: control") for line in lines):
@@ -704,9 +709,14 @@ def test_wire_timing(tmp_path, monkeypatch):
     """
     # 2 s: a reply is never given up on (at 40, 82 ms, a loaded machine timed one out in a
     # full run at load 8); the bounds below are on the fastest round trip, not the slowest
+    # the emulator and this client at SCHED_FIFO where the user may, as the bus bench runs
+    # them: a fresh-clone run beside two busy processes (and the suite's real-time nodes)
+    # once made the fastest of 40 round trips 3.8 ms for a model of 1.2 ms
+    from requbis_ros.bench import instrument_priority
+
     monkeypatch.setattr(sdk_port_handler, "LATENCY_TIMER", 1000)
     proc, link, sock, _ = start_executable(tmp_path, "--wire-timing", "--usb-latency-ms", "1",
-                                          "--usb-latency-model", "fixed")
+                                          "--usb-latency-model", "fixed", realtime=True)
     try:
         port, pk = open_client(link)
 
@@ -720,14 +730,15 @@ def test_wire_timing(tmp_path, monkeypatch):
             return min(times)
 
         theory = 20 * 10e-6
-        with_latency = fastest_rtt()
-        with ControlClient(sock) as c:
-            c.send("timing", usb_latency_ms=0.0)
-            without = fastest_rtt()
-            c.send("timing", usb_latency_ms=16.0)
-            # the fastest of 20: of 5 the fastest took 28 ms in a run beside two busy
-            # processes (every 16 ms sleep woke a scheduler slice or more late)
-            slow = fastest_rtt(20)
+        with instrument_priority(55):
+            with_latency = fastest_rtt()
+            with ControlClient(sock) as c:
+                c.send("timing", usb_latency_ms=0.0)
+                without = fastest_rtt()
+                c.send("timing", usb_latency_ms=16.0)
+                # the fastest of 20: of 5 the fastest took 28 ms in a run beside two busy
+                # processes (every 16 ms sleep woke a scheduler slice or more late)
+                slow = fastest_rtt(20)
         assert theory <= without < theory + 0.0008
         assert theory + 0.001 <= with_latency < theory + 0.001 + 0.0008
         # above: under twice the latency (a sleep of 16 ms woke 16 ms late in every one of
