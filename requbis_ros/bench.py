@@ -173,11 +173,9 @@ def instrument_priority(priority: int = 50):
     try:
         yield applied
     finally:
-        for tid in tids:
-            try:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-            except OSError:
-                pass
+        from requbis_ros.node_glue import normal_scheduling
+
+        normal_scheduling()
 
 
 def bench_realtime(seconds: float, samples: int) -> dict:

@@ -467,8 +467,9 @@ def set_thread_priority(node, priority: int, why_not: str = "",
 
 
 def _watch_runaway(log, window: float) -> None:
-    """Until the process is back at the normal scheduler: every ``window`` s, its CPU time
-    over the window; more than RUNAWAY_SHARE of a core is a loop that does not wait."""
+    """Every ``window`` s, the process's CPU time over the window; more than
+    RUNAWAY_SHARE of a core is a loop that does not wait: back to the normal scheduler,
+    said once, and the watch ends."""
     last = time.process_time()
     while True:
         time.sleep(window)
