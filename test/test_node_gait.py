@@ -206,7 +206,7 @@ def test_start_publishes_to_that_snake_only(node):
     client, _ = node
     res = client.call("snake_a", "linear_progression", 1.0)
     assert res.success, res.message
-    client.wait_count("snake_a", 8)
+    client.wait_count("snake_a", 10)
     client.spin_until(lambda: client.gait["snake_a"] == "linear_progression", 5.0, "/gait")
     msgs = list(client.trajs["snake_a"])
     for m in msgs:
@@ -216,8 +216,13 @@ def test_start_publishes_to_that_snake_only(node):
     assert np.allclose(pos[0], START_POSE["snake_a"])  # blends from the measured pose
     assert np.allclose(vel[0], 0.0)  # from rest
     check_continuous(msgs)
-    stamps = np.diff([stamp(m) for m in msgs])
-    assert np.median(stamps) == pytest.approx(PERIOD, abs=0.03)
+    # stamps lie on the plan's grid of points (0.05 s): a timer late by a few ms moves one
+    # stamp a point later, the next one's interval shorter (a loaded CI run saw as many
+    # 0.05 s as 0.15 s steps). Over the stream they advance a publish_period a message.
+    s = np.array([stamp(m) for m in msgs])
+    begin = int(np.flatnonzero(s > s[0])[0]) - 1  # the last one stamped with the start
+    assert len(s) - 1 - begin >= 4
+    assert (s[-1] - s[begin]) / (len(s) - 1 - begin) == pytest.approx(PERIOD, abs=0.03)
     assert len(client.trajs["snake_b"]) == 0 and len(client.trajs["snake_c"]) == 0
 
 

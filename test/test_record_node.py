@@ -116,10 +116,16 @@ def test_bag_holds_every_topic_as_published_and_tf_is_the_fk(ros, env, tmp_path)
         ros.wait_for_subscribers(pub, 1, START, [rec.proc])
     t0 = time.time_ns()
     qs = RNG.uniform(-1.2, 1.2, (N_STATES, 7))
+    # the first ground truth in the bag before any joint state: until then a snake has no
+    # ground truth and each joint state makes a /tf of its own (the real robot's case);
+    # the two topics are taken apart, in no order between them (CI saw one such /tf more)
+    gt.publish(ground_truth(joint_state(0, qs[0]).header.stamp, qs[0]))
+    rec.wait_status(lambda s: int(s.get(f"count /{SNAKE}/ground_truth", 0)) == 1,
+                    "the first ground truth in the bag")
     for k, q in enumerate(qs):
         msg = joint_state(k, q)
         js.publish(msg)
-        if k % GT_EVERY == 0:
+        if k % GT_EVERY == 0 and k:
             gt.publish(ground_truth(msg.header.stamp, q))
         if k % 40 == 39:  # within the recorder's history between two takes
             ros.spin_until(lambda k=k: int(rec.status().get(f"count /{SNAKE}/joint_states", 0))
