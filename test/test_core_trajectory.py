@@ -347,6 +347,19 @@ def test_a_stream_a_little_late_is_taken_however_soon_its_next_point_comes():
     assert f.sample(t)[2] == pytest.approx(amp * math.sin(w * t), abs=0.02)
 
 
+def test_a_message_late_by_a_whole_point_joins_its_curve_at_that_point():
+    """A keyframe stream's message stamped one point (0.05 s) before the driver's clock:
+    its first point falls on now exactly. It is where the curve is now, not a move into a
+    point 0 s away (which any rounding off the setpoint made an infinite speed: a
+    fresh-clone run refused such a message and the transition failed)."""
+    f = follower()
+    f.hold(np.array([0, 0, 0, 0.3 + 1e-9, 0, 0, 0.0]))  # a hair off the curve
+    tr = parse(j(3), [0.05, 0.1], [[0.3], [0.35]], start=9.95, now=10.0)
+    assert tr.skipped == 1 and tr.joined[0] == 0.3
+    f.set(tr)
+    assert f.sample(10.05)[3] == pytest.approx(0.35)
+
+
 def test_a_late_trajectory_far_from_its_curve_is_refused_by_the_hermite_curve():
     f = follower()  # joint 2 held at 0
     # Hermite 0 -> 0.2 over 0.5 s arriving at 6 rad/s: at 0.1 s past point 0 it lies below 0

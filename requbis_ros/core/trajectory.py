@@ -24,12 +24,12 @@ joint_trajectory_controller does, with two differences named below):
 - it starts more than ``max_ahead`` (default :data:`MAX_AHEAD`, 10 s) after now: refused
   (JTC queues it, in silence). A wall-clock stamp sent to a driver on sim time lies about
   1.7e9 s ahead; the reason says so;
-- it started before now and ends after, with points already past: it is sampled on its
-  own curve from ``now`` on, as JTC does (its times kept as sent, on its stamp: the
-  setpoints it gives do not depend on when it arrived, so a stream of messages on one
-  curve plays the same motion however late each comes), when the setpoint held then lies
-  within what the joints' velocity limits cover in :data:`CATCH_UP` (50 ms) of where that
-  curve is at now; else
+- it started before now and ends after, with points already past (at or before now): it
+  is sampled on its own curve from ``now`` on, as JTC does (its times kept as sent, on
+  its stamp: the setpoints it gives do not depend on when it arrived, so a stream of
+  messages on one curve plays the same motion however late each comes), when the
+  setpoint held then lies within what the joints' velocity limits cover in
+  :data:`CATCH_UP` (50 ms) of where that curve is at now; else
   :meth:`TrajectoryFollower.set` refuses it (a 4 s trajectory stamped 1 s ago would
   otherwise jump at the servos' full speed). A stream a little late (a gait node's,
   stamped with its own now, its messages on one curve) is taken seamlessly, however soon
@@ -74,7 +74,7 @@ class Trajectory:
     start: float  # when it takes over, s: its stamp, or the clock on arrival for a late one
     #               (the move from the setpoint held then into its first point starts here)
     late: float = 0.0  # s its stamp lay before the clock when it arrived (its part skipped)
-    skipped: int = 0  # points of the message before now (not replayed)
+    skipped: int = 0  # points of the message at or before now (not replayed)
     joined: np.ndarray | None = None  # where its own curve is at ``start`` (when skipped)
 
     @property
@@ -197,7 +197,11 @@ def parse_trajectory(
             f"it ends in the past: stamp {start:.3f} s + {t[-1]:.3f} s ends {now - end:.3f} s "
             f"before the driver's clock ({now:.3f} s)"
             + (_clocks_hint(start, now) or "; stamp it now (or 0: start at once)"))
-    first = int(np.searchsorted(at, now, side="left"))  # first point at or after now
+    # points at or before now are past: a point that falls on now exactly (a stream's
+    # message late by a whole number of its points) is where its curve is now, joined as
+    # such; as "the next point, 0 s away" any rounding between it and the setpoint held
+    # would need an infinite speed (a fresh-clone run refused a keyframe stream so)
+    first = int(np.searchsorted(at, now, side="right"))  # first point after now
     tr = Trajectory(joints, at, pos, vel, float(now), late=float(now - start), skipped=first)
     if first > 0:  # points past: sampled on its own curve, on its own times, from now on
         return replace(tr, joined=_interpolate(tr, pos[0], now))
