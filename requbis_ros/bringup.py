@@ -45,6 +45,7 @@ from pathlib import Path
 
 from requbis_ros.nodes import (
     PACKAGE,
+    STACKS_SIGNAL,
     NodeSpec,
     node_specs,
     parse_assignment,
@@ -54,6 +55,7 @@ from requbis_ros.nodes import (
 )
 
 PR_SET_PDEATHSIG = 1
+STACKS_WAIT = 0.5  # s between asking a child that did not stop for its stacks and SIGKILL
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -190,10 +192,18 @@ class Bringup:
             if time.monotonic() > deadline or self.signals > max(signalled, 1):
                 break  # too slow, or a further signal: kill now
             time.sleep(0.05)
+        slow = [(spec, proc) for spec, proc in self.procs if proc.poll() is None]
+        for spec, proc in slow:  # where each one hangs, in its log, before it goes
+            print(f"[bringup] {spec.label} did not stop; its threads' stacks, then killing "
+                  "it", file=sys.stderr, flush=True)
+            try:
+                os.kill(proc.pid, STACKS_SIGNAL)
+            except ProcessLookupError:
+                pass
+        if slow:
+            time.sleep(STACKS_WAIT)  # faulthandler writes at once, from its signal handler
         for spec, proc in self.procs:
             if proc.poll() is None:
-                print(f"[bringup] {spec.label} did not stop; killing it", file=sys.stderr,
-                      flush=True)
                 self._kill(proc, signal.SIGKILL)
             proc.wait()
         for spec, proc in self.procs:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import faulthandler
 import math
 import os
 import re
@@ -41,6 +42,7 @@ from requbis_ros.backends.base import ATTACHMENT_TIMEOUT
 from requbis_ros.core.echo import show
 from requbis_ros.core.model import N_LINKS
 from requbis_ros.core.urdf import SNAKES
+from requbis_ros.nodes import STACKS_SIGNAL
 
 PACKAGE = "requbis_ros"
 
@@ -654,6 +656,7 @@ def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple 
     from rclpy.logging import get_logger
     from rclpy.signals import SignalHandlerOptions
 
+    faulthandler.register(STACKS_SIGNAL, all_threads=True)  # where a node hangs, on demand
     try:
         rclpy.init(args=args, signal_handler_options=(
             None if stop is None else SignalHandlerOptions.NO))

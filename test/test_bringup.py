@@ -229,7 +229,49 @@ def test_sigint_stops_all_children(suite):
     assert code == 0, proc.describe(80)
     leftovers = [label for label, pid in pids.items() if alive(pid)]
     assert not leftovers, f"{leftovers} still running:{proc.describe(80)}"
-    assert "did not stop; killing" not in proc.log_text()
+    assert "did not stop" not in proc.log_text(), proc.describe(300)  # with its stacks
+
+
+_HANGS_AT_SIGINT = """
+import time
+from requbis_ros import node_glue
+
+class Node:
+    def destroy_node(self):
+        pass
+
+def spin(node):
+    print("spinning", flush=True)
+    while True:  # a node whose stop hangs
+        try:
+            time.sleep(60)
+        except KeyboardInterrupt:
+            pass
+
+node_glue.main(Node, name="hangs", what="x", spin=spin)
+"""
+
+
+def test_a_child_that_does_not_stop_leaves_its_stacks_and_is_killed(tmp_path):
+    from requbis_ros import bringup
+
+    log = tmp_path / "child.log"
+    with open(log, "w") as out:
+        child = subprocess.Popen([sys.executable, "-c", _HANGS_AT_SIGINT], stdout=out,
+                                 stderr=subprocess.STDOUT, start_new_session=True,
+                                 env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    try:
+        rosproc.wait_until(lambda: "spinning" in log.read_text(), 30.0,
+                           message="the child spinning")
+        b = bringup.Bringup([], stop_timeout=0.5)
+        b.procs = [(nodes.NodeSpec("hangs", "hangs", "hangs"), child)]
+        b.stop_all()
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == -signal.SIGKILL
+    text = log.read_text()
+    assert re.search(r'Current thread .*\n  File .*line \d+ in spin', text), text
 
 
 def test_a_dying_child_stops_bringup(tmp_path):
