@@ -42,6 +42,7 @@ NAMES = m.joint_names(SNAKE)
 IDS = list(range(1, 8))
 START = 60.0  # s for a process to come up on a loaded 2-core machine
 WAIT = 20.0  # s for something the driver does within a few cycles
+QUERY_AGAIN = 2.0  # s without a reply to a query before it is asked again
 FAULT = 10.0  # s: generous deadline for a fault to show on /diagnostics
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
@@ -118,6 +119,21 @@ class System:
     def call(self, client, request, timeout=WAIT):
         self.spin_until(lambda: client.service_is_ready(), START, f"service {client.srv_name}")
         future = client.call_async(request)
+        if isinstance(request, GetState.Request):  # a query: asked again while unanswered
+            # service_is_ready says the server has our request reader, not that it has
+            # our reply reader; a server that has not discovered it within 100 ms drops the
+            # reply ("failed to send response (timeout)", ros2/ros2#1253): seen once on a
+            # loaded machine, right after the driver's start
+            def answered():
+                nonlocal future, asked
+                if not future.done() and time.monotonic() > asked + QUERY_AGAIN:
+                    client.remove_pending_request(future)
+                    future, asked = client.call_async(request), time.monotonic()
+                return future.done()
+
+            asked = time.monotonic()
+            self.spin_until(answered, timeout, f"reply of {client.srv_name}")
+            return future.result()
         self.spin_until(future.done, timeout, f"reply of {client.srv_name}")
         return future.result()
 

@@ -413,19 +413,24 @@ def test_status_return_level_and_return_delay(bus, client):
     assert result == COMM_SUCCESS
     # return delay 250 (500 us) against 0: never faster than the delay, and the fastest
     # round trip of 15 is faster without it (by 0.25 ms, not the 0.5, once, beside two
-    # fresh-clone test runs: the prompt one's fastest is not the wire's)
-    def fastest_rtt(dxl_id):
-        times = []
-        for _ in range(15):
-            t0 = time.perf_counter()
-            data, result, _ = pk.readTxRx(port, dxl_id, ct.ADDR_PRESENT_POSITION, 2)
-            if result == COMM_SUCCESS and len(data) == 2:  # not a late reply taken for
-                times.append(time.perf_counter() - t0)  # this one (the SDK's hazard)
-        assert len(times) >= 10, f"{15 - len(times)} of 15 reads of ID {dxl_id} failed"
-        return min(times)
+    # fresh-clone test runs: the prompt one's fastest is not the wire's). The reads
+    # alternate, and this process (the emulator's threads and the client) runs at
+    # SCHED_FIFO where the user may, as the bus bench runs them: beside two busy
+    # processes and the suite's real-time nodes the fastest of each took 3.9 ms once
+    from requbis_ros.bench import instrument_priority
 
     pk.write1ByteTxRx(port, 4, ct.ADDR_RETURN_DELAY_TIME, 250)
-    delayed, prompt = fastest_rtt(4), fastest_rtt(5)
+    times = {4: [], 5: []}
+    with instrument_priority(55):
+        for _ in range(15):
+            for dxl_id, got in times.items():
+                t0 = time.perf_counter()
+                data, result, _ = pk.readTxRx(port, dxl_id, ct.ADDR_PRESENT_POSITION, 2)
+                if result == COMM_SUCCESS and len(data) == 2:  # not a late reply taken for
+                    got.append(time.perf_counter() - t0)  # this one (the SDK's hazard)
+    for dxl_id, got in times.items():
+        assert len(got) >= 10, f"{15 - len(got)} of 15 reads of ID {dxl_id} failed"
+    delayed, prompt = min(times[4]), min(times[5])
     assert delayed >= 0.0005 and prompt < delayed, (delayed, prompt)
 
 
