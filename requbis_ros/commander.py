@@ -46,6 +46,7 @@ from typing import Any, Callable
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, Twist
 from nav_msgs.msg import Odometry
 from rclpy.exceptions import InvalidTopicNameException
@@ -72,6 +73,7 @@ MODE_GONE = 5.0  # wall s without /mode_state (published every second) in set_mo
 WALL_PER_SIM = 20.0  # wall s a sim s may take at most by default (a real-time factor 0.05)
 STALL = 60.0  # wall s without /clock moving before a wait on sim time gives up
 CALL_TIMEOUT = 30.0  # wall s for a service to be there and to answer
+DIAG_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)  # every node's
 # every /mode_state message in order (a transition's start is seen, however short it is)
 MODE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -252,6 +254,7 @@ class Commander:
         self.executor.add_node(self.node)
         self._manual = ManualCallbackGroup()
         self._topics: dict[str, LatestMessage] = {}
+        self._heard: dict[str, int] = {}  # snake: level of the mode manager's status of it
         self._clients: dict[str, Any] = {}
         self._publishers: dict[str, Any] = {}
         self._mode_busy = False  # a /mode_state with a transition came since it was reset
@@ -291,7 +294,7 @@ class Commander:
     def wait_ready(self, timeout: float = 90.0, *, sim: bool = True, gait: bool = True,
                    modes: bool = True) -> None:
         """Until the suite answers: ``sim``: /clock and both snakes' ground truth; ``gait``:
-        /set_gait; ``modes``: /set_mode and a /mode_state."""
+        /set_gait; ``modes``: /set_mode, a /mode_state and :meth:`drivers_heard`."""
         needs: list[tuple[str, Callable[[], Any]]] = []
         if sim:
             needs.append(("/clock", self.sim_time))
@@ -301,6 +304,7 @@ class Commander:
         if modes:
             needs.append(("/set_mode", self._client(SetMode, "/set_mode").service_is_ready))
             needs.append(("/mode_state", self.mode_state))
+            needs.append(("the mode manager hearing every driver", self.drivers_heard))
         self.spin_until(lambda: all(ready() for _, ready in needs), timeout,
                         "the suite (" + ", ".join(
                             what for what, _ in needs) + f") on ROS domain {self.domain}")
@@ -450,6 +454,21 @@ class Commander:
         self._mode_heard = time.monotonic()
         if busy(msg):
             self._mode_busy = True
+
+    def drivers_heard(self) -> bool:
+        """Whether the mode manager's newest /diagnostics say it hears every snake's driver
+        (it refuses a transition of a snake it has no joint states from)."""
+        if "/diagnostics" not in self._topics:
+            self._topics["/diagnostics"] = LatestMessage(self._subscribe(
+                DiagnosticArray, "/diagnostics", self._on_diagnostics, DIAG_QOS))
+        self._topics["/diagnostics"].take()
+        return all(self._heard.get(s) == 0 for s in SNAKES)
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:  # each message, in order
+        for st in msg.status:
+            who, _, snake = st.name.partition(": ")
+            if who == "mode_manager" and snake in SNAKES:
+                self._heard[snake] = st.level[0]
 
     def mode_state(self) -> ModeState | None:
         """The newest /mode_state (subscribed from the first call)."""

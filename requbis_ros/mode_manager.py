@@ -35,7 +35,11 @@ clock and stops with the sim; the watchdog and ``/mode_state``'s 1 s timer do no
 ``/mode_state`` (requbis_msgs/msg/ModeState, transient local: a late ``ros2 topic echo``
 gets the present state) on every change and every second. ``/<snake>/stability``
 (requbis_msgs/msg/Stability) at ``stability_rate``: the model's CoM, support polygon and
-margin for the stance the joint angles rest in.
+margin for the stance the joint angles rest in. ``/diagnostics`` every second: per snake
+(``mode_manager: <snake>``) its mode and whether this node hears its driver (OK; WARN
+before its first joint states, a transition asked then is refused; ERROR when they
+stopped): a client knows the suite can switch modes when every snake's is OK
+(:meth:`requbis_ros.commander.Commander.wait_ready`).
 
 Parameters: the ``mode_manager`` table of :data:`requbis_ros.node_glue.PARAMETERS` (type, default,
 range and description of each; docs/parameters.md prints it): ``snakes``,
@@ -55,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 from builtin_interfaces.msg import Duration
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point32, PoseStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -80,7 +84,7 @@ from requbis_ros.node_glue import LATCHED, LATEST, ConfigError, TableNode, confi
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
 NODE_NAME = "mode_manager"
-DIAG_ERROR = 2
+DIAG_OK, DIAG_WARN, DIAG_ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 STANCE_GAP = 0.005  # m a stance foot may be off the floor by the model (servo sag)
 FALL_PERIOD = 0.2  # s (wall) between two fall checks of a snake: the model costs ~6 ms
 # the stance a snake rests in, per mode: where a sequence starts, what stability evaluates
@@ -216,6 +220,9 @@ class ModeManager(TableNode, Node):
         self.create_timer(0.05, self._tick)  # the transitions, on the node (sim) clock
         steady = Clock(clock_type=ClockType.STEADY_TIME)  # runs when the sim does not
         self.create_timer(1.0, self._publish_state, clock=steady)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diag_levels: list = []  # of the last /diagnostics published
+        self.create_timer(1.0, self._publish_diagnostics, clock=steady)  # and on a change
         self.create_timer(WATCHDOG_PERIOD, self._watchdog, clock=steady)
         self._stability_timer = None
         self._set_stability_rate(p["stability_rate"])
@@ -325,6 +332,7 @@ class ModeManager(TableNode, Node):
                 self.get_logger().warning(f"{v.reason}; gaits cannot be started or stopped")
             if v.peer.startswith("gait:"):  # what it last said plays no more
                 self.snakes[v.peer.split(":", 1)[1]].gait = None
+        self._publish_diagnostics(changed_only=True)  # a driver heard first, or lost
 
     def _sim_time(self) -> bool:
         return bool(self.get_parameter("use_sim_time").value)
@@ -343,6 +351,13 @@ class ModeManager(TableNode, Node):
             return res
         if not transitions:
             res.accepted, res.message = True, f"already {req.mode}"
+            return res
+        unheard = [n for t in transitions for n in t.snakes if self.snakes[n].q is None]
+        if unheard:  # before anything moves (a driver still starting, or none)
+            res.accepted = False
+            res.message = (f"refused: no joint states from {', '.join(unheard)} yet (is its "
+                           "driver running? /diagnostics says when this node hears it)")
+            self.get_logger().warning(f"{asked}: {res.message}")
             return res
         if any(st.kind == "attach" for t in transitions for st in t.steps):
             why = self._misaligned()
@@ -698,6 +713,34 @@ class ModeManager(TableNode, Node):
         msg.transition = "; ".join(r.describe() for r in self._runs)
         msg.last_result = self.state.last_result
         self._state_pub.publish(msg)
+
+    def _publish_diagnostics(self, changed_only: bool = False) -> None:
+        """Per snake its mode and how long ago its driver's joint states came (wall); with
+        ``changed_only``, only when a level changed since the last time."""
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        limit = self.p["joint_state_timeout"]
+        for name, s in self.snakes.items():
+            s.take_inputs()
+            mode = self.state.mode(name)
+            silent = None if s.q_wall is None else time.monotonic() - s.q_wall
+            if silent is None:
+                level, text = DIAG_WARN, f"{mode}; no joint states from its driver yet"
+            elif silent > limit:
+                level, text = DIAG_ERROR, f"{mode}; no joint states for {silent:.1f} s"
+            else:
+                level, text = DIAG_OK, mode
+            msg.status.append(DiagnosticStatus(
+                level=bytes([level]), name=f"{NODE_NAME}: {name}", hardware_id=name,
+                message=text, values=[
+                    KeyValue(key="mode", value=mode),
+                    KeyValue(key="joint_states_age_s",
+                             value="never" if silent is None else f"{silent:.3f}")]))
+        levels = [st.level for st in msg.status]
+        if changed_only and levels == self._diag_levels:
+            return
+        self._diag_levels = levels
+        self._diag_pub.publish(msg)
 
     def _joined(self) -> bool:
         return self.state.attached or all(m == "quadruped" for m in self.state.modes.values())

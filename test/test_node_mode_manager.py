@@ -78,6 +78,7 @@ class FakeRobot:
         self.stab = {s: ros.subscribe(f"/{s}/stability", Stability) for s in SNAKES}
         self.seen = {s: 0 for s in SNAKES}
         self.state = ros.subscribe("/mode_state", ModeState, LATCHED)
+        self.diag_in = ros.subscribe("/diagnostics", DiagnosticArray, 50)
         self.gait_pub = {s: n.create_publisher(String, f"/{s}/gait", LATCHED) for s in SNAKES}
         n.create_service(SetGait, "/set_gait", self._on_gait)
         for s in SNAKES:
@@ -181,27 +182,71 @@ class FakeRobot:
                                 f"{self.state.last.last_result if self.state.last else ''})")
         return self.state.last
 
+    def heard(self) -> dict:
+        """{snake: (level, message)} of the node's newest /diagnostics statuses."""
+        out = {}
+        for msg in self.diag_in.since(0):
+            for st in msg.status:
+                if st.name.startswith("mode_manager: "):
+                    out[st.name.split(": ", 1)[1]] = (st.level[0], st.message)
+        return out
+
     def publish_driver_error(self, snake: str, text: str, level: int = 2) -> None:
         st = DiagnosticStatus(level=bytes([level]), name=f"/{snake}/driver: servo 3",
                               message=text, hardware_id="3")
         self.diag.publish(DiagnosticArray(status=[st]))
 
 
-@pytest.fixture
-def robot(tmp_path):
+def start_robot(tmp_path, silent=()):
+    """A fake robot (``silent``: snakes whose driver never speaks) and the node on it, up:
+    its service ready, and each snake's driver heard (or not) on its /diagnostics."""
     ros = rosproc.RosClient("fake_robot")
     bot = FakeRobot(ros)
+    bot.silent |= set(silent)
     # the node asks for sim time: it must see the clock before its timers run
     bot.step()
-    proc = rosproc.start_node("mode_manager", params={"use_sim_time": True}, log_dir=tmp_path)
+    bot.proc = rosproc.start_node("mode_manager", params={"use_sim_time": True},
+                                  log_dir=tmp_path)
+    want = {s: 1 if s in silent else 0 for s in SNAKES}  # WARN: not heard yet
     try:
-        bot.run_until(lambda: bot.state.last is not None and bot.set_mode.service_is_ready(),
-                      30, "the mode manager up")
-        bot.proc = proc
+        bot.run_until(lambda: bot.state.last is not None and bot.set_mode.service_is_ready()
+                      and {s: lv for s, (lv, _) in bot.heard().items()} == want,
+                      30, f"the mode manager up, its /diagnostics {want}")
+    except BaseException:
+        bot.proc.stop()
+        ros.close()
+        raise
+    return bot
+
+
+@pytest.fixture
+def robot(tmp_path):
+    bot = start_robot(tmp_path)
+    try:
         yield bot
     finally:
-        proc.stop()
-        ros.close()
+        bot.proc.stop()
+        bot.ros.close()
+
+
+def test_a_snake_whose_driver_was_never_heard_is_refused_before_anything_moves(tmp_path):
+    bot = start_robot(tmp_path, silent=["snake_b"])
+    try:
+        assert bot.heard()["snake_b"] == (1, "snake; no joint states from its driver yet")
+        assert bot.heard()["snake_a"] == (0, "snake")
+        r = bot.request("biped", ["snake_b"])
+        assert not r.accepted and "no joint states from snake_b yet" in r.message, r.message
+        r = bot.request("quadruped")
+        assert not r.accepted and "no joint states from snake_b yet" in r.message, r.message
+        assert bot.gait_calls == [] and bot.traj["snake_b"].count == 0
+        assert bot.modes() == {"snake_a": "snake", "snake_b": "snake"}
+        bot.silent.clear()  # its driver comes up: said at once, and the same call works
+        bot.run_until(lambda: bot.heard()["snake_b"][0] == 0, 10, "snake_b heard")
+        assert bot.request("biped", ["snake_b"]).accepted
+        bot.wait_modes({"snake_b": "biped"})
+    finally:
+        bot.proc.stop()
+        bot.ros.close()
 
 
 def test_initial_state_is_latched_and_refusals_change_nothing(robot):
