@@ -2,6 +2,7 @@
 
     ros2 run requbis_ros bringup [--gui] [--real-time-factor X] [--no-lockstep] [--no-gait]
                                  [--sim-param NAME:=VALUE ...] [--driver-param NAME:=VALUE ...]
+                                 [--gait-param NAME:=VALUE ...]
     ros2 run requbis_ros bringup --real --port snake_a:=/dev/ttyUSB0 [--port snake_b:=...]
                                  [--attachment-port snake_a:=/dev/ttyACM0 ...] [--no-gait]
                                  [--driver-param latency_timer:=1.0 ...]
@@ -265,6 +266,8 @@ def main(argv=None) -> int:
                     help="another sim parameter, e.g. anisotropic_friction:=[0.1,1.0,1.0]")
     ap.add_argument("--driver-param", action="append", default=[], metavar="NAME:=VALUE",
                     help="another parameter of every driver, e.g. latency_timer:=1.0")
+    ap.add_argument("--gait-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="another gait node parameter, e.g. plan_cache_dir:=none")
     ap.add_argument("--real", action="store_true",
                     help="the real robot: dynamixel drivers for the snakes given --port, no sim, "
                          "use_sim_time false")
@@ -295,6 +298,7 @@ def main(argv=None) -> int:
                            gait=not args.no_gait,
                            sim_overrides=dict(parse_assignment(a) for a in args.sim_param),
                            driver_overrides=dict(parse_assignment(a) for a in args.driver_param),
+                           gait_overrides=dict(parse_assignment(a) for a in args.gait_param),
                            real=args.real, ports=parse_ports(args.port),
                            attachment_ports=parse_ports(args.attachment_port))
         record_dir = None

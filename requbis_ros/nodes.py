@@ -39,7 +39,8 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
                sim_overrides: dict | None = None, real: bool = False,
                ports: dict[str, str] | None = None,
                attachment_ports: dict[str, str] | None = None,
-               driver_overrides: dict | None = None) -> list[NodeSpec]:
+               driver_overrides: dict | None = None,
+               gait_overrides: dict | None = None) -> list[NodeSpec]:
     """The nodes to start; None leaves a parameter to its file.
 
     Simulation (``real`` False): sim, a driver per snake of ``snakes`` (config/driver.yaml,
@@ -54,7 +55,8 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
     everywhere. The sim-only options (``gui``, ``real_time_factor``, ``lockstep``,
     ``sim_overrides``) are refused there.
 
-    ``driver_overrides``: more driver parameters for every driver (e.g. latency_timer).
+    ``driver_overrides``: more driver parameters for every driver (e.g. latency_timer);
+    ``gait_overrides``: more gait node parameters (e.g. plan_cache_dir).
     ValueError on a bad combination.
     """
     drivers: dict = dict(driver_overrides or {})
@@ -62,6 +64,12 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
         if reserved in drivers:
             raise ValueError(f"driver parameter {reserved} is set by the bringup itself"
                              + (" (use the port options)" if "port" in reserved else ""))
+    gaits: dict = dict(gait_overrides or {})
+    for reserved in ("use_sim_time", "snakes"):
+        if reserved in gaits:
+            raise ValueError(f"gait parameter {reserved} is set by the bringup itself")
+    if gaits and not gait:
+        raise ValueError("gait parameters given, but no gait node")
     if real:
         sim_only = {"gui": gui, "real_time_factor": real_time_factor, "lockstep": lockstep,
                     "sim parameters": sim_overrides or None}
@@ -96,7 +104,7 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
                                   snake, "driver_dynamixel.yaml", params))
         if gait:
             specs.append(NodeSpec("gait", "gait", "requbis_ros.gait_node", "", "gaits.yaml",
-                                  {"use_sim_time": False, "snakes": real_snakes}))
+                                  {"use_sim_time": False, "snakes": real_snakes, **gaits}))
         if mode_manager and len(real_snakes) == len(SNAKES):
             specs.append(NodeSpec("mode_manager", "mode_manager", "requbis_ros.mode_manager",
                                   "", "mode_manager.yaml", {"use_sim_time": False}))
@@ -123,7 +131,7 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
         ))
     if gait:
         specs.append(NodeSpec("gait", "gait", "requbis_ros.gait_node", "", "gaits.yaml",
-                              {"use_sim_time": True}))
+                              {"use_sim_time": True, **gaits}))
     if mode_manager:
         specs.append(NodeSpec("mode_manager", "mode_manager", "requbis_ros.mode_manager", "",
                               "mode_manager.yaml", {"use_sim_time": True}))

@@ -101,9 +101,24 @@ def test_dry_run_commands():
 
 
 def test_bad_options():
-    for args in (["--only", "nope"], ["--real-time-factor", "-1"], ["--bogus"]):
+    for args in (["--only", "nope"], ["--real-time-factor", "-1"], ["--bogus"],
+                 ["--gait-param", "use_sim_time:=false"], ["--gait-param", "snakes:=[snake_a]"],
+                 ["--no-gait", "--gait-param", "horizon:=0.5"], ["--gait-param", "horizon"]):
         out = run_bringup("--dry-run", *args)
         assert out.returncode == 2, (args, out.stdout, out.stderr)
+
+
+def test_gait_parameters_reach_the_gait_node():
+    out = run_bringup("--dry-run", "--gait-param", "plan_cache_dir:=none",
+                      "--gait-param", "horizon:=0.5")
+    assert out.returncode == 0, out.stderr
+    (gait,) = [line for line in out.stdout.splitlines() if "gaits.yaml" in line]
+    assert "-p plan_cache_dir:=none" in gait and "-p horizon:=0.5" in gait
+    assert "plan_cache_dir" not in out.stdout.replace(gait, "")  # that node only
+    real = nodes.node_specs(real=True, ports={"snake_a": "/x"},
+                            gait_overrides={"plan_cache_dir": "/tmp/plans"})
+    assert real[-1].parameters == {"use_sim_time": False, "snakes": ["snake_a"],
+                                   "plan_cache_dir": "/tmp/plans"}
 
 
 # --- the real robot -----------------------------------------------------------------------
