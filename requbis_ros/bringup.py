@@ -44,9 +44,9 @@ import sys
 import time
 from pathlib import Path
 
+from requbis_ros.node_glue import STACKS_SIGNAL
 from requbis_ros.nodes import (
     PACKAGE,
-    STACKS_SIGNAL,
     NodeSpec,
     node_specs,
     parse_assignment,

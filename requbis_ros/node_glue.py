@@ -42,9 +42,11 @@ from requbis_ros.backends.base import ATTACHMENT_TIMEOUT
 from requbis_ros.core.echo import show
 from requbis_ros.core.model import N_LINKS
 from requbis_ros.core.urdf import SNAKES
-from requbis_ros.nodes import STACKS_SIGNAL
 
 PACKAGE = "requbis_ros"
+# every node process writes its threads' Python stacks to stderr on this signal and runs
+# on (main); bringup sends it to a child that did not stop before it kills it
+STACKS_SIGNAL = signal.SIGUSR1
 
 # -- QoS -------------------------------------------------------------------------------
 

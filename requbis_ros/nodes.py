@@ -11,15 +11,11 @@ no sim).
 from __future__ import annotations
 
 import math
-import signal
 from dataclasses import dataclass, field
 
 from requbis_ros.core.urdf import SNAKES
 
 PACKAGE = "requbis_ros"
-# every node process writes its threads' Python stacks to stderr on this signal and runs
-# on (node_glue.main); bringup sends it to a child that did not stop before it kills it
-STACKS_SIGNAL = signal.SIGUSR1
 
 
 @dataclass(frozen=True)
