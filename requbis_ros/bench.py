@@ -40,9 +40,11 @@ its own; ``bench.load_avg_1min`` records the machine's load at the end.
   (goal within 0.95..1.05). Lateral undulation with anisotropic friction [0.1, 1, 1].
 - ``busstream`` (``--bus-runs``, ``--bus-seconds``): ``bringup --real`` against two
   virtual buses (the Protocol 1.0 emulator, 1 ms FTDI latency timer) with both snakes
-  streaming linear progression: joint states per wall second of each snake;
-  ``driver.bus_loop_min_hz_per_s`` (the least second of all runs; goal >= 95),
-  ``driver.bus_loop_runs_below_95hz`` and ``driver.bus_loop_median_hz``.
+  streaming linear progression: joint states per wall second of each snake, by their
+  stamps (the driver's reading times): ``driver.bus_loop_min_hz_per_s`` (the least second
+  of all runs; goal >= 95), ``driver.bus_loop_runs_below_95hz`` and
+  ``driver.bus_loop_median_hz``; by their receipt in this (normal-priority) process:
+  ``driver.bus_loop_min_hz_per_s_received``.
 - ``bus``: ``bus.hz``, ``bus.ratio_to_wire_limit``, ... the dynamixel loop alone against
   the virtual bus (requbis_ros.bench_bus); ``bus.fifo_*`` the same under SCHED_FIFO.
 - ``legged``: the legged modes' figures in DIRECT worlds (requbis_ros.bench_legged).
@@ -343,8 +345,10 @@ def bench_gaits(cycles: float, slow_rtf: float) -> dict:
 # --- busstream: the dynamixel drivers streaming a gait against virtual buses -------------
 
 
-def bus_stream_run(seconds: float, tmp: str) -> dict[str, list[int]]:
-    """Joint states of each snake per wall second while both stream linear progression."""
+def bus_stream_run(seconds: float, tmp: str) -> tuple[dict, dict]:
+    """Joint states of each snake per wall second while both stream linear progression:
+    by their stamps (the driver's reading times: its loop's rate) and by their receipt
+    here (what a client sees, this process's own delays included)."""
     from sensor_msgs.msg import JointState
 
     from requbis_ros.bench_bus import start_virtual_bus
@@ -359,48 +363,54 @@ def bus_stream_run(seconds: float, tmp: str) -> dict[str, list[int]]:
         args = ("--real", *[a for s in SNAKES for a in ("--port", f"{s}:={links[s]}")],
                 "--driver-param", "latency_timer:=1.0")
         with Commander.start(args=args, quiet=True, name="bench_busstream") as c:
-            counts = {s: [] for s in SNAKES}
+            counts = {s: [] for s in SNAKES}  # (stamp, receipt): wall clock, s
             waiter = SubscriptionWaiter(c.context)
             for s in SNAKES:
                 waiter.add(c.node.create_subscription(
-                    JointState, f"/{s}/joint_states",
-                    lambda msg, s=s: counts[s].append(time.monotonic()), 10,
+                    JointState, f"/{s}/joint_states", lambda msg, s=s: counts[s].append(
+                        (msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
+                         time.time())), 10,
                     callback_group=ManualCallbackGroup()))
             t_ready = time.monotonic()
             while time.monotonic() - t_ready < 30 and not all(counts.values()):
                 waiter.spin_once(0.1)
             crawl(c, SNAKES)
-            t0 = time.monotonic() + 1.0  # from a second after the start
+            t0 = time.time() + 1.0  # from a second after the start (the stamps' clock)
             for s in SNAKES:
                 counts[s].clear()
-            while time.monotonic() < t0 + seconds:
+            while time.time() < t0 + seconds + 0.5:  # the last second's stamps arrive
                 c.check_alive("the joint states")
                 waiter.spin_once(0.1)
             waiter.destroy()
-            per_s = {}
+            stamped, received = {}, {}
             for s in SNAKES:
-                t = np.array(counts[s])
-                per_s[s] = [int(np.sum((t >= t0 + k) & (t < t0 + k + 1)))
-                            for k in range(int(seconds))]
-            return per_s
+                for out, t in ((stamped, np.array([x for x, _ in counts[s]])),
+                               (received, np.array([y for _, y in counts[s]]))):
+                    out[s] = [int(np.sum((t >= t0 + k) & (t < t0 + k + 1)))
+                              for k in range(int(seconds))]
+            return stamped, received
     finally:
         for bus in buses:
             stop_bus(bus)
 
 
 def bench_bus_stream(runs: int, seconds: float) -> dict:
-    lows, below, all_hz = [], 0, []
+    def spans(counts):
+        return ", ".join(f"{s} {min(v)}..{max(v)}" for s, v in counts.items())
+
+    lows, lows_received, below, all_hz = [], [], 0, []
     for run in range(runs):
         with tempfile.TemporaryDirectory(prefix="requbis-busstream-") as tmp:
-            per_s = bus_stream_run(seconds, tmp)
+            per_s, received = bus_stream_run(seconds, tmp)
         low = min(min(v) for v in per_s.values())
         lows.append(low)
+        lows_received.append(min(min(v) for v in received.values()))
         below += low < 95
         all_hz += [x for v in per_s.values() for x in v]
-        print(f"  run {run + 1}/{runs}: least second {low} Hz "
-              f"({', '.join(f'{s} {min(v)}..{max(v)}' for s, v in per_s.items())})",
-              flush=True)
+        print(f"  run {run + 1}/{runs}: least second {low} Hz by the stamps ({spans(per_s)});"
+              f" as received here {spans(received)}", flush=True)
     return {"driver.bus_loop_min_hz_per_s": float(min(lows)),
+            "driver.bus_loop_min_hz_per_s_received": float(min(lows_received)),
             "driver.bus_loop_runs_below_95hz": float(below),
             "driver.bus_loop_median_hz": float(np.median(all_hz)),
             "driver.bus_loop_runs": float(runs)}
