@@ -369,7 +369,7 @@ def bus_stream_run(seconds: float, tmp: str) -> tuple[dict, dict]:
                 waiter.add(c.node.create_subscription(
                     JointState, f"/{s}/joint_states", lambda msg, s=s: counts[s].append(
                         (msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
-                         time.time())), 10,
+                         time.time())), 500,  # 5 s of them: none lost if this waits
                     callback_group=ManualCallbackGroup()))
             t_ready = time.monotonic()
             while time.monotonic() - t_ready < 30 and not all(counts.values()):

@@ -5,7 +5,7 @@
                                  [--gait-param NAME:=VALUE ...]
     ros2 run requbis_ros bringup --real --port snake_a:=/dev/ttyUSB0 [--port snake_b:=...]
                                  [--attachment-port snake_a:=/dev/ttyACM0 ...] [--no-gait]
-                                 [--driver-param latency_timer:=1.0 ...]
+                                 [--driver-param latency_timer:=1.0 ...] [--gait-param ...]
     ros2 run requbis_ros bringup ... [--record [DIR]] [--foxglove [PORT]]
     python -m requbis_ros.bringup ...
 
@@ -194,6 +194,8 @@ class Bringup:
                 break  # too slow, or a further signal: kill now
             time.sleep(0.05)
         slow = [(spec, proc) for spec, proc in self.procs if proc.poll() is None]
+        if self.signals > max(signalled, 1):
+            slow = []  # a further signal: killed at once, no stacks asked for
         for spec, proc in slow:  # where each one hangs, in its log, before it goes
             print(f"[bringup] {spec.label} did not stop; its threads' stacks, then killing "
                   "it", file=sys.stderr, flush=True)

@@ -254,7 +254,7 @@ class Commander:
         self.executor.add_node(self.node)
         self._manual = ManualCallbackGroup()
         self._topics: dict[str, LatestMessage] = {}
-        self._heard: dict[str, int] = {}  # snake: level of the mode manager's status of it
+        self._heard: dict[str, bool] = {}  # snake: the mode manager has heard its driver
         self._clients: dict[str, Any] = {}
         self._publishers: dict[str, Any] = {}
         self._mode_busy = False  # a /mode_state with a transition came since it was reset
@@ -278,9 +278,12 @@ class Commander:
 
     @classmethod
     def join(cls, *, domain: int | None = None, timeout: float = 60.0, sim: bool = True,
+             gait: bool = True, modes: bool = True, drivers: bool = True,
              name: str = "commander") -> Commander:
-        """Join the suite running on ``domain`` (default: ``ROS_DOMAIN_ID``) once it is up."""
-        return cls(name=name, domain=domain)._ready(timeout, sim=sim)
+        """Join the suite running on ``domain`` (default: ``ROS_DOMAIN_ID``) once it is up
+        (:meth:`wait_ready`'s ``sim``, ``gait``, ``modes`` and ``drivers``)."""
+        return cls(name=name, domain=domain)._ready(timeout, sim=sim, gait=gait, modes=modes,
+                                                    drivers=drivers)
 
     def _ready(self, timeout: float, **needs) -> Commander:
         """This commander once :meth:`wait_ready`; closed if the suite does not come up."""
@@ -292,9 +295,11 @@ class Commander:
         return self
 
     def wait_ready(self, timeout: float = 90.0, *, sim: bool = True, gait: bool = True,
-                   modes: bool = True) -> None:
+                   modes: bool = True, drivers: bool = True) -> None:
         """Until the suite answers: ``sim``: /clock and both snakes' ground truth; ``gait``:
-        /set_gait; ``modes``: /set_mode, a /mode_state and :meth:`drivers_heard`."""
+        /set_gait; ``modes``: /set_mode and a /mode_state, and with ``drivers`` the mode
+        manager hearing every driver (:meth:`drivers_heard`; False for drivers that are
+        not activated yet). The timeout names what is still missing."""
         needs: list[tuple[str, Callable[[], Any]]] = []
         if sim:
             needs.append(("/clock", self.sim_time))
@@ -304,10 +309,19 @@ class Commander:
         if modes:
             needs.append(("/set_mode", self._client(SetMode, "/set_mode").service_is_ready))
             needs.append(("/mode_state", self.mode_state))
-            needs.append(("the mode manager hearing every driver", self.drivers_heard))
-        self.spin_until(lambda: all(ready() for _, ready in needs), timeout,
-                        "the suite (" + ", ".join(
-                            what for what, _ in needs) + f") on ROS domain {self.domain}")
+            if drivers:
+                needs.append(("the mode manager hearing every driver", self.drivers_heard))
+        missing = [what for what, _ in needs]
+
+        def ready() -> bool:
+            missing[:] = [what for what, up in needs if not up()]
+            return not missing
+
+        try:
+            self.spin_until(ready, timeout, f"the suite on ROS domain {self.domain}")
+        except TimeoutError:
+            raise TimeoutError(f"the suite on ROS domain {self.domain} is not up after "
+                               f"{timeout:g} s: still no {', '.join(missing)}") from None
 
     def close(self) -> None:
         """Destroy the node (and stop the suite when :meth:`start` started it)."""
@@ -456,19 +470,21 @@ class Commander:
             self._mode_busy = True
 
     def drivers_heard(self) -> bool:
-        """Whether the mode manager's newest /diagnostics say it hears every snake's driver
-        (it refuses a transition of a snake it has no joint states from)."""
+        """Whether the mode manager's newest /diagnostics say it has heard every snake's
+        driver (it refuses a transition of a snake it never heard from)."""
+        self.check_alive()
         if "/diagnostics" not in self._topics:
             self._topics["/diagnostics"] = LatestMessage(self._subscribe(
                 DiagnosticArray, "/diagnostics", self._on_diagnostics, DIAG_QOS))
         self._topics["/diagnostics"].take()
-        return all(self._heard.get(s) == 0 for s in SNAKES)
+        return all(self._heard.get(s) for s in SNAKES)
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:  # each message, in order
         for st in msg.status:
             who, _, snake = st.name.partition(": ")
             if who == "mode_manager" and snake in SNAKES:
-                self._heard[snake] = st.level[0]
+                self._heard[snake] = any(kv.key == "driver_heard" and kv.value == "yes"
+                                         for kv in st.values)
 
     def mode_state(self) -> ModeState | None:
         """The newest /mode_state (subscribed from the first call)."""

@@ -5,25 +5,25 @@
 Service ``/set_mode`` (requbis_msgs/srv/SetMode) checks a request against the mode graph
 (requbis_ros.core.modes) and answers at once: accepted, or refused with the reason (unknown
 mode or snake, not allowed from the present state, a transition already running on that
-snake, a fault to recover from first). An accepted transition then runs in the node's
-timer, step by step (stop the gait through ``/set_gait``, keyframes from config/keyframes
-published as one JointTrajectory per snake on ``/<snake>/joint_trajectory``, the rack
-through ``/<snake>/set_attachment``). Before a keyframe step it checks the sequence from the
-present pose on the model (joint limits, speed, static margin, torques); during it, it
-watches for a fall (the centre link's ground truth, in simulation, against the model's
-stance: past ``fall_tilt_deg``; requbis_ros.core.truth_checks), a driver fault (an ERROR
-on ``/diagnostics`` from the snake's driver) and a driver gone (no ``/<snake>/joint_states`` for
-``joint_state_timeout`` s, of the node clock and of the wall clock both: a slow simulation
-is not a fault); at its end it checks that the joints reached the last keyframe.
-A failure before anything moved (a refused attachment, a sequence that fails its check, a
-snake asked to rise that lies rolled onto its side: ``upright_tilt_deg``, sim ground truth)
-leaves the snakes in their mode, with the reason in ``last_result``; a failure after it
-stops the snakes' gaits, holds their present pose and reports ``fault`` with the reason,
-until a request for ``snake`` lays them down (the ``recover`` transition). Falls and driver
-faults are also watched outside transitions (falls while standing). A way down that the
-model refuses from the present pose (``biped_to_snake``, ``quadruped_to_snakes``), and the
-recovery of snakes that stand, are planned by requbis_ros.core.recovery and checked the
-same way.
+snake, a fault to recover from first, a snake it has no pose of). An accepted transition
+then runs in the node's timer, step by step (stop the gait through ``/set_gait``, keyframes
+from config/keyframes published as one JointTrajectory per snake on
+``/<snake>/joint_trajectory``, the rack through ``/<snake>/set_attachment``). Before a
+keyframe step it checks the sequence from the present pose on the model (joint limits,
+speed, static margin, torques); during it, it watches for a fall (the centre link's ground
+truth, in simulation, against the model's stance: past ``fall_tilt_deg``;
+requbis_ros.core.truth_checks), a driver fault (an ERROR on ``/diagnostics`` from the
+snake's driver) and a driver gone (no ``/<snake>/joint_states`` for ``joint_state_timeout``
+s, of the node clock and of the wall clock both: a slow simulation is not a fault); at its
+end it checks that the joints reached the last keyframe. A failure before anything moved (a
+refused attachment, a sequence that fails its check, a snake asked to rise that lies rolled
+onto its side: ``upright_tilt_deg``, sim ground truth) leaves the snakes in their mode,
+with the reason in ``last_result``; a failure after it stops the snakes' gaits, holds their
+present pose and reports ``fault`` with the reason, until a request for ``snake`` lays them
+down (the ``recover`` transition). Falls and driver faults are also watched outside
+transitions (falls while standing). A way down that the model refuses from the present pose
+(``biped_to_snake``, ``quadruped_to_snakes``), and the recovery of snakes that stand, are
+planned by requbis_ros.core.recovery and checked the same way.
 
 A watchdog on the steady clock (requbis_ros.core.peers, 4 Hz) faults the snakes when a
 peer is gone, in any deployment: the sim (``/clock`` still for ``peer_timeout``), a driver
@@ -35,10 +35,11 @@ clock and stops with the sim; the watchdog and ``/mode_state``'s 1 s timer do no
 ``/mode_state`` (requbis_msgs/msg/ModeState, transient local: a late ``ros2 topic echo``
 gets the present state) on every change and every second. ``/<snake>/stability``
 (requbis_msgs/msg/Stability) at ``stability_rate``: the model's CoM, support polygon and
-margin for the stance the joint angles rest in. ``/diagnostics`` every second: per snake
-(``mode_manager: <snake>``) its mode and whether this node hears its driver (OK; WARN
-before its first joint states, a transition asked then is refused; ERROR when they
-stopped): a client knows the suite can switch modes when every snake's is OK
+margin for the stance the joint angles rest in. ``/diagnostics`` every second and on a
+change: per snake (``mode_manager: <snake>``) its mode and ``driver_heard``: OK; WARN
+before its driver's first joint states or while they lack a joint (a transition of that
+snake is refused then, before anything moves); ERROR when the watchdog finds the driver,
+or the sim, gone. A client knows it may switch modes once every snake's driver is heard
 (:meth:`requbis_ros.commander.Commander.wait_ready`).
 
 Parameters: the ``mode_manager`` table of :data:`requbis_ros.node_glue.PARAMETERS` (type, default,
@@ -128,7 +129,10 @@ class _Snake:
     q: np.ndarray | None = None  # last joint_states, joint order
     q_time: float | None = None  # node clock (sim time in simulation) when it arrived
     q_wall: float | None = None  # and time.monotonic()
-    q_count: int = 0  # joint states taken so far
+    q_count: int = 0  # joint states with every joint taken so far
+    heard_count: int = 0  # joint states taken so far, complete or not (the driver is there)
+    heard_wall: float | None = None  # time.monotonic() of the last of those
+    missing: tuple = ()  # joints the last joint states lacked (a servo that did not answer)
     truth: np.ndarray | None = None  # centre link's world rotation (sim ground truth)
     truth_pos: np.ndarray | None = None  # and its position
     truth_time: float | None = None  # node clock
@@ -222,6 +226,7 @@ class ModeManager(TableNode, Node):
         self.create_timer(1.0, self._publish_state, clock=steady)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._diag_levels: list = []  # of the last /diagnostics published
+        self._driver_problems: dict[str, str] = {}  # snake: the watchdog's verdict on it
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)  # and on a change
         self.create_timer(WATCHDOG_PERIOD, self._watchdog, clock=steady)
         self._stability_timer = None
@@ -242,7 +247,9 @@ class ModeManager(TableNode, Node):
             for n, v in zip(msg.name, msg.position):
                 if n in index:
                     q[index[n]] = v
-            if np.isfinite(q).all():
+            s.heard_count, s.heard_wall = s.heard_count + 1, time.monotonic()
+            s.missing = tuple(s.joints[i] for i in np.nonzero(~np.isfinite(q))[0])
+            if not s.missing:
                 s.q, s.q_time, s.q_wall = q, self._now(), time.monotonic()
                 s.q_count += 1
         return cb
@@ -309,7 +316,8 @@ class ModeManager(TableNode, Node):
         now = self._now()
         for name, s in self.snakes.items():
             s.take_inputs()
-            for peer, count in ((f"driver:{name}", s.q_count), (f"gait:{name}", s.gait_count)):
+            for peer, count in ((f"driver:{name}", s.heard_count),
+                                (f"gait:{name}", s.gait_count)):
                 if s.seen.get(peer, 0) != count:
                     s.seen[peer] = count
                     self._peers.heard(peer)
@@ -322,6 +330,8 @@ class ModeManager(TableNode, Node):
             drivers_silent={n: (now - s.q_time if s.q_time is not None and self._sim_time()
                                 else None) for n, s in self.snakes.items()},
             joint_state_timeout=self.p["joint_state_timeout"])
+        self._driver_problems = {n: v.reason for v in verdicts for n in v.snakes
+                                 if v.peer in ("sim", f"driver:{n}")}
         for v in verdicts:
             hit = [n for n in v.snakes if self.state.mode(n) != mg.FAULT]
             if hit:
@@ -352,11 +362,10 @@ class ModeManager(TableNode, Node):
         if not transitions:
             res.accepted, res.message = True, f"already {req.mode}"
             return res
-        unheard = [n for t in transitions for n in t.snakes if self.snakes[n].q is None]
-        if unheard:  # before anything moves (a driver still starting, or none)
-            res.accepted = False
-            res.message = (f"refused: no joint states from {', '.join(unheard)} yet (is its "
-                           "driver running? /diagnostics says when this node hears it)")
+        unknown = [self._no_pose(self.snakes[n]) for t in transitions for n in t.snakes
+                   if self.snakes[n].q is None]
+        if unknown:  # before anything moves (a driver still starting, or none)
+            res.accepted, res.message = False, f"refused: {'; '.join(unknown)}"
             self.get_logger().warning(f"{asked}: {res.message}")
             return res
         if any(st.kind == "attach" for t in transitions for st in t.steps):
@@ -449,11 +458,20 @@ class ModeManager(TableNode, Node):
                 raise StepFailed(f"keyframes {name!r}: {e}") from None
         return self._sequences[name]
 
+    def _no_pose(self, s: _Snake) -> str:
+        """Why this node has no pose of ``s`` (its driver unheard, or a joint missing)."""
+        if s.heard_wall is None:
+            return f"no joint states from {s.name} yet (is its driver running?)"
+        if s.missing and time.monotonic() - s.heard_wall <= self.p["joint_state_timeout"]:
+            return (f"the joint states of {s.name} lack {', '.join(s.missing)} (a servo that "
+                    "does not answer?)")
+        return f"no joint states from {s.name} (is its driver running?)"
+
     def _fresh_q(self, s: _Snake) -> np.ndarray:
         limit = self.p["joint_state_timeout"]
         if s.q is None or (self._now() - s.q_time > limit
                            and time.monotonic() - s.q_wall > limit):
-            raise StepFailed(f"no joint states from {s.name} (is its driver running?)")
+            raise StepFailed(self._no_pose(s))
         return s.q.copy()
 
     def _start_keyframes(self, run: _Run, step: mg.Step) -> None:
@@ -715,27 +733,27 @@ class ModeManager(TableNode, Node):
         self._state_pub.publish(msg)
 
     def _publish_diagnostics(self, changed_only: bool = False) -> None:
-        """Per snake its mode and how long ago its driver's joint states came (wall); with
-        ``changed_only``, only when a level changed since the last time."""
+        """Per snake its mode and whether its driver is heard (the watchdog's verdict, a
+        joint missing, never heard); with ``changed_only``, only when a level changed."""
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
-        limit = self.p["joint_state_timeout"]
         for name, s in self.snakes.items():
             s.take_inputs()
             mode = self.state.mode(name)
-            silent = None if s.q_wall is None else time.monotonic() - s.q_wall
-            if silent is None:
-                level, text = DIAG_WARN, f"{mode}; no joint states from its driver yet"
-            elif silent > limit:
-                level, text = DIAG_ERROR, f"{mode}; no joint states for {silent:.1f} s"
+            problem = self._driver_problems.get(name)  # the watchdog's verdict
+            if problem:
+                level, text = DIAG_ERROR, f"{mode}; {problem}"
+            elif s.heard_wall is None or s.missing:
+                level, text = DIAG_WARN, f"{mode}; {self._no_pose(s)}"
             else:
                 level, text = DIAG_OK, mode
+            age = "never" if s.heard_wall is None else f"{time.monotonic() - s.heard_wall:.3f}"
             msg.status.append(DiagnosticStatus(
                 level=bytes([level]), name=f"{NODE_NAME}: {name}", hardware_id=name,
                 message=text, values=[
                     KeyValue(key="mode", value=mode),
-                    KeyValue(key="joint_states_age_s",
-                             value="never" if silent is None else f"{silent:.3f}")]))
+                    KeyValue(key="driver_heard", value="no" if s.heard_wall is None else "yes"),
+                    KeyValue(key="joint_states_age_s", value=age)]))
         levels = [st.level for st in msg.status]
         if changed_only and levels == self._diag_levels:
             return

@@ -658,7 +658,10 @@ def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple 
     from rclpy.logging import get_logger
     from rclpy.signals import SignalHandlerOptions
 
-    faulthandler.register(STACKS_SIGNAL, all_threads=True)  # where a node hangs, on demand
+    try:  # where a node hangs, on demand (best effort: a stderr without a file, say)
+        faulthandler.register(STACKS_SIGNAL, all_threads=True)
+    except (AttributeError, ValueError, OSError, RuntimeError):
+        pass
     try:
         rclpy.init(args=args, signal_handler_options=(
             None if stop is None else SignalHandlerOptions.NO))

@@ -194,7 +194,14 @@ def parse_assignment(text: str) -> tuple[str, object]:
     name, sep, value = str(text).partition(":=")
     if not sep or not name.strip():
         raise ValueError(f"expected NAME:=VALUE, got {text!r}")
-    return name.strip(), yaml.safe_load(value)
+    try:
+        parsed = yaml.safe_load(value)
+    except yaml.YAMLError as e:
+        raise ValueError(f"{name.strip()}: not a YAML value: {value!r} ({e})") from None
+    if parsed is None or isinstance(parsed, dict):  # no ROS parameter holds either
+        raise ValueError(f"{name.strip()}: no value a parameter can take: {value!r} (a "
+                         "string, number, bool or list)")
+    return name.strip(), parsed
 
 
 def ros_arg_value(value) -> str:

@@ -103,7 +103,9 @@ def test_dry_run_commands():
 def test_bad_options():
     for args in (["--only", "nope"], ["--real-time-factor", "-1"], ["--bogus"],
                  ["--gait-param", "use_sim_time:=false"], ["--gait-param", "snakes:=[snake_a]"],
-                 ["--no-gait", "--gait-param", "horizon:=0.5"], ["--gait-param", "horizon"]):
+                 ["--no-gait", "--gait-param", "horizon:=0.5"], ["--gait-param", "horizon"],
+                 ["--gait-param", "horizon:=[1, 2"], ["--gait-param", "plan_cache_dir:="],
+                 ["--sim-param", "friction:={a: 1}"], ["--driver-param", "rate:=~"]):
         out = run_bringup("--dry-run", *args)
         assert out.returncode == 2, (args, out.stdout, out.stderr)
 

@@ -102,6 +102,13 @@ def test_no_stack_is_a_clear_error_not_a_hang():
             alone.set_mode("biped")
         with pytest.raises(TimeoutError, match="/clock"):
             alone.wait_sim(1.0)
+        # what a join waits for, and what is still missing when it gives up
+        with pytest.raises(TimeoutError, match=r"not up after 1 s: still no /clock, "
+                           r"/snake_a/ground_truth, .*/set_mode, /mode_state, the mode "
+                           r"manager hearing every driver"):
+            alone.wait_ready(1.0)
+        with pytest.raises(TimeoutError, match=r"still no /set_gait$"):
+            alone.wait_ready(1.0, sim=False, modes=False)
     finally:
         alone.close()
 

@@ -220,7 +220,9 @@ def test_start_publishes_to_that_snake_only(node):
     # stamp a point later, the next one's interval shorter (a loaded CI run saw as many
     # 0.05 s as 0.15 s steps). Over the stream they advance a publish_period a message.
     s = np.array([stamp(m) for m in msgs])
-    begin = int(np.flatnonzero(s > s[0])[0]) - 1  # the last one stamped with the start
+    moving = np.flatnonzero(s > s[0])
+    assert moving.size, s  # the stamps advance once the plan has started
+    begin = int(moving[0]) - 1  # the last one stamped with the start
     assert len(s) - 1 - begin >= 4
     assert (s[-1] - s[begin]) / (len(s) - 1 - begin) == pytest.approx(PERIOD, abs=0.03)
     assert len(client.trajs["snake_b"]) == 0 and len(client.trajs["snake_c"]) == 0

@@ -62,6 +62,7 @@ class FakeRobot:
         self.q = {s: np.zeros(7) for s in SNAKES}
         self.play: dict = {}  # snake -> (start, times, positions, q0)
         self.silent: set = set()  # snakes whose joint states stop
+        self.partial: dict = {}  # snake -> joint index its joint states leave out
         self.gait_calls: list = []
         self.attach_calls: list = []
         self.attach_answer = (True, "attached")
@@ -135,8 +136,9 @@ class FakeRobot:
         for s in SNAKES:
             self._follow(s)
             if s not in self.silent:
-                self.js[s].publish(JointState(name=model.joint_names(s),
-                                              position=[float(v) for v in self.q[s]]))
+                keep = [i for i in range(7) if i != self.partial.get(s)]
+                self.js[s].publish(JointState(name=[model.joint_names(s)[i] for i in keep],
+                                              position=[float(self.q[s][i]) for i in keep]))
             if s in self.truth:
                 msg = PoseStamped()
                 o = msg.pose.orientation
@@ -232,7 +234,8 @@ def robot(tmp_path):
 def test_a_snake_whose_driver_was_never_heard_is_refused_before_anything_moves(tmp_path):
     bot = start_robot(tmp_path, silent=["snake_b"])
     try:
-        assert bot.heard()["snake_b"] == (1, "snake; no joint states from its driver yet")
+        assert bot.heard()["snake_b"] == (
+            1, "snake; no joint states from snake_b yet (is its driver running?)")
         assert bot.heard()["snake_a"] == (0, "snake")
         r = bot.request("biped", ["snake_b"])
         assert not r.accepted and "no joint states from snake_b yet" in r.message, r.message
@@ -240,7 +243,18 @@ def test_a_snake_whose_driver_was_never_heard_is_refused_before_anything_moves(t
         assert not r.accepted and "no joint states from snake_b yet" in r.message, r.message
         assert bot.gait_calls == [] and bot.traj["snake_b"].count == 0
         assert bot.modes() == {"snake_a": "snake", "snake_b": "snake"}
-        bot.silent.clear()  # its driver comes up: said at once, and the same call works
+        # its driver comes up with a servo that does not answer: heard, not faulted, but
+        # still no pose to stand up from
+        bot.partial["snake_b"] = 3
+        bot.silent.clear()
+        bot.run_until(lambda: "lack snake_b_joint_3" in bot.heard()["snake_b"][1], 10,
+                      "snake_b heard without joint 3")
+        r = bot.request("biped", ["snake_b"])
+        assert not r.accepted and "lack snake_b_joint_3" in r.message, r.message
+        t0 = time.monotonic()
+        bot.run_until(lambda: time.monotonic() - t0 > 2.0, 10)  # > joint_state_timeout
+        assert bot.modes()["snake_b"] == "snake" and bot.heard()["snake_b"][0] == 1
+        del bot.partial["snake_b"]  # all seven: said at once, and the same call works
         bot.run_until(lambda: bot.heard()["snake_b"][0] == 0, 10, "snake_b heard")
         assert bot.request("biped", ["snake_b"]).accepted
         bot.wait_modes({"snake_b": "biped"})
