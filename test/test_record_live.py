@@ -120,14 +120,22 @@ def test_live_view_serves_tf_joint_states_and_the_urdf(tmp_path):
             js.publish(msg)
             gt.publish(pose)
             for topic, _, data in client.pump(0.05):
+                if topic == "/tf":  # rooted at the ground truth, or (before the view had
+                    # any: the two topics come in no order) at the snake's first link
+                    tf = client.decoder("/tf")(data)
+                    topic = "/tf world" if any(t.header.frame_id == "world"
+                                               for t in tf.transforms) else "/tf"
                 seen.setdefault(topic, []).append(data)
-            return {"/tf", f"/{SNAKE}/joint_states", "/robot_description"} <= set(seen)
+            return {"/tf world", f"/{SNAKE}/joint_states", "/robot_description"} <= set(seen)
 
         ros.spin_until(received, START, "a frame transform, a joint state and the URDF", [view])
         state = client.decoder(f"/{SNAKE}/joint_states")(seen[f"/{SNAKE}/joint_states"][-1])
         assert list(state.name) == model.joint_names(SNAKE)
         assert np.allclose(state.position, q) and np.allclose(state.effort, msg.effort)
-        tf = client.decoder("/tf")(seen["/tf"][-1])
+        for data in seen.get("/tf", []):  # the frames of the joint states alone
+            assert client.decoder("/tf")(data).transforms[0].header.frame_id == \
+                f"{SNAKE}_link_0"
+        tf = client.decoder("/tf")(seen["/tf world"][-1])
         poses = {"world": np.eye(4)}
         for t in tf.transforms:
             tr, ro = t.transform.translation, t.transform.rotation
