@@ -12,5 +12,5 @@ mode_manager:
     peer_timeout: 1.5          # s (wall) without /clock or the gait node's heartbeat: gone
     service_timeout: 10.0      # s (wall) for /set_gait and /<snake>/set_attachment answers
     point_period: 0.05         # s between the points of a keyframe trajectory
-    lead_time: 0.1             # s from publishing a trajectory to its start
+    lead_time: 0.3             # s from publishing a trajectory to its start (as gait's start_lead)
     stability_rate: 2.0        # Hz of /<snake>/stability (up to 50 ms of model a snake); 0 = off

@@ -320,7 +320,8 @@ PARAMETERS: dict[str, dict[str, Param]] = {
               "answers", high=600.0, runtime=True, **_POSITIVE),
         Param("point_period", 0.05, "s between the points of a keyframe trajectory",
               high=1.0, runtime=True, **_POSITIVE),
-        Param("lead_time", 0.1, "s from publishing a trajectory to its start", low=0.0,
+        Param("lead_time", 0.3, "s (node clock) from publishing a trajectory to its start: "
+              "what a message may lag and still reach the drivers before it", low=0.0,
               high=10.0, runtime=True),
         Param("stability_rate", 2.0, "Hz of /<snake>/stability (up to 50 ms of model a "
               "snake); 0 = off", low=0.0, high=50.0, runtime=True),
