@@ -506,13 +506,15 @@ def test_fifty_callers_at_once_all_get_an_answer(robot):
     def pause():
         for _ in range(25):  # one reply taken per executor turn: many turns per step
             robot.ros.spin_once(0.0)
-        robot.tick_clock()
+        robot.step()  # the clock and the joint states (a clock alone, for the seconds a
+        # loaded machine takes to answer 50, faulted the snakes: their drivers gone)
     rosproc.wait_until(lambda: all(f.done() for f in futs), 60, message="50 answers",
                        pause=pause)
     answers = [f.result() for f in futs]
     assert "(1000000 characters)" in answers[0].message and len(answers[0].message) < 400
     assert all(not a.accepted and "unknown mode 'crab'" in a.message for a in answers[1::2])
-    assert all(a.accepted and "already snake" in a.message for a in answers[2::2])
+    assert all(a.accepted and "already snake" in a.message for a in answers[2::2]), \
+        [a.message for a in answers[2::2]]
     assert robot.modes() == {"snake_a": "snake", "snake_b": "snake"}
 
 
