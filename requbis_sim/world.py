@@ -6,6 +6,12 @@ PyBullet), and ``p.DIRECT`` clients in tests, benchmarks and the world harnesses
 (:mod:`requbis_sim.keyframe_runner`, :mod:`requbis_sim.quadruped_runner`).
 
 - ``physics_rate`` (240 Hz): the fixed physics step; sim time = steps / physics_rate.
+- :data:`SOLVER_ITERATIONS` (150) iterations of Bullet's constraint solver a step, not its
+  default 50: with 50 the solver does not converge when contacts push a moving joint, and a
+  servo below its stall torque passed its no-load speed by up to 31 % (a snake thrown about
+  by random goals; the fuzz test saw 25 % over 25 ms); with 150, 3 % at most, for about a
+  third more time a step (docs/DESIGN.md, 2026-12-21). A joint back-driven at its stall
+  torque (a fall) still goes faster than its no-load speed, as a real servo does.
 - ``spawn``: per snake, [x, y, z, yaw] of link_0's frame; default: side by side and
   parallel along +x, y = -0.15 m, +0.15 m, ... (snake_b at +y of snake_a, the side
   snake_a's rack faces), centred on x = 0, lying on the ground.
@@ -120,6 +126,9 @@ def _per_link(name: str, values, width: int) -> np.ndarray:
     return a.reshape(model.N_LINKS, width)
 
 
+SOLVER_ITERATIONS = 150  # Bullet's constraint solver per step (see the module doc)
+
+
 class World:
     """Ground plane and snakes on a PyBullet client; :meth:`load` once, then :meth:`step`.
 
@@ -165,6 +174,7 @@ class World:
         c = self.client_id
         p.setGravity(0, 0, self.gravity, physicsClientId=c)
         p.setTimeStep(1.0 / self.physics_rate, physicsClientId=c)
+        p.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS, physicsClientId=c)
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=c)
         self.plane = p.loadURDF("plane.urdf", physicsClientId=c)
         flags = 0

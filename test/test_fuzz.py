@@ -67,11 +67,14 @@ BATCH = 4  # trajectories sent before waiting for their refusals: 2 per snake in
 IN_FLIGHT = 4  # calls of one service waiting for their answers
 LO, HI = m.joint_limits()
 VMAX = m.velocity_limits()
-# The servos' speed measured over 3 control periods (25 ms): a joint pushed by the body (a
-# fall, a collision; the servo model is torque-limited) may pass its no-load speed for a
-# few ms, as a real servo back-driven does (seen: 1.08x over 25 ms, 1.12x and 1.32x over 8 ms)
+# The servos' speed measured over 3 control periods (25 ms) and as they report it: at most
+# SPEED_TOL of its no-load speed (the sim's solver leaves a few %: requbis_sim.world), except
+# where the servo is at its stall torque (|effort| >= STALL of its limit): a joint pushed by
+# the body (a fall) passes its no-load speed then, as a real servo back-driven does
 SPEED_WINDOW = 3
-SPEED_TOL = 1.25
+SPEED_TOL = 1.1
+STALL = 0.9
+EMAX = m.effort_limits()
 MODES = {"snake", "biped", "quadruped", "transition", "fault"}
 GAITS = ["linear_progression", "lateral_undulation", "sidewinding", "rolling", "biped_walk",
          "quadruped_creep", "stop", ""]
@@ -379,19 +382,27 @@ def test_ten_thousand_random_and_malformed_inputs(suite):
         servos = sim_servos[s]
         assert servos["member"] == "True" and servos["timeouts"] == "0", (s, servos)
         assert int(servos["answers"]) >= int(servos["ticks"]) - 2, (s, servos)
-        # no joint faster than its limit (over each interval between the states this test
-        # received: a busy test process may miss some, the mean speed is still bounded)
+        # no joint faster than its limit unless back-driven at its stall torque (over each
+        # window of intervals between the states this test received: a busy test process
+        # may miss some, the mean speed is still bounded; and the speed the servo reports)
         js = states[s].since(0)
         t = np.array([_stamp(x) for x in js])
         assert np.all(np.diff(t) > 0), f"{s}: joint-state stamps not increasing"
-        q = np.array([x.position for x in js if len(x.position) == 7])
-        tq = np.array([_stamp(x) for x in js if len(x.position) == 7])
+        full = [x for x in js if len(x.position) == len(x.velocity) == len(x.effort) == 7]
+        assert len(full) > 0.9 * len(js), f"{s}: {len(full)} of {len(js)} states complete"
+        q, v, e = (np.array([getattr(x, f) for x in full]) for f in ("position", "velocity",
+                                                                     "effort"))
+        tq = np.array([_stamp(x) for x in full])
+        stalled = np.abs(e) >= STALL * EMAX
         w = SPEED_WINDOW
-        speed = np.abs(q[w:] - q[:-w]) / (tq[w:] - tq[:-w])[:, None]
-        ratio = speed / VMAX
-        worst = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
-        assert ratio.max() <= SPEED_TOL, (
-            f"{s}: {names[worst[1]]} at {speed[worst]:.2f} rad/s, "
-            f"{ratio.max():.2f}x its limit {VMAX[worst[1]]:.2f} rad/s at t={tq[worst[0]]:.3f} s "
-            f"{seed_note}")
+        windows = [(f"over {w} states", np.abs(q[w:] - q[:-w]) / (tq[w:] - tq[:-w])[:, None],
+                    np.any([stalled[k:len(full) - w + k] for k in range(w + 1)], axis=0)),
+                   ("reported", np.abs(v), stalled)]
+        for how, speed, back_driven in windows:
+            ratio = np.where(back_driven, 0.0, speed / VMAX)
+            worst = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+            assert ratio.max() <= SPEED_TOL, (
+                f"{s}: {names[worst[1]]} at {speed[worst]:.2f} rad/s {how}, "
+                f"{ratio.max():.2f}x its limit {VMAX[worst[1]]:.2f} rad/s below its stall "
+                f"torque, at t={tq[worst[0]]:.3f} s {seed_note}")
     assert "command refused" not in proc.log_text()  # the sim refused no goal
