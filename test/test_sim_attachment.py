@@ -109,8 +109,10 @@ def test_attached_spawns_put_the_modules_in_the_attached_pose(make_world):
 
 @pytest.mark.parametrize("start_gap, closes", [(0.006, True), (0.0085, False)])
 def test_magnets_pull_within_range_and_not_beyond(make_world, start_gap, closes):
-    """Weightless snakes side by side: only the magnets act between them."""
+    """Weightless snakes side by side, no floor: only the magnets act between them (the
+    floor pushes snakes spawned touching it up and apart by tens of um in 0.5 s)."""
     world = make_world(spawn=attached_spawns(gap=start_gap), gravity=0.0)
+    p.removeBody(world.plane, physicsClientId=world.client_id)
     a, b = world.bodies["snake_a"], world.bodies["snake_b"]
     force = att.apply_magnets(world.client_id, a, b)
     faces = start_gap + att.FACE_GAP  # the spawn's gap is from the attached pose
