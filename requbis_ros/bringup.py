@@ -319,6 +319,11 @@ def main(argv=None) -> int:
         if unknown:
             ap.error(f"--only: unknown nodes {unknown}; nodes are {labels}")
         specs = [s for s in specs if s.label in args.only]
+        for flag, given, node in (("--sim-param", args.sim_param, "sim"),
+                                  ("--driver-param", args.driver_param, "driver"),
+                                  ("--gait-param", args.gait_param, "gait")):
+            if given and not any(s.executable == node for s in specs):
+                ap.error(f"{flag} given, but --only starts no {node} node")
     if args.dry_run:
         lib, config = installed_dirs()
         for spec in specs:

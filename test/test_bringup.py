@@ -105,7 +105,10 @@ def test_bad_options():
                  ["--gait-param", "use_sim_time:=false"], ["--gait-param", "snakes:=[snake_a]"],
                  ["--no-gait", "--gait-param", "horizon:=0.5"], ["--gait-param", "horizon"],
                  ["--gait-param", "horizon:=[1, 2"], ["--gait-param", "plan_cache_dir:="],
-                 ["--sim-param", "friction:={a: 1}"], ["--driver-param", "rate:=~"]):
+                 ["--sim-param", "friction:={a: 1}"], ["--driver-param", "rate:=~"],
+                 ["--only", "sim", "--gait-param", "horizon:=0.5"],
+                 ["--only", "gait", "--driver-param", "rate:=50"],
+                 ["--only", "gait", "--sim-param", "gui:=true"]):
         out = run_bringup("--dry-run", *args)
         assert out.returncode == 2, (args, out.stdout, out.stderr)
 
