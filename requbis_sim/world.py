@@ -6,12 +6,12 @@ PyBullet), and ``p.DIRECT`` clients in tests, benchmarks and the world harnesses
 (:mod:`requbis_sim.keyframe_runner`, :mod:`requbis_sim.quadruped_runner`).
 
 - ``physics_rate`` (240 Hz): the fixed physics step; sim time = steps / physics_rate.
-- :data:`SOLVER_ITERATIONS` (150) iterations of Bullet's constraint solver a step, not its
-  default 50: with 50 the solver does not converge when contacts push a moving joint, and a
-  servo below its stall torque passed its no-load speed by up to 31 % (a snake thrown about
-  by random goals; the fuzz test saw 25 % over 25 ms); with 150, 3 % at most, for about a
-  third more time a step (docs/DESIGN.md, 2026-12-21). A joint back-driven at its stall
-  torque (a fall) still goes faster than its no-load speed, as a real servo does.
+- :data:`SOLVER_ITERATIONS` (50, Bullet's default): iterations of its constraint solver a
+  step. With 50 the solver does not converge when contacts push a moving joint: a servo
+  below its stall torque passes its no-load speed by up to about 30 % (a known defect of the
+  servo model). 150 holds it within 3 % but changes the legged gaits' slip (the biped's
+  forward walk made a quarter of its progress), so it waits for their retuning
+  (docs/DESIGN.md, 2026-12-21).
 - ``spawn``: per snake, [x, y, z, yaw] of link_0's frame; default: side by side and
   parallel along +x, y = -0.15 m, +0.15 m, ... (snake_b at +y of snake_a, the side
   snake_a's rack faces), centred on x = 0, lying on the ground.
@@ -126,7 +126,7 @@ def _per_link(name: str, values, width: int) -> np.ndarray:
     return a.reshape(model.N_LINKS, width)
 
 
-SOLVER_ITERATIONS = 150  # Bullet's constraint solver per step (see the module doc)
+SOLVER_ITERATIONS = 50  # Bullet's constraint solver per step (see the module doc)
 
 
 class World:
