@@ -238,7 +238,7 @@ class GaitNode(TableNode, Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         limits = ", ".join(f"{g} {v:.2f}" for g, v in self._max_speed.items())
         self.get_logger().info(
-            f"ready: snakes {self._snake_names}, gaits {list(self._gaits)}; "
+            f"ready: snakes {self._snake_names}, gaits {list(self._gaits) + list(LEGGED)}; "
             f"max speed {limits}; /set_gait to start one")
 
     # --- configuration -------------------------------------------------------------------
