@@ -50,6 +50,7 @@ import re
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -96,6 +97,9 @@ STATES_QOS = QoSProfile(depth=60, reliability=ReliabilityPolicy.BEST_EFFORT)
 STOP_WORDS = ("", "stop")
 MAX_CYCLE_TIME = 3600.0  # s: a speed at which one cycle takes longer is refused
 MAX_START_AHEAD = 3600.0  # s a start time may lie ahead of the clock
+STALL = 1.0  # steady s between two runs of the stream's timer that mean the node was stalled
+MODES_WAIT = 2.0  # steady s the stream waits after a stall for /mode_state (sent at 1 Hz)
+
 # legged gaits: the mode their snakes must be in (when a mode manager publishes /mode_state)
 LEGGED = {"biped_walk": "biped", "quadruped_creep": "quadruped"}
 QUADRUPED = "quadruped"  # the joined agent's name: /quadruped/cmd_vel, /quadruped/odom
@@ -207,6 +211,8 @@ class GaitNode(TableNode, Node):
         self._read_config(self.declare_table())
         self._epoch_ns: int | None = None
         self._last_t: float | None = None
+        self._last_wall: float | None = None  # steady s of the last _on_timer
+        self._stalled_at: float | None = None  # steady s of a stall seen; None: streaming
         self._lo, self._hi = model.joint_limits()
 
         self._snakes: dict[str, _Snake] = {}
@@ -398,7 +404,28 @@ class GaitNode(TableNode, Node):
 
     def _on_mode_state(self, msg: ModeState) -> None:
         self._modes = dict(zip(msg.snakes, msg.modes))
+        self._stalled_at = None
+        for name, mode in self._modes.items():
+            snake = self._snakes.get(name)
+            if mode == "fault" and snake is not None and snake.driven_by is None and (
+                    snake.motion is not None or snake.legged is not None
+                    or snake.pending is not None):
+                self._drop(snake)
         self._drive_mode_changed()
+
+    def _drop(self, snake: _Snake) -> None:
+        """A snake in fault: its gait (and a joined partner's) stops and nothing more is
+        sent; the mode manager holds its pose (a hold of this node's plan could be far from
+        it: a gait node that was stopped for a while plays on from where its plan is)."""
+        mates = [s for s in self._snakes.values()
+                 if snake.legged is not None and s.legged is snake.legged] or [snake]
+        for s in mates:
+            gait = s.pending[0] if s.pending is not None else s.gait
+            s.motion = s.legged = s.pending = None
+            s.gait = "stop"
+            s.gait_pub.publish(String(data="stop"))
+            self.get_logger().warning(f"{s.name} is in fault (/mode_state): {gait} stopped, "
+                                      "nothing more sent to it")
 
     def _mode_refusal(self, snake: str, gait: str) -> str | None:
         """Why ``gait`` may not start on ``snake`` in the mode the mode manager reports."""
@@ -551,6 +578,20 @@ class GaitNode(TableNode, Node):
                       f"{g.period() / speed:.1f} s)")
 
     def _on_timer(self) -> None:
+        wall = time.monotonic()
+        gap = wall - (self._last_wall or wall)
+        self._last_wall = wall
+        if gap > STALL and self._modes is not None:  # (SIGSTOP, a frozen machine): a snake
+            # may have faulted meanwhile; stream on only with the mode manager's news
+            self._stalled_at = wall
+            self.get_logger().warning(f"this node did not run for {gap:.1f} s: streaming "
+                                      "again after the next /mode_state")
+        if self._stalled_at is not None:
+            if wall - self._stalled_at < MODES_WAIT:
+                return
+            self._stalled_at = None
+            self.get_logger().warning(f"no /mode_state for {MODES_WAIT:g} s after a stall: "
+                                      "streaming on")
         now = self._now()
         if now is None:
             return

@@ -6,6 +6,8 @@ to check that a start waits for the pose.
 """
 
 import math
+import os
+import signal
 import time
 from pathlib import Path
 
@@ -16,6 +18,7 @@ import yaml
 rclpy = pytest.importorskip("rclpy")
 import rosproc  # noqa: E402  (test/rosproc.py)
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from requbis_msgs.msg import ModeState  # noqa: E402
 from requbis_msgs.srv import SetGait  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
@@ -423,3 +426,65 @@ def test_heartbeat_and_parameters_read_at_start(node):
                         ("snakes", ["snake_a"])):
         (r,) = rosproc.set_parameters(client.ros, "gait", {name: value})
         assert not r.successful and f"{name} is read at start" in r.reason, r.reason
+
+
+def test_a_snake_in_fault_is_sent_nothing_more(node):
+    """A snake the mode manager reports in fault: its gait stops and nothing more is sent
+    to it (the mode manager holds its pose; a gait node stalled through the fault played
+    on from where its plan was, a review found); the other snakes' gaits go on."""
+    client, _ = node
+    for s in ("snake_a", "snake_b"):
+        res = client.call(s, "linear_progression", 1.0)
+        assert res.success, res.message
+    n = {s: len(client.trajs[s]) for s in SNAKES}
+    client.spin_until(lambda: all(len(client.trajs[s]) > n[s] + 2 for s in ("snake_a", "snake_b")),
+                      10.0, "both streaming")
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub = client.node.create_publisher(ModeState, "/mode_state", latched)
+    try:
+        pub.publish(ModeState(snakes=list(SNAKES), modes=["fault", "snake", "snake"]))
+        client.spin_until(lambda: client.gait["snake_a"] == "stop", 5.0, "snake_a /gait = stop")
+        client.spin_for(2 * PERIOD)  # one sent before the stop may still be on its way
+        count_a, count_b = len(client.trajs["snake_a"]), len(client.trajs["snake_b"])
+        client.spin_for(6 * PERIOD)
+        assert len(client.trajs["snake_a"]) == count_a  # nothing, not even a hold
+        assert len(client.trajs["snake_b"]) > count_b and client.gait["snake_b"] != "stop"
+        res = client.call("snake_a", "linear_progression", 1.0)
+        assert not res.success and "fault" in res.message, res.message
+    finally:
+        pub.publish(ModeState(snakes=list(SNAKES), modes=["snake"] * len(SNAKES)))
+        client.call("snake_b", "stop")
+        client.node.destroy_publisher(pub)
+
+
+def test_after_a_stall_the_stream_waits_for_the_modes(node):
+    """The gait node stopped (SIGSTOP) for longer than STALL while its snake faulted: once
+    it runs again it streams nothing before it has read /mode_state, so the snake is sent
+    nothing (its timer would run before the subscription, and play on from its plan)."""
+    client, proc = node
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub = client.node.create_publisher(ModeState, "/mode_state", latched)
+    try:
+        pub.publish(ModeState(snakes=list(SNAKES), modes=["snake"] * len(SNAKES)))
+        res = client.call("snake_a", "linear_progression", 1.0)
+        assert res.success, res.message
+        n = len(client.trajs["snake_a"])
+        client.spin_until(lambda: len(client.trajs["snake_a"]) > n + 2
+                          and client.gait["snake_a"] == "linear_progression", 10.0, "streaming")
+        os.kill(proc.pid, signal.SIGSTOP)
+        try:
+            pub.publish(ModeState(snakes=list(SNAKES), modes=["fault", "snake", "snake"]))
+            client.spin_for(1.5)  # > STALL; what was sent before the stop comes in
+            count = len(client.trajs["snake_a"])
+        finally:
+            os.kill(proc.pid, signal.SIGCONT)
+        client.spin_until(lambda: client.gait["snake_a"] == "stop", 10.0, "snake_a /gait = stop")
+        client.spin_for(4 * PERIOD)
+        assert len(client.trajs["snake_a"]) == count, "streamed after the stall"
+        client.spin_until(lambda: "streaming again after the next /mode_state"
+                          in proc.log_text(), 5.0, "the stall in the log")
+    finally:
+        pub.publish(ModeState(snakes=list(SNAKES), modes=["snake"] * len(SNAKES)))
+        client.node.destroy_publisher(pub)
