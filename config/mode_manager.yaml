@@ -9,7 +9,7 @@ mode_manager:
     fall_tilt_deg: 45.0        # body off the model's stance (sim ground truth): a fall
     upright_tilt_deg: 30.0     # a snake rolled more onto its side is refused to rise (sim)
     joint_state_timeout: 1.0   # s (of node and wall clock both) without joint states: driver gone
-    peer_timeout: 1.5          # s (wall) without /clock or the gait node's heartbeat: gone
+    peer_timeout: 1.5          # s (wall) without /clock or the gait node's heartbeat: gone (at least two heartbeats)
     service_timeout: 10.0      # s (wall) for /set_gait and /<snake>/set_attachment answers
     point_period: 0.05         # s between the points of a keyframe trajectory
     lead_time: 0.3             # s from publishing a trajectory to its start (as gait's start_lead)

@@ -41,6 +41,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from requbis_ros.backends.base import ATTACHMENT_TIMEOUT
 from requbis_ros.core.echo import show
 from requbis_ros.core.model import N_LINKS
+from requbis_ros.core.peers import HEARTBEAT
 from requbis_ros.core.urdf import SNAKES
 
 PACKAGE = "requbis_ros"
@@ -82,8 +83,8 @@ def as_number(name: str, value):
     """A float parameter (or list of floats) given as int or float; ValueError otherwise."""
     try:
         if isinstance(value, (list, tuple)) or hasattr(value, "tolist"):
-            return [float(v) for v in value]
-        if isinstance(value, bool):
+            return [as_number(name, v) for v in value]
+        if isinstance(value, (bool, str)):  # (float() would take "90")
             raise TypeError
         return float(value)
     except (TypeError, ValueError):
@@ -309,13 +310,13 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("tracking_tolerance_deg", 10.0, "joint error at the end of a sequence that is "
               "a failure", high=180.0, runtime=True, **_POSITIVE),
         Param("fall_tilt_deg", 45.0, "body off the model's stance (sim ground truth): a "
-              "fall", high=180.0, runtime=True, **_POSITIVE),
+              "fall", high=90.0, runtime=True, **_POSITIVE),
         Param("upright_tilt_deg", 30.0, "a snake rolled more onto its side is refused to "
-              "rise (sim)", high=180.0, runtime=True, **_POSITIVE),
+              "rise (sim)", high=90.0, runtime=True, **_POSITIVE),
         Param("joint_state_timeout", 1.0, "s (of node and wall clock both) without joint "
               "states: driver gone", high=60.0, runtime=True, **_POSITIVE),
         Param("peer_timeout", 1.5, "s (wall) without /clock or the gait node's heartbeat: "
-              "gone", high=60.0, runtime=True, **_POSITIVE),
+              "gone (at least two heartbeats)", low=2 * HEARTBEAT, high=60.0, runtime=True),
         Param("service_timeout", 10.0, "s (wall) for /set_gait and /<snake>/set_attachment "
               "answers", high=600.0, runtime=True, **_POSITIVE),
         Param("point_period", 0.05, "s between the points of a keyframe trajectory",

@@ -123,6 +123,13 @@ def test_checks_and_their_reasons():
         mm["fall_tilt_deg"].check(math.inf)
     with pytest.raises(ValueError, match="must be a number"):
         mm["settle_time"].check("long")
+    for number_as_text in ("90", ["0.1", 1.0]):  # a string parameter is not a number
+        with pytest.raises(ValueError, match="must be a number"):
+            PARAMETERS["sim"]["lateral_friction"].check(number_as_text)
+    with pytest.raises(ValueError, match=r"peer_timeout must be >= 1 and <= 60"):
+        mm["peer_timeout"].check(1e-9)  # below two heartbeats: every peer looks gone
+    with pytest.raises(ValueError, match=r"upright_tilt_deg must be > 0 and <= 90"):
+        mm["upright_tilt_deg"].check(180)  # no snake would be refused to rise
     with pytest.raises(ValueError, match=r"settle_time must be a number, got \[1.0, 2.0\]"):
         mm["settle_time"].check([1, 2])
     assert PARAMETERS["sim"]["lateral_friction"].check(0.7) == 0.7  # one for all links
