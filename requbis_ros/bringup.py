@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import math
 import os
 import shlex
 import signal
@@ -291,6 +292,8 @@ def main(argv=None) -> int:
     args, ros_args = ap.parse_known_args(argv)
     if ros_args and ros_args != ["--ros-args"]:  # `ros2 run` may append --ros-args
         ap.error(f"unrecognised arguments: {' '.join(ros_args)}")
+    if not (math.isfinite(args.stop_timeout) and args.stop_timeout > 0):
+        ap.error(f"--stop-timeout must be a number of seconds > 0, got {args.stop_timeout}")
     try:
         if not args.real and (args.port or args.attachment_port):
             raise ValueError("--port and --attachment-port need --real")

@@ -108,7 +108,8 @@ def test_bad_options():
                  ["--sim-param", "friction:={a: 1}"], ["--driver-param", "rate:=~"],
                  ["--only", "sim", "--gait-param", "horizon:=0.5"],
                  ["--only", "gait", "--driver-param", "rate:=50"],
-                 ["--only", "gait", "--sim-param", "gui:=true"]):
+                 ["--only", "gait", "--sim-param", "gui:=true"],
+                 ["--stop-timeout", "0"], ["--stop-timeout", "nan"], ["--stop-timeout", "-5"]):
         out = run_bringup("--dry-run", *args)
         assert out.returncode == 2, (args, out.stdout, out.stderr)
 
