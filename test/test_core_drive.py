@@ -217,6 +217,12 @@ def test_saturation_is_reported_never_silent(drive):
     assert lims["angular.z"].applied == pytest.approx(plan.expected.wz)
     assert plan.expected.wz == pytest.approx(0.2 * 1.2 / 2.4, rel=1e-3)
     assert "full steering range" in lims["angular.z"].reason
+    # however far past the reach (a review's 1e300 gave the slowest speed: rounding)
+    for vx in (0.2, 1e6, 1e16, 1e300, -1e300):
+        plan = drive.plan(dv.Twist(vx, 0.0, 0.0))
+        assert plan.speed == pytest.approx(2.0), vx
+        (lim,) = plan.limits
+        assert lim.requested == vx and abs(lim.applied) == pytest.approx(0.1 * 2 / 2.4), vx
 
 
 def test_turn_in_place_refused_and_stop(drive):

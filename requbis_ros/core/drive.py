@@ -499,6 +499,8 @@ class SnakeDrive:
         with np.errstate(divide="ignore", invalid="ignore"):
             curv = vel[..., 2] / vel[..., k]
         want = wz / v
+        # saturated before the speed is chosen (|along - 1e300| is 1e300 at every speed)
+        v_req, v = v, math.copysign(min(abs(v), 2.0 * self.reach(name, sign)), v)
         ju = np.argmin(np.abs(curv - want), axis=1)
         rows = np.arange(len(s))
         # 2. the speed whose velocity along the axis is v
@@ -511,8 +513,8 @@ class SnakeDrive:
         exp = Twist(float(got[0]), float(got[1]), float(got[2]))
         # what differs from the request, and why
         top = float(np.max(np.abs(along)))
-        if abs(exp.value(axis) - v) > max(0.02 * abs(v), 2e-4):
-            limits.append(Limit(axis, v, exp.value(axis), (
+        if abs(exp.value(axis) - v_req) > max(0.02 * abs(v_req), 2e-4):
+            limits.append(Limit(axis, v_req, exp.value(axis), (
                 f"beyond the {name}'s reach: at most {top:.4f} m/s at this turn rate "
                 f"(speed factor {s[i]:.2f}, the servos' speed or the calibration's top)")))
         if abs(exp.wz - wz) > max(0.05 * abs(wz), 0.005):
