@@ -453,3 +453,28 @@ def test_a_stream_plays_the_same_setpoints_whichever_message_plays_them():
             if two.active is not None and t >= arrival and two.active.start < arrival:
                 two.set(message(4_400_000_000, t))
             assert np.array_equal(one.sample(t), two.sample(t)), (arrival, t)
+
+
+def test_points_and_segments_faster_than_the_joints_are_refused():
+    """Speeds are judged by set() (the parse knows no limits), within SPEED_TOLERANCE."""
+    vmax = m.velocity_limits()
+    f = follower()
+    # the review's whip: one pose, velocities 8x the servos' speed
+    whip = parse(j(*range(N)), [0.5, 1.0], [[0.0] * N] * 2, [[50.0] * N] * 2, start=1.0)
+    with pytest.raises(TrajectoryError, match=r"a point's velocity \(point 0\) needs 50 rad/s"):
+        f.set(whip)
+    # a Hermite whose point velocities are within the limits but whose peak is not
+    v = float(vmax[2])
+    hump = parse(j(2), [0.5, 0.6], [[0.0], [1.0]], [[v], [v]], start=1.0)
+    with pytest.raises(TrajectoryError, match=r"between two points \(point 0 to 1\) .* on "
+                                             r"snake_a_joint_2"):
+        f.set(hump)
+    # linear: the mean speed of a segment
+    quick = parse(j(3), [0.5, 0.55], [[0.0], [0.4]], start=1.0)  # 8 rad/s
+    with pytest.raises(TrajectoryError, match=r"needs 8 rad/s on snake_a_joint_3"):
+        f.set(quick)
+    assert f.active is None and f.sample(2.0).tolist() == [0.0] * N  # nothing changed
+    # at the limit (and within the tolerance) it is taken
+    at_limit = parse(j(3), [0.5, 0.6], [[0.0], [0.1 * float(vmax[3]) * 1.04]], start=1.0)
+    f.set(at_limit)
+    assert f.sample(1.6)[3] == pytest.approx(0.1 * float(vmax[3]) * 1.04)

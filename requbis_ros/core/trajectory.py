@@ -38,6 +38,14 @@ joint_trajectory_controller does, with two differences named below):
   held then into its first point, refused when that move needs more than the velocity
   limits in the time left.
 
+Speeds (unlike JTC, which leaves them to the hardware): a trajectory with a point velocity,
+or a segment between two of its points (linear: its mean speed; Hermite: its exact peak),
+faster than a joint's velocity limit by more than :data:`SPEED_TOLERANCE` is refused by
+:meth:`TrajectoryFollower.set` (a Hermite through one pose with velocities of 50 rad/s
+whipped the joints at the servos' full speed until it left the joint limits). The move
+from the setpoint into the first point of a trajectory that is not late is not judged: it
+is where a hold of the measured pose starts (the servo's speed caps that move).
+
 Sizes are checked first and in linear time (more joint names than the driver has, more
 than ``max_points`` points, rows of the wrong length), and a refusal never echoes
 unbounded input (:mod:`requbis_ros.core.echo`).
@@ -57,6 +65,7 @@ from .gait_motion import hermite_peak_velocity
 MAX_AHEAD = 10.0  # s a stamp may lie ahead of the driver's clock
 MAX_POINTS = 10_000  # points in one trajectory (100 s at 100 Hz)
 CATCH_UP = 0.05  # s a late trajectory may take to join its own curve, at the velocity limits
+SPEED_TOLERANCE = 0.05  # a point or segment may exceed a joint's velocity limit by this share
 MAX_NS_STAMP = 9.0e9  # s: a stamp this large is summed in seconds (int64 nanoseconds end)
 CLOCKS_APART = 1.0e6  # s: a stamp this far from the clock is of another clock (sim vs wall)
 
@@ -269,12 +278,37 @@ class TrajectoryFollower:
 
     def set(self, traj: Trajectory) -> None:
         """Queue ``traj``; it takes over at its start time (see :meth:`sample`). Raises
-        TrajectoryError, changing nothing, for a trajectory that started before the clock
-        (``traj.late``) whose move from the setpoint held at its start into its first
-        point would exceed the velocity limits."""
-        if traj.late > 0.0 and self._vmax is not None:
-            self._check_catch_up(traj)
+        TrajectoryError, changing nothing, for a trajectory faster than the velocity limits
+        (see the module doc: Speeds), or one that started before the clock (``traj.late``)
+        whose move from the setpoint held at its start into its first point would exceed
+        them."""
+        if self._vmax is not None:
+            self._check_speeds(traj)
+            if traj.late > 0.0:
+                self._check_catch_up(traj)
         self._queue = [t for t in self._queue if t.start < traj.start] + [traj]
+
+    def _check_speeds(self, traj: Trajectory) -> None:
+        vmax = self._vmax[list(traj.joints)]
+        p, v = traj.positions, traj.velocities
+        dt = np.diff(traj.points_at)[:, None]
+        checks = []
+        if v is not None:
+            checks.append(("a point's velocity", np.abs(v), 0))
+        if len(p) > 1:
+            seg = (np.abs(np.diff(p, axis=0)) / dt if v is None else
+                   hermite_peak_velocity(p[:-1], v[:-1], p[1:], v[1:], dt))
+            checks.append(("the move between two points", seg, 1))
+        for what, speed, nxt in checks:
+            ratio = speed / vmax
+            if ratio.max() > 1.0 + SPEED_TOLERANCE:
+                i, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
+                joint = traj.joints[j]
+                name = self._names[joint] if self._names else f"joint {joint}"
+                at = f"point {i}" + (f" to {i + 1}" if nxt else "")
+                raise TrajectoryError(
+                    f"{what} ({at}) needs {speed[i, j]:.3g} rad/s on {name}, more than its "
+                    f"limit {vmax[j]:.3g} rad/s")
 
     def _check_catch_up(self, traj: Trajectory) -> None:
         hold, active, seed = self._hold, self._active, self._seed
