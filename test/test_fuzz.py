@@ -109,9 +109,6 @@ class Generator:
         lo, hi = LO[idx], HI[idx]
         return lo + (hi - lo) * self.rng.random((n, len(idx)))
 
-    def _times(self, n: int) -> np.ndarray:
-        return np.cumsum(self.rng.uniform(0.05, 1.0, n))
-
     def trajectory(self, snake: str, now: float) -> tuple[JointTrajectory, bool]:
         """(message, malformed)."""
         rng = self.rng
@@ -120,15 +117,19 @@ class Generator:
         idx = sorted(rng.choice(7, size=k, replace=False))
         jn = [names[i] for i in idx]
         n = int(rng.integers(1, 6))
-        times, pos, vel, stamp = self._times(n), self._positions(idx, n), None, 0.0
+        pos, vel, stamp = self._positions(idx, n), None, 0.0
+        # points far enough apart for the joints' speeds (half of them: a Hermite's peak
+        # lies above its mean), or the driver refuses them as too fast
+        gaps = np.max(np.abs(np.diff(pos, axis=0)) / (0.5 * VMAX[idx]), axis=1)
+        times = np.cumsum(np.maximum(rng.uniform(0.05, 1.0, n), np.concatenate([[0], gaps])))
         if rng.random() < 0.3:
             vel = rng.uniform(-1.0, 1.0, (n, k))
         kind = rng.choice(["valid", "valid_late", "nan", "inf", "past_limit", "unknown",
                            "other_snake", "duplicate", "empty_name", "short_row",
                            "long_row", "vel_row", "no_points", "no_names", "no_positions",
-                           "times", "ended", "far_future", "wall_clock", "many_names",
-                           "many_points", "huge_name"],
-                          p=[0.2, 0.05] + [0.744 / 17] * 17 + [0.002] * 3)  # the big ones rare
+                           "times", "ended", "far_future", "too_fast", "wall_clock",
+                           "many_names", "many_points", "huge_name"],
+                          p=[0.2, 0.05] + [0.744 / 18] * 18 + [0.002] * 3)  # the big ones rare
         if kind == "valid_late":  # started a little before now, ends well after; the
             stamp = max(now - 0.02, 1e-3)  # catch-up into its first point is slow enough
             times = times + 2.0
@@ -188,6 +189,17 @@ class Generator:
             stamp = now + float(rng.uniform(30.0, 1e6))  # now: this test's view, seconds behind
         elif kind == "wall_clock":
             stamp = time.time()
+        elif kind == "too_fast":  # a point's velocity, or a segment, 2-20x a joint's speed
+            j = int(rng.integers(k))
+            over = float(VMAX[idx[j]] * rng.uniform(2.0, 20.0))
+            if n == 1 or rng.random() < 0.5:
+                vel = np.zeros((n, k)) if vel is None else vel
+                vel[int(rng.integers(n)), j] = over * rng.choice([-1.0, 1.0])
+            else:
+                i = int(rng.integers(1, n))
+                pos[i, j] = pos[i - 1, j] + (0.2 if pos[i - 1, j] < 0 else -0.2)
+                times[i:] += (times[i - 1] + 0.2 / over) - times[i]  # 0.2 rad at `over`
+                vel = None  # linear: its mean speed is `over`
         elif kind == "many_names":
             jn = [names[0]] * int(rng.integers(8, 40_000))
             pos = [[0.0] * len(jn)]
