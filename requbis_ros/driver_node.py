@@ -658,7 +658,8 @@ class DriverNode(TableNode, LifecycleNode):
         return DiagStatus(level, "driver", msg, f"{self.snake}", values)
 
     def _loop_level(self) -> int:
-        return DIAG_WARN if self.active and self.stats.missed_fraction() > MISSED_WARN \
+        return DIAG_WARN if self.active and (self.stats.missed_fraction() > MISSED_WARN
+                                             or node_glue.REALTIME_DROPPED.is_set()) \
             else DIAG_OK
 
     def _loop_status(self) -> DiagStatus:
@@ -674,6 +675,11 @@ class DriverNode(TableNode, LifecycleNode):
             return DiagStatus(DIAG_WARN, "control loop",
                               f"behind: {100 * missed:.1f} % of the ticks of the last "
                               f"{LOOP_WINDOW:g} s missed ({hz:.0f} Hz)", self.snake, values)
+        if node_glue.REALTIME_DROPPED.is_set():
+            return DiagStatus(DIAG_WARN, "control loop",
+                              f"{hz:.0f} Hz, at the normal scheduler since its real-time "
+                              "guard saw a core used up (see the log): other processes can "
+                              "delay its ticks; restart the driver", self.snake, values)
         return DiagStatus(DIAG_OK, "control loop", f"{hz:.0f} Hz", self.snake, values)
 
     def _publish_diagnostics(self, only_if_changed: bool = False) -> None:

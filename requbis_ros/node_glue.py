@@ -472,6 +472,9 @@ def set_thread_priority(node, priority: int, why_not: str = "",
     return True
 
 
+REALTIME_DROPPED = threading.Event()  # set when _watch_runaway put this process back
+
+
 def _watch_runaway(log, window: float) -> None:
     """Every ``window`` s, the process's CPU time over the window; more than
     RUNAWAY_SHARE of a core is a loop that does not wait: back to the normal scheduler,
@@ -483,6 +486,7 @@ def _watch_runaway(log, window: float) -> None:
         share, last = (now - last) / window, now
         if share > RUNAWAY_SHARE:
             normal_scheduling()
+            REALTIME_DROPPED.set()
             log.error(f"this process used {share:.0%} of a core for {window:g} s at a "
                       "real-time priority (a loop that does not wait?): every thread is back "
                       "at the normal scheduler, so that the machine's other processes run")

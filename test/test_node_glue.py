@@ -379,7 +379,7 @@ def test_write_autogroup_leaves_a_process_in_no_autogroup_alone(monkeypatch):
 
 _FIFO_PROBE = """
 import json, os, sys, threading
-from requbis_ros.node_glue import set_thread_priority
+from requbis_ros.node_glue import REALTIME_DROPPED, set_thread_priority
 
 class Log:
     said = []
@@ -454,7 +454,7 @@ def test_thread_priority_refused_is_a_warning_not_an_error(monkeypatch):
 
 _RUNAWAY_PROBE = """
 import os, sys, threading, time
-from requbis_ros.node_glue import set_thread_priority
+from requbis_ros.node_glue import REALTIME_DROPPED, set_thread_priority
 
 said = []
 class Node:
@@ -477,7 +477,8 @@ else:
         t = threading.Thread(target=spin, args=(t0 + 5.0,))
         t.start()
         t.join()
-    print(os.sched_getscheduler(0) == os.SCHED_OTHER, round(time.monotonic() - t0, 1))
+    print(os.sched_getscheduler(0) == os.SCHED_OTHER and REALTIME_DROPPED.is_set(),
+          round(time.monotonic() - t0, 1))
     print(said[-1])
 """
 
