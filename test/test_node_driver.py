@@ -337,9 +337,11 @@ def test_valid_trajectory_after_malformed_ones_still_works(system):
 
 
 def test_hermite_overshoot_outside_the_limits_is_dropped(system):
-    """Valid points whose cubic leaves the limits: dropped at the bad sample, then held."""
+    """Valid points whose cubic leaves the limits: dropped at the bad sample, then held.
+    Within the speeds (faster is refused at once): a bump 0 -> 0 over 1.5 s leaving at
+    6 rad/s and coming back at -6 rad/s peaks at 1.5 x 6 / 4 = 2.25 rad, past 1.92."""
     system.home()
-    since = system.send(trajectory(NAMES[2:3], [(0.2, [0.0], [30.0]), (1.2, [0.0], [0.0])]))
+    since = system.send(trajectory(NAMES[2:3], [(0.2, [0.0], [6.0]), (1.7, [0.0], [-6.0])]))
     system.driver.wait_for_log("trajectory dropped: .*snake_a_joint_2", MOVE, since=since)
     # it goes to the last setpoint before the bad sample (about 1.8 rad) and holds it
     system.spin_until(lambda: system.q()[2] > 1.0, MOVE, "the swing up")
