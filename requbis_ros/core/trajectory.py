@@ -303,12 +303,14 @@ class TrajectoryFollower:
             ratio = speed / vmax
             if ratio.max() > 1.0 + SPEED_TOLERANCE:
                 i, j = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
-                joint = traj.joints[j]
-                name = self._names[joint] if self._names else f"joint {joint}"
                 at = f"point {i}" + (f" to {i + 1}" if nxt else "")
                 raise TrajectoryError(
-                    f"{what} ({at}) needs {speed[i, j]:.3g} rad/s on {name}, more than its "
-                    f"limit {vmax[j]:.3g} rad/s")
+                    f"{what} ({at}) needs {speed[i, j]:.3g} rad/s on "
+                    f"{self._joint_name(traj.joints[j])}, more than its limit "
+                    f"{vmax[j]:.3g} rad/s")
+
+    def _joint_name(self, joint: int) -> str:
+        return self._names[joint] if self._names else f"joint {joint}"
 
     def _check_catch_up(self, traj: Trajectory) -> None:
         hold, active, seed = self._hold, self._active, self._seed
@@ -337,8 +339,7 @@ class TrajectoryFollower:
         over = np.nonzero(need > vmax)[0]
         if over.size:
             j = int(over[np.argmax(need[over] / vmax[over])])
-            joint = traj.joints[j]
-            name = self._names[joint] if self._names else f"joint {joint}"
+            name = self._joint_name(traj.joints[j])
             gap = float(abs(traj.joined[j] - p0[j])) if traj.joined is not None else 0.0
             raise TrajectoryError(
                 f"it started {traj.late:.3f} s before the driver's clock ({traj.skipped} "
