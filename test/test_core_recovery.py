@@ -145,3 +145,24 @@ def test_the_paths_and_their_way_down_match_the_gait_node(sweep):
     assert len(p.seq.keyframes) == len(cycle.keyframes)
     assert all(np.allclose(a.q(), b.q()) for a, b in zip(p.seq.keyframes, cycle.keyframes))
     assert wd.tail.name == "biped_to_snake"
+
+
+def test_a_linear_progression_stopped_anywhere_straightens_where_it_stands(single):
+    """The crawl's arch on both ends stands by the model but lies far from every known
+    motion (a review: "28 deg from every known motion", no way down): every phase of the
+    linear progression gets a checked straightening, slow and ending lying straight."""
+    import yaml
+
+    from requbis_ros.core import drive
+    from requbis_ros.core.gaits import load_gaits
+
+    cfg = yaml.safe_load((drive.CONFIG.parent / "gaits.yaml").read_text())
+    gait = load_gaits(cfg["gait"]["ros__parameters"]["gaits"])["linear_progression"]
+    for t in np.linspace(0.0, gait.period(), 8, endpoint=False):
+        q = gait.angles(float(t))
+        plan = single.plan({ONE: q})
+        assert plan.description.startswith("straightening where it stands"), plan.description
+        (last,) = plan.sequence.keyframes
+        assert np.abs(last.q(ONE)).max() < 1e-9 and last.stance == "lying"
+        speed = np.abs(q) / last.duration
+        assert (speed <= rc.STRAIGHTEN_FRACTION * kf.m.velocity_limits() + 1e-9).all()

@@ -57,6 +57,7 @@ MIN_DURATION = 0.05  # s of a keyframe of the plan
 SAMPLE = 0.05  # s between the path poses compared with the present pose
 CANDIDATES = 6  # routes checked at most before giving up
 CENTRED = math.radians(8.0)  # a rest pose this near the tail's start is preferred
+STRAIGHTEN_FRACTION = 0.1  # of the servos' no-load speed, straightening where it stands
 
 
 class NoWayDown(ValueError):
@@ -123,12 +124,13 @@ class WayDown:
 
     def __init__(self, paths: Sequence[Path], tail: kf.KeyframeSequence,
                  check: Callable, tolerance: float = TOLERANCE,
-                 blend_fraction: float = BLEND_FRACTION):
+                 blend_fraction: float = BLEND_FRACTION, straighten: bool = False):
         if not paths:
             raise ValueError("no paths")
         self.paths = list(paths)
         self.tail = tail
         self.check = check
+        self.straighten = straighten
         self.tolerance = float(tolerance)
         self.blend_fraction = float(blend_fraction)
         self.keys = self.paths[0].keys
@@ -277,6 +279,35 @@ class WayDown:
         starts, never leaves the limits."""
         lo, hi = m.joint_limits()
         poses = {k: np.clip(np.asarray(poses[k], dtype=float), lo, hi) for k in self.keys}
+        try:
+            return self._along_known_motions(poses)
+        except NoWayDown as e:
+            if not self.straighten:
+                raise
+            why = str(e)
+        try:
+            return self._straightened(poses)
+        except kf.KeyframeCheckError as e:
+            raise NoWayDown(f"{why}; straightening where it stands: {e}") from None
+
+    def _straightened(self, poses: Mapping[str, np.ndarray]) -> Plan:
+        """Straighten where it stands (checked; raises KeyframeCheckError): every joint on
+        a straight line to 0 at STRAIGHTEN_FRACTION of the servos' speed, the margin and
+        the torques checked on its feet for as long as its feet can carry it (after that
+        its body is on the floor). The way down from poses no known motion passes near,
+        e.g. the arch of a linear progression stopped on both ends."""
+        vmax = m.velocity_limits() * STRAIGHTEN_FRACTION
+        zero = {k: np.zeros(m.N_JOINTS) for k in self.keys}
+        duration = max(0.5, max(float(np.max(np.abs(poses[k]) / vmax)) for k in self.keys))
+        stance, _ = kf.resolve_stance(poses[self.keys[0]], kf.STANDING + ("lying",))
+        seq = kf.KeyframeSequence("way_down_straighten",
+                                  (kf.Keyframe(zero, duration, "lying"),), "linear",
+                                  self.tail.snakes)
+        self.check(seq, poses, stance)
+        return Plan(seq, f"straightening where it stands ({stance}, {duration:.1f} s)",
+                    stance)
+
+    def _along_known_motions(self, poses: Mapping[str, np.ndarray]) -> Plan:
         found = [(d, p, t) for d, p, t in self.nearest(poses) if d <= self.tolerance]
         if not found:
             d, p, t = self.nearest(poses)[0]
@@ -367,7 +398,7 @@ def biped_way_down(load: Callable[[str], kf.KeyframeSequence] = kf.load_sequence
              Path("biped_to_snake", down, _first(down, one), "both_feet"),
              Path("biped_walk (entry)", entry, stance, "both_feet"),
              Path("biped_walk", cycle, {kf.DEFAULT_SNAKE: c0}, "both_feet")]
-    return WayDown(paths, down, check_single(dt))
+    return WayDown(paths, down, check_single(dt), straighten=True)
 
 
 def quadruped_way_down(load: Callable[[str], kf.KeyframeSequence] = kf.load_sequence,
