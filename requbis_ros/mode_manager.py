@@ -23,7 +23,10 @@ present pose and reports ``fault`` with the reason, until a request for ``snake`
 down (the ``recover`` transition). Falls and driver faults are also watched outside
 transitions (falls while standing). A way down that the model refuses from the present pose
 (``biped_to_snake``, ``quadruped_to_snakes``), and the recovery of snakes that stand, are
-planned by requbis_ros.core.recovery and checked the same way.
+planned by requbis_ros.core.recovery and checked the same way; a snake that faulted in
+snake mode lies, and straightens where it lies. ``initial_mode`` is compared with each
+snake's first pose: a biped that does not stand, or (sim ground truth agreeing) a snake
+that stands as a biped (a restarted node), is put in fault with the reason at once.
 
 A watchdog on the steady clock (requbis_ros.core.peers, 4 Hz) faults the snakes when a
 peer is gone, in any deployment: the sim (``/clock`` still for ``peer_timeout``), a driver
@@ -141,6 +144,7 @@ class _Snake:
     gait: str | None = None  # /<snake>/gait from the gait node (None: never heard)
     gait_count: int = 0  # /<snake>/gait messages (the gait node's heartbeat) taken so far
     gait_gone: bool = False  # the gait node's heartbeat stopped (a stop is then moot)
+    judged: bool = False  # its pose was compared with the mode this node started with
     seen: dict = field(default_factory=dict)  # peer -> count at the watchdog's last look
     inputs: list = field(default_factory=list)  # LatestMessage of joint states, ground truth
 
@@ -193,6 +197,7 @@ class ModeManager(TableNode, Node):
         self._planners: dict[bool, recovery.WayDown] = {}  # joined? -> the way-down planner
         self._planner_lock = threading.Lock()  # the two check threads build them once
         self._peers = PeerWatch(timeout=p["peer_timeout"])
+        self._started = time.monotonic()
         self._warned: set[str] = set()  # peers gone that faulted nobody, warned once
         self._state_pub = self.create_publisher(ModeState, "/mode_state", LATCHED)
         self._gait_client = self.create_client(SetGait, "/set_gait")
@@ -316,6 +321,8 @@ class ModeManager(TableNode, Node):
         now = self._now()
         for name, s in self.snakes.items():
             s.take_inputs()
+            if not s.judged:
+                self._judge_start(s)
             for peer, count in ((f"driver:{name}", s.heard_count),
                                 (f"gait:{name}", s.gait_count)):
                 if s.seen.get(peer, 0) != count:
@@ -343,6 +350,35 @@ class ModeManager(TableNode, Node):
             if v.peer.startswith("gait:"):  # what it last said plays no more
                 self.snakes[v.peer.split(":", 1)[1]].gait = None
         self._publish_diagnostics(changed_only=True)  # a driver heard first, or lost
+
+    def _judge_start(self, s: _Snake) -> None:
+        """Once, when its pose is known (and ground truth, in simulation, or peer_timeout
+        after this node started): a snake whose pose contradicts the mode this node started
+        in (``initial_mode``; a restarted node over a standing biped) is put in fault, with
+        the reason, before a gait can take it for what it is not. A biped stands on its
+        feet; a snake stands so only near the known biped motions and, since the model
+        alone takes a crawl's arch for a stance, only where ground truth agrees (the real
+        robot: initial_mode is trusted)."""
+        if s.q is None or self.state.mode(s.name) not in ("snake", "biped"):
+            return
+        truth = self._truth(s)
+        if truth is None and self._sim_time() and \
+                time.monotonic() - self._started < self.p["peer_timeout"]:
+            return  # the ground truth may still come
+        s.judged = True
+        stands = self._stands([s.name], joined=False)
+        said = f"this node started with initial_mode {self.state.mode(s.name)}"
+        if self.state.mode(s.name) == "biped" and not stands:
+            why = (f"{s.name} does not stand on its feet ({said}): set_mode snake lays it "
+                   "straight")
+        elif self.state.mode(s.name) == "snake" and stands and truth is not None and \
+                self._planner(False).nearest({kf.DEFAULT_SNAKE: s.q})[0][0] <= \
+                recovery.TOLERANCE:
+            why = (f"{s.name} stands on its feet as a biped ({said}): set_mode snake lays "
+                   "it down (or start this node with initial_mode biped)")
+        else:
+            return
+        self._fault(None, [s.name], why, known=False)
 
     def _sim_time(self) -> bool:
         return bool(self.get_parameter("use_sim_time").value)
@@ -479,7 +515,9 @@ class ModeManager(TableNode, Node):
         takes a second or two: the node keeps serving meanwhile); :meth:`_play` sends it.
         A snake asked to rise from the floor must lie upright (sim ground truth); a way
         down that the model refuses from the present pose (or a recovery of a snake that
-        stands) is planned (requbis_ros.core.recovery) and checked instead."""
+        stands) is planned (requbis_ros.core.recovery) and checked instead. A snake that
+        faulted in snake mode lies on the floor (its gaits never stand; the crawl's arch
+        on both ends stands by the model's test): it straightens where it lies."""
         seq = self._sequence(step.sequence)
         starts = {name: self._fresh_q(self.snakes[name]) for name in step.snakes}
         joined = set(seq.snakes) == set(qd.SNAKES)
@@ -491,7 +529,9 @@ class ModeManager(TableNode, Node):
         way = None
         if step.sequence in WAYS_DOWN:
             way = "fallback"
-        elif step.sequence == RECOVER and self._stands(step.snakes, joined=len(starts) == 2):
+        elif (step.sequence == RECOVER
+              and any(self.state.fault_from.get(n) != "snake" for n in step.snakes)
+              and self._stands(step.snakes, joined=len(starts) == 2)):
             way = "plan"
         run.seq, run.seq_start, run.targets = seq, None, {}
         run.check = self._checker.submit(self._check_sequence, seq, starts, stances, way)
@@ -689,8 +729,9 @@ class ModeManager(TableNode, Node):
             return
         self._fault(run, list(run.t.snakes), reason)
 
-    def _fault(self, run: _Run | None, snakes: list[str], reason: str) -> None:
-        mg.fail(self.state, run.t if run else None, snakes, reason)
+    def _fault(self, run: _Run | None, snakes: list[str], reason: str,
+               known: bool = True) -> None:
+        mg.fail(self.state, run.t if run else None, snakes, reason, known=known)
         faulted = [s for s, m in self.state.modes.items() if m == mg.FAULT]
         for other in [r for r in self._runs if set(r.t.snakes) & set(faulted)]:
             self._runs.remove(other)  # a joined partner's transition stops too

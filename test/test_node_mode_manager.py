@@ -199,12 +199,15 @@ class FakeRobot:
         self.diag.publish(DiagnosticArray(status=[st]))
 
 
-def start_robot(tmp_path, silent=()):
-    """A fake robot (``silent``: snakes whose driver never speaks) and the node on it, up:
-    its service ready, and each snake's driver heard (or not) on its /diagnostics."""
+def start_robot(tmp_path, silent=(), setup=None):
+    """A fake robot (``silent``: snakes whose driver never speaks; ``setup(bot)`` before
+    the node starts) and the node on it, up: its service ready, and each snake's driver
+    heard (or not) on its /diagnostics."""
     ros = rosproc.RosClient("fake_robot")
     bot = FakeRobot(ros)
     bot.silent |= set(silent)
+    if setup is not None:
+        setup(bot)
     # the node asks for sim time: it must see the clock before its timers run
     bot.step()
     bot.proc = rosproc.start_node("mode_manager", params={"use_sim_time": True},
@@ -552,3 +555,51 @@ def test_a_snake_on_its_side_is_refused_before_it_moves_and_parameters_at_runtim
     robot.truth.pop("snake_b")  # (the fake's ground truth does not rise with it)
     robot.wait_modes({"snake_b": "biped"}, 120)
     assert robot.proc.find_log(r"parameters set: upright_tilt_deg 85")
+
+
+# --- a hostile review of issue 10 (2026-12-21) ----------------------------------------
+
+
+def test_a_snake_faulted_mid_crawl_straightens_where_it_lies(robot):
+    """A snake faulted while crawling: the linear progression's arch on both ends (the
+    measured pose of a review's driver stopped mid-crawl), which the model's test takes for
+    a stance, was refused ("no way down ... 28 deg from every known motion"). It faulted in
+    snake mode, so it lies: the recovery straightens it."""
+    arch = np.array([-0.01, 0.84, 0.0, 0.85, 0.0, 1.17, -0.01])
+    robot.q["snake_a"] = arch.copy()
+    pose = kf.base_for_stance(arch, "both_feet")
+    robot.truth["snake_a"] = _quat(model.link_frames(arch, pose.base)[model.CENTRE_LINK][:3, :3])
+    robot.silent.add("snake_a")
+    robot.wait_modes({"snake_a": "fault"}, 20)
+    robot.silent.discard("snake_a")
+    r = robot.request("snake", ["snake_a"])
+    assert r.accepted, r.message
+    m = robot.wait_modes({"snake_a": "snake"}, 60)
+    assert "recover done" in m.last_result and np.abs(robot.q["snake_a"]).max() < 1e-6
+
+
+def test_a_restarted_node_over_a_standing_biped_reports_a_fault(tmp_path):
+    """A mode manager (re)started with initial_mode snake over a biped that stands (its
+    pose and ground truth): /mode_state said snake, and a rolling gait then rolled the
+    biped over (a review). It is a fault with the reason, and the way down brings it to
+    the ground; the other snake, lying straight, is a snake."""
+    def standing(bot):
+        bot.q["snake_a"] = STAND.copy()
+        pose = kf.base_for_stance(STAND, "both_feet")
+        bot.truth["snake_a"] = _quat(model.link_frames(STAND, pose.base)[model.CENTRE_LINK][:3, :3])
+        bot.truth["snake_b"] = (0.0, 0.0, 0.0, 1.0)
+    bot = start_robot(tmp_path, setup=standing)
+    try:
+        m = bot.wait_modes({"snake_a": "fault"}, 20)
+        assert "snake_a stands on its feet as a biped" in m.last_result
+        assert "initial_mode snake" in m.last_result
+        t0 = bot.t
+        bot.run_until(lambda: bot.t - t0 > 2.0, 20)
+        assert bot.modes()["snake_b"] == "snake"
+        r = bot.request("snake", ["snake_a"])
+        assert r.accepted, r.message
+        m = bot.wait_modes({"snake_a": "snake"}, 90)
+        assert "recover done" in m.last_result and np.abs(bot.q["snake_a"]).max() < 1e-6
+    finally:
+        bot.proc.stop()
+        bot.ros.close()

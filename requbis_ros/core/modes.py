@@ -78,13 +78,15 @@ class Transition:
 @dataclass
 class RobotState:
     """What the mode manager knows: per snake its mode, the transition running (by snake),
-    whether the snakes are attached, the last fault's reason per snake."""
+    whether the snakes are attached, the last fault's reason per snake and the mode it was
+    in when it faulted (``fault_from``: a mode, ``transition``, or "" when not known)."""
 
     snakes: tuple[str, ...]
     modes: dict[str, str] = field(default_factory=dict)
     attached: bool = False
     running: dict[str, Transition] = field(default_factory=dict)
     faults: dict[str, str] = field(default_factory=dict)
+    fault_from: dict[str, str] = field(default_factory=dict)
     last_result: str = ""
 
     @classmethod
@@ -200,17 +202,21 @@ def finish(state: RobotState, t: Transition, result: str = "") -> None:
         state.running.pop(s, None)
         state.modes[s] = t.target
         state.faults.pop(s, None)
+        state.fault_from.pop(s, None)
     state.attached = t.attached_after
     state.last_result = result or f"{t.name} done"
 
 
 def fail(state: RobotState, t: Transition | None, snakes: Sequence[str], reason: str,
-         attached: bool | None = None) -> None:
-    """A fault on ``snakes`` (and the transition ``t`` running there, if any)."""
+         attached: bool | None = None, known: bool = True) -> None:
+    """A fault on ``snakes`` (and the transition ``t`` running there, if any); ``known``
+    False: the mode they were in is not what they are in (``fault_from`` "")."""
     names = set(snakes) | (set(t.snakes) if t else set())
     if state.attached:  # joined snakes fail together
         names |= set(state.snakes)
     for s in names:
+        if state.modes[s] != FAULT:
+            state.fault_from[s] = state.modes[s] if known else ""
         state.running.pop(s, None)
         state.modes[s] = FAULT
         state.faults[s] = reason
