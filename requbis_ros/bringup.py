@@ -45,7 +45,7 @@ import sys
 import time
 from pathlib import Path
 
-from requbis_ros.node_glue import STACKS_SIGNAL
+from requbis_ros.node_glue import PARAMETERS, STACKS_SIGNAL, find
 from requbis_ros.nodes import (
     PACKAGE,
     NodeSpec,
@@ -256,6 +256,23 @@ def check_port(port: int, host: str = "127.0.0.1") -> None:
             raise ValueError(f"--foxglove: port must be 1..65535, got {port}") from None
 
 
+def checked_overrides(flag: str, table: str, given) -> dict:
+    """``NAME:=VALUE`` assignments for the ``table`` node, each a parameter it has, with a
+    value in its range; ValueError naming the first that is not (the node itself would only
+    warn about a misspelt name, and start without it)."""
+    out = {}
+    for text in given:
+        name, value = parse_assignment(text)
+        if name != "use_sim_time":
+            param = find(table, name)
+            if param is None:
+                raise ValueError(f"{flag} {name}: the {table} node has no such parameter; "
+                                 f"its parameters: {', '.join(PARAMETERS[table])}")
+            param.check(value)
+        out[name] = value
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="bringup", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -297,13 +314,17 @@ def main(argv=None) -> int:
     try:
         if not args.real and (args.port or args.attachment_port):
             raise ValueError("--port and --attachment-port need --real")
+        overrides = {table: checked_overrides(flag, table, given) for flag, table, given in (
+            ("--sim-param", "sim", args.sim_param), ("--driver-param", "driver",
+                                                     args.driver_param),
+            ("--gait-param", "gait", args.gait_param))}
         specs = node_specs(gui=True if args.gui else None,
                            real_time_factor=args.real_time_factor,
                            lockstep=False if args.no_lockstep else None,
                            gait=not args.no_gait,
-                           sim_overrides=dict(parse_assignment(a) for a in args.sim_param),
-                           driver_overrides=dict(parse_assignment(a) for a in args.driver_param),
-                           gait_overrides=dict(parse_assignment(a) for a in args.gait_param),
+                           sim_overrides=overrides["sim"],
+                           driver_overrides=overrides["driver"],
+                           gait_overrides=overrides["gait"],
                            real=args.real, ports=parse_ports(args.port),
                            attachment_ports=parse_ports(args.attachment_port))
         record_dir = None

@@ -114,6 +114,23 @@ def test_bad_options():
         assert out.returncode == 2, (args, out.stdout, out.stderr)
 
 
+def test_a_misspelt_or_out_of_range_node_parameter_is_refused_before_anything_starts():
+    """A review: ``--sim-param frcition:=0.3`` started the sim without it, with a warning
+    in its log only."""
+    for args, says in ((["--sim-param", "frcition:=0.3"], "--sim-param frcition: the sim "
+                        "node has no such parameter; its parameters: gui,"),
+                       (["--driver-param", "latency_timr:=1.0"], "the driver node has no "
+                        "such parameter"),
+                       (["--gait-param", "gait.rolling.wy:=1.0"], "the gait node has no "
+                        "such parameter"),
+                       (["--sim-param", "real_time_factor:=-3"], "real_time_factor must be")):
+        out = run_bringup("--dry-run", *args)
+        assert out.returncode == 2 and says in out.stderr, (args, out.stderr)
+    out = run_bringup("--dry-run", "--sim-param", "lateral_friction:=0.5", "--gait-param",
+                      "gaits.rolling.wy:=1.0", "--driver-param", "latency_timer:=1.0")
+    assert out.returncode == 0, out.stderr
+
+
 def test_gait_parameters_reach_the_gait_node():
     out = run_bringup("--dry-run", "--gait-param", "plan_cache_dir:=none",
                       "--gait-param", "horizon:=0.5")
