@@ -418,11 +418,34 @@ def test_message_arrays_refuses_too_many_points_before_reading_them():
         sec, nanosec = 1, 500_000_000
 
     class P:
-        time_from_start, positions, velocities = D(), [0.1] * N, []
+        time_from_start, positions, velocities, accelerations, effort = \
+            D(), [0.1] * N, [], [], []
 
     names, times, pos, vel = message_arrays(JOINTS, [P()])
     tr = parse(names, times, pos, vel, start=0.0)
     assert tr.times.tolist() == [1.5] and tr.velocities is None
+
+
+def test_efforts_and_bad_accelerations_are_refused():
+    """A review: a point's efforts and accelerations were never looked at. Efforts are
+    refused (the servos take positions; JTC refuses them too), accelerations are one
+    finite number per joint or none (and not followed)."""
+    class D:
+        sec, nanosec = 1, 0
+
+    def point(acc=(), eff=()):
+        p = type("P", (), {})()
+        p.time_from_start, p.positions, p.velocities = D(), [0.1] * N, []
+        p.accelerations, p.effort = list(acc), list(eff)
+        return p
+
+    with pytest.raises(TrajectoryError, match="point 1 has efforts"):
+        message_arrays(JOINTS, [point(), point(eff=[0.5] * N)])
+    for acc in ([0.0] * (N - 1), [0.0] * (N - 1) + [math.nan], [math.inf] * N):
+        with pytest.raises(TrajectoryError, match=f"point 0: accelerations must be {N} "):
+            message_arrays(JOINTS, [point(acc=acc)])
+    names, times, pos, vel = message_arrays(JOINTS, [point(acc=[1.0] * N)])
+    assert times == [1.0]
 
 
 def test_a_stream_plays_the_same_setpoints_whichever_message_plays_them():

@@ -128,8 +128,10 @@ class Generator:
                            "other_snake", "duplicate", "empty_name", "short_row",
                            "long_row", "vel_row", "no_points", "no_names", "no_positions",
                            "times", "ended", "far_future", "too_fast", "wall_clock",
-                           "many_names", "many_points", "huge_name"],
-                          p=[0.2, 0.05] + [0.744 / 18] * 18 + [0.002] * 3)  # the big ones rare
+                           "effort", "acceleration", "many_names", "many_points",
+                           "huge_name"],
+                          p=[0.2, 0.05] + [0.744 / 20] * 20 + [0.002] * 3)  # the big ones rare
+        acc = eff = None
         if kind == "valid_late":  # started a little before now, ends well after; the
             stamp = max(now - 0.02, 1e-3)  # catch-up into its first point is slow enough
             times = times + 2.0
@@ -200,6 +202,13 @@ class Generator:
                 pos[i, j] = pos[i - 1, j] + (0.2 if pos[i - 1, j] < 0 else -0.2)
                 times[i:] += (times[i - 1] + 0.2 / over) - times[i]  # 0.2 rad at `over`
                 vel = None  # linear: its mean speed is `over`
+        elif kind == "effort":  # the servos take no efforts
+            eff = rng.uniform(-1.0, 1.0, (n, k))
+        elif kind == "acceleration":  # one finite number per joint, or none
+            acc = rng.uniform(-1.0, 1.0, (n, k + int(rng.choice([-1, 1]))))
+            if k == 1 or rng.random() < 0.5:
+                acc = rng.uniform(-1.0, 1.0, (n, k))
+                acc[int(rng.integers(n)), int(rng.integers(k))] = math.nan
         elif kind == "many_names":
             jn = [names[0]] * int(rng.integers(8, 40_000))
             pos = [[0.0] * len(jn)]
@@ -214,6 +223,8 @@ class Generator:
             msg.points.append(JointTrajectoryPoint(
                 positions=[float(x) for x in pos[i]],
                 velocities=[] if vel is None else [float(x) for x in vel[i]],
+                accelerations=[] if acc is None else [float(x) for x in acc[i]],
+                effort=[] if eff is None else [float(x) for x in eff[i]],
                 time_from_start=_duration(float(times[i]))))
         return msg, kind not in ("valid", "valid_late")
 

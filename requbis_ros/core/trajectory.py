@@ -110,11 +110,24 @@ def point_times(stamp: float, times) -> np.ndarray:
 def message_arrays(joint_names: Sequence[str], points, max_points: int = MAX_POINTS):
     """(joint_names, times, positions, velocities) as plain lists from a JointTrajectory's
     ``joint_names`` and ``points`` (each with ``time_from_start.sec / .nanosec``,
-    ``positions``, ``velocities``; duck-typed, no ROS import), refusing a message of more
-    than ``max_points`` points before converting any (TrajectoryError)."""
+    ``positions``, ``velocities``, ``accelerations``, ``effort``; duck-typed, no ROS
+    import), refusing (TrajectoryError) a message of more than ``max_points`` points
+    before converting any, a point with efforts (the servos take positions and moving
+    speeds; joint_trajectory_controller refuses them too) and accelerations that are not
+    one finite number per joint. Accelerations are not followed (the segments are linear,
+    or cubic Hermite with velocities)."""
     if len(points) > max_points:
         raise TrajectoryError(f"{len(points)} points, more than the {max_points} a trajectory "
                               f"may have")
+    k = len(joint_names)
+    for i, p in enumerate(points):
+        if len(p.effort):
+            raise TrajectoryError(f"point {i} has efforts: this driver commands positions "
+                                  "(and moving speeds) only; send no efforts")
+        acc = p.accelerations
+        if len(acc) and (len(acc) != k or not np.all(np.isfinite(np.asarray(acc, float)))):
+            raise TrajectoryError(f"point {i}: accelerations must be {k} finite numbers (one "
+                                  f"per joint) or none, got {show_list(list(acc))}")
     times = [p.time_from_start.sec + p.time_from_start.nanosec * 1e-9 for p in points]
     return (list(joint_names), times, [p.positions for p in points],
             [p.velocities for p in points])
