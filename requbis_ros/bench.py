@@ -239,7 +239,9 @@ def _latency_samples(pub, waiter, got: list, name: str, joint: int, samples: int
     from builtin_interfaces.msg import Duration
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-    lat, target = [], 0.3
+    # steps of 0.2 rad at once: the driver refuses a first point farther from the joints
+    # than their speed covers in core.trajectory.CATCH_UP (50 ms)
+    lat, target = [], 0.1
     phase = np.random.default_rng(0)
     for k in range(samples + 5):
         target = -target

@@ -120,6 +120,7 @@ ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachm
 LOOP_WINDOW = 2.0  # wall s over which the control loop's rate and missed ticks are judged
 MISSED_WARN = 0.01  # fraction of missed ticks in that window that makes it a WARN
 LEVEL_CHECK_S = 0.1  # wall s between the loop's looks at the diagnostic levels
+MEASURED_AGE = 0.5  # wall s a reading stays where the joints are, for a trajectory's start
 SUCCESS = TransitionCallbackReturn.SUCCESS
 FAILURE = TransitionCallbackReturn.FAILURE
 
@@ -222,6 +223,7 @@ class DriverNode(TableNode, LifecycleNode):
         self._setpoint: np.ndarray | None = None
         self._written: np.ndarray | None = None
         self.follower: TrajectoryFollower | None = None
+        self._reading = None  # the loop's latest reading (the trajectories' first moves)
         self._follower_lock = threading.Lock()  # the trajectory callback vs the loop
         self._io_lock = threading.RLock()  # the loop's backend I/O vs rearm and transitions
         self._loop_thread: threading.Thread | None = None
@@ -306,6 +308,7 @@ class DriverNode(TableNode, LifecycleNode):
             return self._fail("activate", e, close=False)
         self._setpoint = np.clip(present, self.lower, self.upper)
         self._written = None
+        self._reading = None
         with self._follower_lock:
             self.follower = TrajectoryFollower(  # holds the present positions
                 self._setpoint, model.velocity_limits(), self.joint_names)
@@ -412,15 +415,24 @@ class DriverNode(TableNode, LifecycleNode):
             names, times, positions, velocities = message_arrays(msg.joint_names, msg.points)
             traj = parse_trajectory(self.joint_names, self.lower, self.upper, names, times,
                                     positions, velocities, start, now=now)
+            measured = self._measured()
             with self._follower_lock:
                 if self.follower is not None:
-                    self.follower.set(traj)
+                    self.follower.set(traj, measured, now)
         except TrajectoryError as e:
             self.get_logger().error(f"trajectory refused: {e}")
             return
         self.get_logger().debug(
             f"trajectory accepted: {len(times)} points for {len(names)} joints, start "
             f"{traj.start:.3f} s (stamped {traj.late:.3f} s late, {traj.skipped} skipped)")
+
+    def _measured(self) -> np.ndarray | None:
+        """Where the joints are by the loop's latest reading (NaN for a servo that did
+        not answer it), or None without a reading of the last MEASURED_AGE wall s."""
+        reading = self._reading
+        if reading is None or time.monotonic() - reading.stamp > MEASURED_AGE:
+            return None
+        return np.where(reading.fresh_mask(), reading.positions, np.nan)
 
     # -- the control loop (its own thread) --
 
@@ -490,6 +502,8 @@ class DriverNode(TableNode, LifecycleNode):
                 self.get_logger().error(f"read failed: {e}", throttle_duration_sec=THROTTLE_S)
         repeated = False  # the sim's states of one instant again (its clock holds at 0
         #                   until the drivers take part): answered, not republished
+        if reading is not None:
+            self._reading = reading
         if reading is not None and reading.clock_ns is not None:
             repeated = reading.clock_ns == self._tick_ns
             now_ns = self._tick_ns = reading.clock_ns

@@ -501,3 +501,24 @@ def test_points_and_segments_faster_than_the_joints_are_refused():
     at_limit = parse(j(3), [0.5, 0.6], [[0.0], [0.1 * float(vmax[3]) * 1.04]], start=1.0)
     f.set(at_limit)
     assert f.sample(1.6)[3] == pytest.approx(0.1 * float(vmax[3]) * 1.04)
+
+
+def test_a_first_point_far_from_the_joints_at_once_is_refused():
+    """A review: a trajectory stamped 0 whose first point at 0 s lay far from the joints
+    was taken, and the joints jumped there at the servos' full speed. Judged from where
+    the joints are (a hold of the measured pose starts there, whatever the setpoint)."""
+    vmax = m.velocity_limits()
+    f = TrajectoryFollower(np.zeros(N), vmax, JOINTS)
+    here = np.full(N, 0.3)  # measured: the joints lag their setpoint 0
+    jump = parse(JOINTS, [0.0], [[1.0] * N], start=10.0, now=10.0)
+    with pytest.raises(TrajectoryError, match=r"its first point, 0.000 s after its start, "
+                                              r"lies 0.7 rad from where snake_a_joint_0 is"):
+        f.set(jump, here, 10.0)
+    assert f.sample(10.0).tolist() == [0.0] * N  # nothing changed
+    hold = parse(JOINTS, [0.0], [here.tolist()], start=10.0, now=10.0)
+    f.set(hold, here + 0.2, 10.0)  # a pose measured a little before: 0.2 / 0.05 s < vmax
+    assert f.sample(10.0) == pytest.approx(here)
+    f.set(parse(JOINTS, [1.0], [[1.0] * N], start=10.0, now=10.0), here, 10.0)  # 0.7 rad/s
+    f.set(jump, np.full(N, np.nan), 10.0)  # where the joints are is not known: not judged
+    later = parse(JOINTS, [0.0], [[-1.0] * N], start=12.0, now=10.0)
+    f.set(later, here, 10.0)  # starts later: from the setpoint then, not judged here

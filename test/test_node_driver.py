@@ -244,7 +244,12 @@ MALFORMED = {
     "nan_position": (trajectory(NAMES, [(1.0, [0.4] * 6 + [math.nan])]),
                      "non-finite position"),
     "inf_velocity": (trajectory(NAMES, [(1.0, GOOD, [0.0] * 6 + [math.inf])]), "non-finite"),
+    # a review: a first point at 0 s far from the joints made them jump at full speed
+    "jump_at_once": (trajectory(NAMES, [(0.0, GOOD)]), "its first point, 0.000 s after its "
+                     "start, lies 0.4\\d* rad from where"),
+    "efforts": (trajectory(NAMES, [(1.0, GOOD)]), "point 0 has efforts"),
 }
+MALFORMED["efforts"][0].points[0].effort = [0.1] * 7
 
 
 def test_the_control_loop_runs_at_a_real_time_priority_or_says_why_not(system):
@@ -380,13 +385,14 @@ def test_clock_at_its_rate(system):
 
 
 def test_the_servos_speed_limit_holds_through_ros(system):
-    """A trajectory faster than the servo: the joint moves at its no-load speed."""
+    """A trajectory a little faster than the servo (the driver takes 5 % over the limit):
+    the joint moves at its no-load speed."""
     system.home()
     s0 = system.states.count
-    system.send(trajectory(NAMES[2:3], [(0.05, [1.5])]))
+    vmax = m.velocity_limits()[2]
+    system.send(trajectory(NAMES[2:3], [(1.5 / (1.045 * vmax), [1.5])]))
     system.wait_reached([1.5], joints=[2])
     v = [abs(msg.velocity[2]) for msg in system.states.since(s0)]
-    vmax = m.velocity_limits()[2]
     assert max(v) <= vmax * 1.03, max(v)
     assert max(v) >= vmax * 0.8, max(v)  # it did run at the servo's speed
     system.home()

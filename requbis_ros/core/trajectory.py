@@ -43,8 +43,12 @@ or a segment between two of its points (linear: its mean speed; Hermite: its exa
 faster than a joint's velocity limit by more than :data:`SPEED_TOLERANCE` is refused by
 :meth:`TrajectoryFollower.set` (a Hermite through one pose with velocities of 50 rad/s
 whipped the joints at the servos' full speed until it left the joint limits). The move
-from the setpoint into the first point of a trajectory that is not late is not judged: it
-is where a hold of the measured pose starts (the servo's speed caps that move).
+into the first point of a trajectory that starts now (a zero stamp, say) is judged from
+where the joints are measured, not from the setpoint (a hold of the measured pose starts
+there, whatever the setpoint), allowing :data:`CATCH_UP` for the pose's age: a first point
+at 0 s far from the joints would make them jump at the servos' full speed. The move into
+the first point of a trajectory that starts later is not judged (the setpoint it starts
+from is known only then).
 
 Sizes are checked first and in linear time (more joint names than the driver has, more
 than ``max_points`` points, rows of the wrong length), and a refusal never echoes
@@ -289,17 +293,37 @@ class TrajectoryFollower:
         self._active = None
         self._queue = []
 
-    def set(self, traj: Trajectory) -> None:
+    def set(self, traj: Trajectory, measured: Sequence[float] | None = None,
+            now: float | None = None) -> None:
         """Queue ``traj``; it takes over at its start time (see :meth:`sample`). Raises
         TrajectoryError, changing nothing, for a trajectory faster than the velocity limits
-        (see the module doc: Speeds), or one that started before the clock (``traj.late``)
+        (see the module doc: Speeds), one that started before the clock (``traj.late``)
         whose move from the setpoint held at its start into its first point would exceed
-        them."""
+        them, or one that starts now (within CATCH_UP of ``now``) whose first point lies
+        farther from where the joints are (``measured``, NaN where not known) than the
+        limits cover in its time plus CATCH_UP."""
         if self._vmax is not None:
             self._check_speeds(traj)
             if traj.late > 0.0:
                 self._check_catch_up(traj)
+            elif measured is not None and now is not None and traj.start - now <= CATCH_UP:
+                self._check_first_move(traj, np.asarray(measured, dtype=float))
         self._queue = [t for t in self._queue if t.start < traj.start] + [traj]
+
+    def _check_first_move(self, traj: Trajectory, measured: np.ndarray) -> None:
+        q = measured[list(traj.joints)]
+        p1, t1 = traj.positions[0], float(traj.points_at[0] - traj.start)
+        gap = np.where(np.isfinite(q), np.abs(p1 - q), 0.0)
+        need = gap / (t1 + CATCH_UP)
+        vmax = self._vmax[list(traj.joints)]
+        ratio = need / vmax
+        j = int(np.argmax(ratio))
+        if ratio[j] > 1.0 + SPEED_TOLERANCE:
+            raise TrajectoryError(
+                f"its first point, {t1:.3f} s after its start, lies {gap[j]:.3g} rad from "
+                f"where {self._joint_name(traj.joints[j])} is: reaching it needs "
+                f"{need[j]:.3g} rad/s, more than its limit {vmax[j]:.3g} rad/s; give the "
+                "first point more time (or start from where the joints are)")
 
     def _check_speeds(self, traj: Trajectory) -> None:
         vmax = self._vmax[list(traj.joints)]
