@@ -99,6 +99,7 @@ MAX_CYCLE_TIME = 3600.0  # s: a speed at which one cycle takes longer is refused
 MAX_START_AHEAD = 3600.0  # s a start time may lie ahead of the clock
 STALL = 1.0  # steady s between two runs of the stream's timer that mean the node was stalled
 MODES_WAIT = 2.0  # steady s the stream waits after a stall for /mode_state (sent at 1 Hz)
+MODES_SILENT = 3.0  # steady s without /mode_state (1 Hz) that mean the mode manager is gone
 
 # legged gaits: the mode their snakes must be in (when a mode manager publishes /mode_state)
 LEGGED = {"biped_walk": "biped", "quadruped_creep": "quadruped"}
@@ -232,6 +233,8 @@ class GaitNode(TableNode, Node):
             self._snakes[name] = s
 
         self._modes: dict[str, str] | None = None  # from /mode_state, once one arrives
+        self._modes_wall = 0.0  # time.monotonic() of the last /mode_state (or this node's stall)
+        self._modes_silent = ""  # why the mode manager is taken for gone ('' while it speaks)
         self._setup_drive()
         self.create_subscription(ModeState, "/mode_state", self._on_mode_state, LATCHED)
         self._legged: dict[str, object] = {}  # gait -> its plan, or the Exception it raised
@@ -405,6 +408,10 @@ class GaitNode(TableNode, Node):
     def _on_mode_state(self, msg: ModeState) -> None:
         self._modes = dict(zip(msg.snakes, msg.modes))
         self._stalled_at = None
+        self._modes_wall = time.monotonic()
+        if self._modes_silent:
+            self._modes_silent = ""
+            self.get_logger().info("/mode_state again: legged gaits may start")
         for name, mode in self._modes.items():
             snake = self._snakes.get(name)
             if mode == "fault" and snake is not None and snake.driven_by is None and (
@@ -427,10 +434,37 @@ class GaitNode(TableNode, Node):
             self.get_logger().warning(f"{s.name} is in fault (/mode_state): {gait} stopped, "
                                       "nothing more sent to it")
 
+    def _watch_modes(self, wall: float) -> None:
+        """A mode manager that was heard and fell silent (SIGSTOP, killed) for MODES_SILENT
+        s: nothing watches the legged gaits' falls any more. They stop at their next rest
+        pose (as /set_gait stop does) and none starts until /mode_state comes again; the
+        snake gaits go on."""
+        if self._modes is None or self._modes_silent or wall - self._modes_wall <= MODES_SILENT:
+            return
+        self._modes_silent = (f"no /mode_state for {wall - self._modes_wall:.1f} s: the mode "
+                              "manager is stopped or gone, and legged gaits need it (it "
+                              "watches their falls)")
+        stopped, plans = [], set()
+        for s in self._snakes.values():
+            if s.driven_by is None and (s.legged is not None or (
+                    s.pending is not None and s.pending[0] in LEGGED)):
+                stopped.append(s.name)
+                if s.legged is None or id(s.legged) not in plans:  # mates stop as one
+                    plans.add(id(s.legged))
+                    self._stop(s)
+        for agent in self._agents.values():
+            if agent.mode in ("biped", "quadruped"):
+                stopped.append(agent.name)
+                self._drive_stop(agent, self._modes_silent)
+        self.get_logger().error(self._modes_silent + (
+            f"; stopping {', '.join(stopped)} at a rest pose" if stopped else ""))
+
     def _mode_refusal(self, snake: str, gait: str) -> str | None:
         """Why ``gait`` may not start on ``snake`` in the mode the mode manager reports."""
         if self._modes is None:
             return None  # no mode manager: the user knows what the robot is doing
+        if gait in LEGGED and self._modes_silent:
+            return self._modes_silent
         need = LEGGED.get(gait, "snake")
         have = self._modes.get(snake)
         if have is None or have == need:
@@ -583,7 +617,7 @@ class GaitNode(TableNode, Node):
         self._last_wall = wall
         if gap > STALL and self._modes is not None:  # (SIGSTOP, a frozen machine): a snake
             # may have faulted meanwhile; stream on only with the mode manager's news
-            self._stalled_at = wall
+            self._stalled_at = self._modes_wall = wall  # its silence counts from now
             self.get_logger().warning(f"this node did not run for {gap:.1f} s: streaming "
                                       "again after the next /mode_state")
         if self._stalled_at is not None:
@@ -592,6 +626,7 @@ class GaitNode(TableNode, Node):
             self._stalled_at = None
             self.get_logger().warning(f"no /mode_state for {MODES_WAIT:g} s after a stall: "
                                       "streaming on")
+        self._watch_modes(wall)
         now = self._now()
         if now is None:
             return
@@ -677,12 +712,14 @@ class GaitNode(TableNode, Node):
                               "the quadruped is driven only when it does")
             have = [modes.get(s) for s in agent.snakes]
             if all(m == "quadruped" for m in have):
-                return "quadruped", ""
+                return (None, self._modes_silent) if self._modes_silent else ("quadruped", "")
             return None, (f"the snakes are not joined as a quadruped (modes "
                           f"{dict(zip(agent.snakes, have))})")
         if modes is None:
             return "snake", ""  # no mode manager: a snake lies as a snake
         have = modes.get(agent.name)
+        if have == "biped" and self._modes_silent:
+            return None, self._modes_silent
         if have in ("snake", "biped"):
             return have, ""
         if have == "quadruped":

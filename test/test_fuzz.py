@@ -122,6 +122,9 @@ class Generator:
         # lies above its mean), or the driver refuses them as too fast
         gaps = np.max(np.abs(np.diff(pos, axis=0)) / (0.5 * VMAX[idx]), axis=1)
         times = np.cumsum(np.maximum(rng.uniform(0.05, 1.0, n), np.concatenate([[0], gaps])))
+        # and the first point late enough to be reached from anywhere (the driver refuses a
+        # first point farther from the joints than their speed covers in its time)
+        times += max(0.0, float(np.max((HI[idx] - LO[idx]) / (0.5 * VMAX[idx]))) - times[0])
         if rng.random() < 0.3:
             vel = rng.uniform(-1.0, 1.0, (n, k))
         kind = rng.choice(["valid", "valid_late", "nan", "inf", "past_limit", "unknown",

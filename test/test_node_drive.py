@@ -7,6 +7,7 @@ published trajectories) and, where a test needs one, the mode manager (a latched
 """
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -78,6 +79,7 @@ class Robot:
                 durability=DurabilityPolicy.TRANSIENT_LOCAL))  # (keeps a change between takes)
         self.js = {s: n.create_publisher(JointState, f"/{s}/joint_states", 10) for s in SNAKES}
         self.mode_pub = n.create_publisher(ModeState, "/mode_state", LATCHED)
+        self.mode_msg, self._mode_sent = None, 0.0  # /mode_state, resent every second
         self.cli = n.create_client(SetGait, "/set_gait")
         self._seen = {s: 0 for s in SNAKES}
         n.create_timer(0.05, self._tick)
@@ -87,10 +89,13 @@ class Robot:
         def cb(m):
             self.gait[s] = m.data
             if not self.gait_log[s] or self.gait_log[s][-1][1] != m.data:
-                self.gait_log[s].append((__import__("time").monotonic(), m.data))
+                self.gait_log[s].append((time.monotonic(), m.data))
         return cb
 
     def _tick(self):  # the joints follow the first point of the latest trajectory
+        if self.mode_msg is not None and time.monotonic() - self._mode_sent >= 1.0:
+            self.mode_pub.publish(self.mode_msg)
+            self._mode_sent = time.monotonic()
         for s in SNAKES:
             inbox = self.trajs[s]
             if inbox.count > self._seen[s]:
@@ -105,7 +110,7 @@ class Robot:
         return self.ros.spin_until(cond, timeout, what, procs=self.procs)
 
     def spin_for(self, seconds):
-        wall = __import__("time").monotonic
+        wall = time.monotonic
         end = wall() + seconds
         while wall() < end:
             self.ros.spin_once(0.02)
@@ -140,7 +145,11 @@ class Robot:
         return self.spin_until(found, timeout, f"/{agent}/drive_status with {words}")
 
     def modes(self, *modes):
-        self.mode_pub.publish(ModeState(snakes=list(SNAKES), modes=list(modes)))
+        """/mode_state now and every second after, as a mode manager sends it (a gait
+        node stops the legged gaits when it falls silent)."""
+        self.mode_msg = ModeState(snakes=list(SNAKES), modes=list(modes))
+        self.mode_pub.publish(self.mode_msg)
+        self._mode_sent = time.monotonic()
 
     def call(self, snake, gait, speed=1.0):
         fut = self.cli.call_async(SetGait.Request(snake=snake, gait=gait, speed=speed))
@@ -149,7 +158,7 @@ class Robot:
 
     def keep_driving(self, agent, msg, seconds):
         """Send ``msg`` at 10 Hz for ``seconds`` of wall time (a teleop's stream)."""
-        wall = __import__("time").monotonic
+        wall = time.monotonic
         end = wall() + seconds
         nxt = 0.0
         while wall() < end:
@@ -255,7 +264,7 @@ def test_refusals_say_why_once_and_change_nothing(robot):
 def test_saturation_is_published_and_the_timeout_stops(robot):
     n = robot.status["snake_b"].count
     nl = robot.limited["snake_b"].count
-    t_pub = __import__("time").monotonic()
+    t_pub = time.monotonic()
     n_gait = len(robot.gait_log["snake_b"])
     robot.send("snake_b", twist(vx=1.0))
     text = robot.status_after("snake_b", n, ["driving crawl", "limited: linear.x +1 ->"])

@@ -488,3 +488,26 @@ def test_after_a_stall_the_stream_waits_for_the_modes(node):
     finally:
         pub.publish(ModeState(snakes=list(SNAKES), modes=["snake"] * len(SNAKES)))
         client.node.destroy_publisher(pub)
+
+
+def test_a_silent_mode_manager_refuses_legged_gaits_and_leaves_the_snake_gaits(node):
+    """A mode manager that fell silent (SIGSTOP, killed) for MODES_SILENT s: a legged gait
+    is refused with the reason (a walk stops: test_node_gait_legged), a snake gait starts."""
+    client, proc = node
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    pub = client.node.create_publisher(ModeState, "/mode_state", latched)
+    try:
+        said = proc.log_text().count("no /mode_state for")  # (after earlier tests' modes)
+        pub.publish(ModeState(snakes=list(SNAKES), modes=["biped", "snake", "snake"]))
+        client.spin_until(lambda: proc.log_text().count("no /mode_state for") > said, 10.0,
+                          "the silence in the log")
+        res = client.call("snake_a", "biped_walk", 1.0)
+        assert not res.success and "the mode manager is stopped or gone" in res.message, \
+            res.message
+        res = client.call("snake_b", "linear_progression", 1.0)
+        assert res.success, res.message
+        assert client.call("snake_b", "stop").success
+    finally:
+        pub.publish(ModeState(snakes=list(SNAKES), modes=["snake"] * len(SNAKES)))
+        client.node.destroy_publisher(pub)

@@ -2,8 +2,10 @@
 need (from /mode_state, when a mode manager publishes one), and a stop at a double support.
 
 The node runs on the wall clock; this test plays the drivers (joint states that follow the
-published trajectories) and the mode manager (a latched /mode_state).
+published trajectories) and the mode manager (a latched /mode_state, sent again every second).
 """
+
+import time
 
 import numpy as np
 import pytest
@@ -42,10 +44,14 @@ class Robot:
                                   lambda m, s=s: self.gait.__setitem__(s, m.data), LATCHED)
         self.js = {s: n.create_publisher(JointState, f"/{s}/joint_states", 10) for s in SNAKES}
         self.mode_pub = n.create_publisher(ModeState, "/mode_state", LATCHED)
+        self.mode_msg, self._mode_sent = None, 0.0  # /mode_state, resent every second
         self.cli = n.create_client(SetGait, "/set_gait")
         n.create_timer(0.05, self._tick)
 
     def _tick(self):  # the joints follow the first point of the latest trajectory
+        if self.mode_msg is not None and time.monotonic() - self._mode_sent >= 1.0:
+            self.mode_pub.publish(self.mode_msg)
+            self._mode_sent = time.monotonic()
         for s in SNAKES:
             last = self.trajs[s].last
             if last is not None and self.trajs[s].count > self.since[s]:
@@ -59,8 +65,12 @@ class Robot:
         n = self.published
         self.ros.spin_until(lambda: self.published >= n + rounds, 10, "joint states sent")
 
-    def modes(self, a, b):
-        self.mode_pub.publish(ModeState(snakes=list(SNAKES), modes=[a, b]))
+    def modes(self, *modes):
+        """/mode_state now and every second after, as a mode manager sends it (a gait
+        node stops the legged gaits when it falls silent)."""
+        self.mode_msg = ModeState(snakes=list(SNAKES), modes=list(modes))
+        self.mode_pub.publish(self.mode_msg)
+        self._mode_sent = time.monotonic()
 
     def call(self, snake, gait, speed=1.0):
         fut = self.cli.call_async(SetGait.Request(snake=snake, gait=gait, speed=speed))
@@ -170,3 +180,24 @@ def test_quadruped_creep_drives_both_snakes_from_either_name(robot):
     assert r.success and "snake_a and snake_b" in r.message
     robot.ros.spin_until(lambda: robot.gait["snake_a"] == robot.gait["snake_b"] == "stop", 30,
                          "both stopped")
+
+
+def test_a_silent_mode_manager_stops_the_walk_and_refuses_legged_gaits(robot):
+    """A review: a mode manager stopped (SIGSTOP) went unnoticed. After MODES_SILENT s
+    without /mode_state a walking biped stops at its next double support, and no legged
+    gait starts until /mode_state comes again (nothing would watch its falls)."""
+    robot.since = {s: robot.trajs[s].count for s in SNAKES}
+    robot.q = {s: STANCE.copy() for s in SNAKES}
+    robot.modes("biped", "biped")
+    robot.settle()
+    r = robot.call_when_planned("snake_b", "biped_walk")
+    assert r.success, r.message
+    robot.ros.spin_until(lambda: robot.gait["snake_b"] == "biped_walk", 10, "/snake_b/gait")
+    robot.mode_msg, t0 = None, time.monotonic()  # the mode manager falls silent
+    robot.ros.spin_until(lambda: robot.gait["snake_b"] == "stop", 40, "the walk stopped")
+    assert time.monotonic() - t0 >= 3.0  # MODES_SILENT
+    r = robot.call("snake_b", "biped_walk")
+    assert not r.success and "the mode manager is stopped or gone" in r.message, r.message
+    robot.modes("snake", "snake")  # it speaks again: the mode decides once more
+    robot.ros.spin_until(lambda: "needs mode 'biped'" in robot.call("snake_b", "biped_walk")
+                         .message, 10, "/mode_state heard again")
