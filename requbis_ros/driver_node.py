@@ -437,6 +437,8 @@ class DriverNode(TableNode, LifecycleNode):
     # -- the control loop (its own thread) --
 
     def _loop(self) -> None:
+        node_glue.realtime_thread()  # thread_priority, where it applied (the executor's
+        #                              thread, which started this one, is not at it)
         backend = self.backend
         try:
             if backend.paced:

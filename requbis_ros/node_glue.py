@@ -252,8 +252,9 @@ _NICE = Param("nice", 10, "CPU niceness of the process, 0..19 (the sim and the d
 #: the control loop's (the sim's and the drivers'): a real-time priority, as ros2_control's
 #: controller manager takes for its loop (its thread_priority, 50), so that no other
 #: process on the machine delays a tick (docs/DESIGN.md, "CPU priority")
-_PRIORITY = Param("thread_priority", 50, "SCHED_FIFO priority of every thread of the "
-                  "process, 1..98; 0 = the normal scheduler. Needs CAP_SYS_NICE or an "
+_PRIORITY = Param("thread_priority", 50, "SCHED_FIFO priority of the control loop's "
+                  "thread and the middleware's (not the executor's), 1..98; 0 = the normal "
+                  "scheduler. Needs CAP_SYS_NICE or an "
                   "rtprio limit (docs/real_robot.md); without it a warning and the normal "
                   "scheduler", low=0, high=98, why="it is applied at start")
 _TAP = [  # the recorder's and the live view's
@@ -427,24 +428,40 @@ def _threads() -> list[int]:
 
 
 def set_thread_priority(node, priority: int, why_not: str = "",
-                        window: float = RUNAWAY_WINDOW) -> bool:
-    """Every thread of this process at SCHED_FIFO ``priority`` (threads started later
-    inherit it); 0, or ``why_not`` given, leaves the normal scheduler. Logged either way;
-    a refusal (no privilege) is a warning, not an error. True when applied.
+                        window: float = RUNAWAY_WINDOW, this_thread: bool = False) -> bool:
+    """SCHED_FIFO ``priority`` for the threads of the control loop; 0, or ``why_not``
+    given, leaves the normal scheduler. Logged either way; a refusal (no privilege) is a
+    warning, not an error. True when applied.
+
+    Put at it now: every thread that Python's ``threading`` did not start (the
+    middleware's: Fast DDS's receive and event threads, which deliver the loop's
+    messages; the threads they start later inherit it) and, with ``this_thread``, the
+    calling one (the sim's stepping loop). The other Python threads stay at the normal
+    scheduler, the executor's above all (it deserialises and checks trajectories of up
+    to 10 000 points: seconds of a core in a burst, which must delay nothing); threads
+    they start inherit that. A control loop started later takes the priority with
+    :func:`realtime_thread`.
 
     A thread at that priority that never waits would keep its core from every ordinary
     process (two of them, the machine; a thread of the same priority in the same process
     too, so the node could not even stop it): a watchdog thread one priority above
     (:func:`_watch_runaway`) puts every thread back at the normal scheduler, and says so,
-    when the process uses more than RUNAWAY_SHARE of a core over ``window`` s.
-    node_glue.main also goes back to the normal scheduler when the node stops."""
+    when the real-time threads together use more than RUNAWAY_SHARE of a core over
+    ``window`` s (the normal threads' CPU does not count). node_glue.main also goes back
+    to the normal scheduler when the node stops."""
+    global _priority
     log = node.get_logger()
     if priority <= 0 or why_not:
         if priority > 0:
             log.info(f"parameter thread_priority {priority} not applied: {why_not}")
         return False
+    python = {t.native_id for t in threading.enumerate()}
+    if this_thread:
+        python.discard(threading.get_native_id())
     problem = ""
     for tid in _threads():
+        if tid in python:
+            continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         except ProcessLookupError:
@@ -459,6 +476,8 @@ def set_thread_priority(node, priority: int, why_not: str = "",
                     "delay its ticks; give the user an rtprio limit (docs/real_robot.md) or "
                     "set thread_priority 0 to silence this")
         return False
+    with _priority_lock:
+        _priority = priority
     watchdog = threading.Thread(target=_watch_runaway, args=(log, window), daemon=True,
                                 name="rt-watchdog")
     watchdog.start()
@@ -468,33 +487,93 @@ def set_thread_priority(node, priority: int, why_not: str = "",
             break
         except OSError:
             continue
-    log.info(f"every thread at SCHED_FIFO priority {priority} (parameter thread_priority)")
+    log.info(f"SCHED_FIFO priority {priority} (parameter thread_priority) for the "
+             f"middleware's threads{' and this one' if this_thread else ''}; the executor's "
+             "at the normal scheduler")
     return True
+
+
+_priority = 0  # what set_thread_priority applied; 0 once back at the normal scheduler
+_priority_lock = threading.Lock()  # realtime_thread against the watchdog's drop
+
+
+def realtime_thread() -> bool:
+    """The calling thread (a control loop started after :func:`set_thread_priority`) at
+    the priority that applied; False, and nothing changed, where none did or the process
+    is back at the normal scheduler."""
+    with _priority_lock:
+        if _priority <= 0:
+            return False
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(_priority))
+        except OSError:
+            return False
+        return True
 
 
 REALTIME_DROPPED = threading.Event()  # set when _watch_runaway put this process back
 
 
+def _thread_cpu(tid: int) -> float | None:
+    """CPU s a thread of this process has used (None: it has ended)."""
+    try:
+        with open(f"/proc/self/task/{tid}/schedstat") as f:  # ns, as the scheduler counts
+            return int(f.read().split()[0]) * 1e-9
+    except FileNotFoundError:
+        pass
+    except (OSError, ValueError, IndexError):
+        try:  # a kernel without schedstat: utime + stime in clock ticks
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            pass
+    return None
+
+
+def _realtime_cpu(skip: int) -> dict[int, float]:
+    """{tid: CPU s} of this process's threads at a real-time policy, but ``skip``."""
+    out = {}
+    for tid in _threads():
+        try:
+            if tid == skip or os.sched_getscheduler(tid) not in (os.SCHED_FIFO, os.SCHED_RR):
+                continue
+        except OSError:
+            continue  # a thread that has ended
+        cpu = _thread_cpu(tid)
+        if cpu is not None:
+            out[tid] = cpu
+    return out
+
+
 def _watch_runaway(log, window: float) -> None:
-    """Every ``window`` s, the process's CPU time over the window; more than
-    RUNAWAY_SHARE of a core is a loop that does not wait: back to the normal scheduler,
-    said once, and the watch ends."""
-    last = time.process_time()
+    """Every ``window`` s, the CPU time over the window of the threads at a real-time
+    policy at both of its ends (the watchdog's own aside); more than RUNAWAY_SHARE of a
+    core is a loop that does not wait: back to the normal scheduler, said once, and the
+    watch ends. The threads at the normal scheduler cannot starve anything: theirs does
+    not count."""
+    me = threading.get_native_id()
+    last = _realtime_cpu(me)
     while True:
         time.sleep(window)
-        now = time.process_time()
-        share, last = (now - last) / window, now
+        now = _realtime_cpu(me)
+        share = sum(cpu - last[tid] for tid, cpu in now.items() if tid in last) / window
+        last = now
         if share > RUNAWAY_SHARE:
-            normal_scheduling()
-            REALTIME_DROPPED.set()
-            log.error(f"this process used {share:.0%} of a core for {window:g} s at a "
-                      "real-time priority (a loop that does not wait?): every thread is back "
+            with _priority_lock:
+                REALTIME_DROPPED.set()
+                normal_scheduling()
+            log.error(f"the real-time threads of this process used {share:.0%} of a core "
+                      f"for {window:g} s (a loop that does not wait?): every thread is back "
                       "at the normal scheduler, so that the machine's other processes run")
             return
 
 
 def normal_scheduling() -> None:
-    """Every thread of this process at SCHED_OTHER (a no-op where none is real-time)."""
+    """Every thread of this process at SCHED_OTHER (a no-op where none is real-time); no
+    thread takes a real-time priority after this (:func:`realtime_thread`)."""
+    global _priority
+    _priority = 0
     for tid in _threads():
         try:
             if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):

@@ -244,8 +244,9 @@ class SimNode(TableNode, Node):
             f"at {self.servo_rate:g} Hz, real_time_factor {self.real_time_factor:g}, "
             f"lockstep {'on' if self.lockstep else 'off'}")
         # after the world is loaded (seconds of CPU that RLIMIT_RTTIME would take for a
-        # runaway thread); every thread, the services' too
-        node_glue.set_thread_priority(self, prm["thread_priority"], why_not=(
+        # runaway thread); this thread (the stepping loop) and the middleware's, not the
+        # services' executor
+        node_glue.set_thread_priority(self, prm["thread_priority"], this_thread=True, why_not=(
             "the sim runs free (real_time_factor 0)" if self.real_time_factor <= 0 else
             f"real_time_factor {self.real_time_factor:g}: faster than real time is a batch "
             "job" if self.real_time_factor > 1 else

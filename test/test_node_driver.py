@@ -253,20 +253,39 @@ MALFORMED["efforts"][0].points[0].effort = [0.1] * 7
 
 
 def test_the_control_loop_runs_at_a_real_time_priority_or_says_why_not(system):
-    """thread_priority 50 (the default): every thread of the paced sim and of the driver
-    at SCHED_FIFO 50, where the privilege allows; otherwise the log says it was refused."""
+    """thread_priority 50 (the default): the paced sim's stepping loop (its main thread),
+    the driver's control loop and the middleware's threads (Fast DDS's, named dds.*) of
+    both at SCHED_FIFO 50, where the privilege allows; the driver's executor (its main
+    thread) and its other spin threads at the normal scheduler, so that a burst of
+    trajectories there delays nothing; otherwise the log says it was refused."""
     import os
 
     for proc in (system.sim, system.driver):
         log = proc.log_text()
         if "SCHED_FIFO refused" in log:
             continue  # an unprivileged user: the warning is the behaviour
-        assert "every thread at SCHED_FIFO priority 50" in log, proc.describe()
-        prios = []
+        assert "SCHED_FIFO priority 50 (parameter thread_priority) for the middleware's " \
+            "threads" in log, proc.describe()
+        threads = {}
         for tid in os.listdir(f"/proc/{proc.pid}/task"):
-            assert os.sched_getscheduler(int(tid)) == os.SCHED_FIFO, (proc.label, tid)
-            prios.append(os.sched_getparam(int(tid)).sched_priority)
-        assert sorted(prios) == [50] * (len(prios) - 1) + [51]  # and the runaway watchdog
+            with open(f"/proc/{proc.pid}/task/{tid}/comm") as f:
+                comm = f.read().strip()
+            threads[int(tid)] = (comm, os.sched_getscheduler(int(tid)),
+                                 os.sched_getparam(int(tid)).sched_priority)
+        fifo50, watchdog = (os.SCHED_FIFO, 50), (os.SCHED_FIFO, 51)
+        dds = [t[1:] for t in threads.values() if t[0].startswith("dds.")]
+        assert dds and set(dds) == {fifo50}, (proc.label, threads)
+        assert [t[1:] for t in threads.values()].count(watchdog) == 1, (proc.label, threads)
+        main = threads[proc.pid][1:]
+        others = [t[1:] for tid, t in threads.items()
+                  if tid != proc.pid and not t[0].startswith("dds.") and t[1:] != watchdog]
+        if proc is system.sim:
+            assert main == fifo50, threads  # the stepping loop
+            assert (os.SCHED_OTHER, 0) in others, threads  # the services' executor
+        else:
+            assert main == (os.SCHED_OTHER, 0), threads  # the executor: trajectories
+            assert fifo50 in others, threads  # the control loop
+            assert others.count((os.SCHED_OTHER, 0)) >= 2, threads  # the spin threads
 
 
 @pytest.fixture(scope="module")

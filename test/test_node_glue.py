@@ -379,7 +379,8 @@ def test_write_autogroup_leaves_a_process_in_no_autogroup_alone(monkeypatch):
 
 _FIFO_PROBE = """
 import json, os, sys, threading
-from requbis_ros.node_glue import REALTIME_DROPPED, set_thread_priority
+import rclpy
+from requbis_ros.node_glue import REALTIME_DROPPED, realtime_thread, set_thread_priority
 
 class Log:
     said = []
@@ -390,14 +391,30 @@ class Node:
     log = Log()
     def get_logger(self): return self.log
 
-before = threading.Thread(target=threading.Event().wait, daemon=True)
+rclpy.init()
+ros = rclpy.create_node("fifo_probe")  # the middleware's threads (Fast DDS's)
+before = threading.Thread(target=threading.Event().wait, daemon=True, name="before")
 before.start()
 applied = set_thread_priority(Node(), int(sys.argv[1]), sys.argv[2] if len(sys.argv) > 2 else "")
-after = threading.Thread(target=threading.Event().wait, daemon=True)
-after.start()  # started later: inherits it
-policies = sorted({(os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)
-                   for t in os.listdir("/proc/self/task")})
-print(json.dumps({"applied": applied, "policies": policies, "said": Node.log.said}))
+after = threading.Thread(target=threading.Event().wait, daemon=True, name="after")
+after.start()  # started by the executor's thread: inherits the normal scheduler
+asked, ready = [], threading.Event()
+def loop():
+    asked.append(realtime_thread())
+    ready.set()
+    threading.Event().wait()
+threading.Thread(target=loop, daemon=True, name="loop").start()
+ready.wait()
+python = {t.native_id: t.name for t in threading.enumerate()}
+policies = {}
+for t in os.listdir("/proc/self/task"):
+    with open(f"/proc/self/task/{t}/comm") as f:
+        comm = f.read().strip()
+    kind = python.get(int(t)) or ("dds" if comm.startswith("dds.") else "other native")
+    policies.setdefault(kind, set()).add(
+        (os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority))
+print(json.dumps({"applied": applied, "asked": asked, "said": Node.log.said,
+                  "policies": {k: sorted(v) for k, v in policies.items()}}))
 """
 
 
@@ -415,24 +432,35 @@ def _fifo_probe(*args):
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="POSIX scheduling")
-def test_thread_priority_puts_every_thread_at_sched_fifo_or_says_why_not():
-    """The sim's and the drivers' loop: every thread, also those started later. Where the
-    privilege is missing (an unprivileged user, a container without real-time runtime)
-    a warning says so and nothing changes."""
+def test_thread_priority_puts_the_middleware_and_the_loop_at_sched_fifo_or_says_why_not():
+    """The sim's and the drivers' loop: the middleware's threads (Fast DDS's) at once, a
+    control loop that asks (realtime_thread); the executor's thread and the Python threads
+    it starts stay at the normal scheduler. Where the privilege is missing (an
+    unprivileged user, a container without real-time runtime) a warning says so and
+    nothing changes."""
+    other = [[os.SCHED_OTHER, 0]]
     r = _fifo_probe("7")
-    if r["applied"]:  # (and the runaway watchdog one above)
-        assert r["policies"] == [[os.SCHED_FIFO, 7], [os.SCHED_FIFO, 8]]
-        assert r["said"] == [["info", "every thread at SCHED_FIFO priority 7 (parameter "
-                              "thread_priority)"]]
+    if r["applied"]:
+        fifo = [[os.SCHED_FIFO, 7]]
+        assert r["policies"]["dds"] == fifo and r["policies"]["loop"] == fifo, r
+        assert r["policies"]["rt-watchdog"] == [[os.SCHED_FIFO, 8]], r
+        for thread in ("MainThread", "before", "after"):
+            assert r["policies"][thread] == other, r
+        assert r["asked"] == [True]
+        assert r["said"] == [["info", "SCHED_FIFO priority 7 (parameter thread_priority) for "
+                              "the middleware's threads; the executor's at the normal "
+                              "scheduler"]]
     else:
-        assert r["policies"] == [[os.SCHED_OTHER, 0]]
+        assert {p for v in r["policies"].values() for p in map(tuple, v)} == {tuple(other[0])}
         assert r["said"][0][0] == "warning" and "SCHED_FIFO refused" in r["said"][0][1]
-    off = _fifo_probe("0")
-    assert off == {"applied": False, "policies": [[os.SCHED_OTHER, 0]], "said": []}
-    free = _fifo_probe("50", "the sim runs free (real_time_factor 0)")
-    assert not free["applied"] and free["policies"] == [[os.SCHED_OTHER, 0]]
-    assert free["said"] == [["info", "parameter thread_priority 50 not applied: the sim runs "
-                             "free (real_time_factor 0)"]]
+        assert r["asked"] == [False]
+    for args in (["0"], ["50", "the sim runs free (real_time_factor 0)"]):
+        off = _fifo_probe(*args)
+        assert not off["applied"] and off["asked"] == [False], off
+        assert {p for v in off["policies"].values() for p in map(tuple, v)} == \
+            {tuple(other[0])}, off
+    assert off["said"] == [["info", "parameter thread_priority 50 not applied: the sim runs "
+                            "free (real_time_factor 0)"]]
 
 
 def test_thread_priority_refused_is_a_warning_not_an_error(monkeypatch):
@@ -454,7 +482,7 @@ def test_thread_priority_refused_is_a_warning_not_an_error(monkeypatch):
 
 _RUNAWAY_PROBE = """
 import os, sys, threading, time
-from requbis_ros.node_glue import REALTIME_DROPPED, set_thread_priority
+from requbis_ros.node_glue import REALTIME_DROPPED, realtime_thread, set_thread_priority
 
 said = []
 class Node:
@@ -467,14 +495,18 @@ def spin(until):  # a loop that never waits, at a real-time priority
     while os.sched_getscheduler(0) == os.SCHED_FIFO and time.monotonic() < until:
         pass
 
-if not set_thread_priority(Node(), 10, window=0.3):
+def rt_spin(until):  # a control loop started later, which takes the priority
+    assert realtime_thread()
+    spin(until)
+
+if not set_thread_priority(Node(), 10, window=0.3, this_thread=sys.argv[1] == "main"):
     print("refused")
 else:
     t0 = time.monotonic()
-    if sys.argv[1] == "main":
+    if sys.argv[1] == "main":  # the sim's stepping loop
         spin(t0 + 5.0)
-    else:  # in a thread of its own, the main thread waiting (as in rclpy.spin)
-        t = threading.Thread(target=spin, args=(t0 + 5.0,))
+    else:  # in a thread of its own, the main thread waiting (the driver's loop)
+        t = threading.Thread(target=rt_spin, args=(t0 + 5.0,))
         t.start()
         t.join()
     print(os.sched_getscheduler(0) == os.SCHED_OTHER and REALTIME_DROPPED.is_set(),
@@ -483,21 +515,73 @@ else:
 """
 
 
+def _runaway_probe(probe, where):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", probe, where], capture_output=True,
+                         text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    if out.stdout.strip() == "refused":
+        pytest.skip("no privilege for SCHED_FIFO here (the refusal is tested above)")
+    return out.stdout
+
+
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="POSIX scheduling")
 @pytest.mark.parametrize("where", ["main", "thread"])
 def test_a_real_time_process_that_spins_is_put_back_at_the_normal_scheduler(where):
     """A 100 % loop at SCHED_FIFO keeps a core from every ordinary process (two of them,
     the machine), and from the node's own threads of that priority: the watchdog one
     priority above puts the process back after a window (0.3 s here) of it."""
-    import subprocess
-    import sys
+    out = _runaway_probe(_RUNAWAY_PROBE, where)
+    back, took = out.split("\n")[0].split()
+    assert back == "True" and float(took) < 3.0, out
+    assert "of a core" in out and "normal scheduler" in out
 
-    out = subprocess.run([sys.executable, "-c", _RUNAWAY_PROBE, where], capture_output=True,
-                         text=True, timeout=60,
-                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
-    assert out.returncode == 0, out.stderr
-    if out.stdout.strip() == "refused":
-        pytest.skip("no privilege for SCHED_FIFO here (the refusal is tested above)")
-    back, took = out.stdout.split("\n")[0].split()
-    assert back == "True" and float(took) < 3.0, out.stdout
-    assert "of a core" in out.stdout and "normal scheduler" in out.stdout
+
+_BURST_PROBE = """
+import os, sys, threading, time
+from requbis_ros.node_glue import REALTIME_DROPPED, realtime_thread, set_thread_priority
+
+said = []
+class Node:
+    def get_logger(self):
+        return type("L", (), {"info": lambda _, m: said.append(m),
+                              "warning": lambda _, m: said.append(m),
+                              "error": lambda _, m: said.append(m)})()
+
+if not set_thread_priority(Node(), 10, window=0.3):
+    print("refused")
+else:
+    done, policy = threading.Event(), []
+    def control_loop():  # at real time, waiting for its next state
+        assert realtime_thread()
+        while not done.wait(0.005):
+            pass
+        policy.append(os.sched_getscheduler(0))
+    loop = threading.Thread(target=control_loop)
+    loop.start()
+    t0 = time.monotonic()
+    spent = time.thread_time()
+    while time.monotonic() < t0 + 2.0:  # the executor's burst: 2 s of a core, 6 windows
+        sum(range(1000))
+    spent = time.thread_time() - spent
+    done.set()
+    loop.join()
+    print(REALTIME_DROPPED.is_set(), policy == [os.SCHED_FIFO],
+          os.sched_getscheduler(0) == os.SCHED_OTHER, round(spent, 2))
+    print(said)
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="POSIX scheduling")
+def test_a_burst_of_the_executors_thread_keeps_the_control_loop_at_real_time():
+    """A hostile review's burst (30 trajectories of 10 000 points to a driver: seconds of
+    its executor's thread, which deserialises and checks them) is CPU at the normal
+    scheduler, which delays no other process: the watchdog does not count it, and the
+    control loop, waiting at SCHED_FIFO meanwhile, keeps its priority."""
+    out = _runaway_probe(_BURST_PROBE, "burst")
+    dropped, loop_fifo, main_other, spent = out.split("\n")[0].split()
+    assert float(spent) > 1.0, out  # the burst did use a core for 3 windows and more
+    assert (dropped, loop_fifo, main_other) == ("False", "True", "True"), out
