@@ -66,12 +66,39 @@ def _doubles(values, offset: int) -> tuple[bytes, int]:
     return out, offset
 
 
+def frame_id_field(frame_id: str) -> bytes:
+    """The bytes of ``frame_id`` as it stands at offset 12 of a serialized JointState (its
+    length, the text, the NUL): what :meth:`JointStateCodec.has_frame_id` compares."""
+    raw = frame_id.encode() + b"\x00"
+    return struct.pack("<I", len(raw)) + raw
+
+
 class JointStateCodec:
-    """Encodes JointStates for fixed ``names``; decodes any JointState."""
+    """Encodes JointStates for fixed ``names`` (and ``frame_id``); decodes any JointState."""
 
     def __init__(self, names: Sequence[str], frame_id: str = ""):
         self.names = list(names)
+        self.frame_id = frame_id
         self._prefix = encode_prefix(self.names, frame_id)
+        self._frame_field = frame_id_field(frame_id)
+
+    def has_frame_id(self, data: bytes) -> bool:
+        """Whether the serialized JointState ``data`` has this codec's frame id (one slice
+        compared: the sim's identity on the hot topics, docs/DESIGN.md)."""
+        return data[12:12 + len(self._frame_field)] == self._frame_field
+
+    @staticmethod
+    def frame_id_of(data: bytes) -> str:
+        """The frame id of a serialized JointState; CdrError if the bytes are not one."""
+        try:
+            if data[:4] != HEADER:
+                raise CdrError(f"not little-endian CDR (header {bytes(data[:4]).hex()})")
+            n = struct.unpack_from("<I", data, 12)[0]
+            if n == 0 or 16 + n > len(data):
+                raise CdrError("the frame id runs past the end")
+            return bytes(data[16:15 + n]).decode()
+        except (struct.error, UnicodeDecodeError) as e:
+            raise CdrError(f"not a JointState: {e}") from None
 
     def encode(self, stamp_ns: int, positions, velocities=None, efforts=None) -> bytes:
         """The serialized JointState (stamp in ns, arrays of len(names) or None = empty)."""

@@ -274,6 +274,9 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("connect_timeout", 10.0, "s to wait for the backend to open", **_POSITIVE),
         Param("state_timeout", 2.0, "sim: s without a state from the sim that is an error",
               **_POSITIVE),
+        Param("sim_identity", "", "sim: the identity of the sim to follow (the frame id of "
+              "its states); '' = the first heard, and after it fell silent for state_timeout "
+              "the next"),
         Param("watchdog_timeout", 0.2, "s between two ticks, on the driver's clock and the "
               "wall clock both, after which the running trajectory is dropped",
               runtime=True, **_POSITIVE),
@@ -358,6 +361,9 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("record_size", [360, 240], "[width, height] of the frames"),
         Param("discovery_wait", 1.0, "s to look for another sim on this ROS domain at start",
               low=0.0),
+        Param("identity", "", "this sim's identity: the frame id of its joint states, which "
+              "its drivers' goals must carry ('' = a random one; bringup gives its drivers "
+              "and its sim one)"),
         Param("<snake>.spawn", None, "[x, y, z, yaw] of <snake>_link_0 at start (default: "
               "side by side)", type="double[]")),
     "recorder": _table(
@@ -414,6 +420,17 @@ def set_niceness(nice: int) -> str:
         if problem:
             problems.append(problem)
     return "; ".join(problems)
+
+
+IDENTITY = re.compile(r"[A-Za-z0-9_.-]{1,64}")  # a sim's identity (the sim and its drivers)
+
+
+def check_identity(name: str, value: str) -> str:
+    """``value`` if '' or a sim identity (1-64 of A-Z a-z 0-9 _ . -), else ValueError."""
+    if value and not IDENTITY.fullmatch(value):
+        raise ValueError(f"{name} must be 1-64 characters of A-Z a-z 0-9 _ . - (or '' for "
+                         f"any), got {show(value)}")
+    return value
 
 
 RUNAWAY_SHARE = 0.9  # of one core, over RUNAWAY_WINDOW: a real-time process that spins

@@ -11,6 +11,7 @@ no sim).
 from __future__ import annotations
 
 import math
+import secrets
 from dataclasses import dataclass, field
 
 from requbis_ros.core.urdf import SNAKES
@@ -43,6 +44,9 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
     backend sim), the gait node and the mode manager, every node but sim with
     ``use_sim_time``. ``lockstep`` False: the sim runs on its own clock.
     ``sim_overrides``: more sim parameters (name to value), e.g. friction or recording.
+    The sim gets an ``identity`` (its ``identity`` override, else a new random one) and
+    every driver the same as ``sim_identity``: the drivers follow that sim only, never a
+    second suite's on the same ROS domain (docs/DESIGN.md).
 
     Real robot (``real`` True): no sim; a driver for each snake of ``ports`` ({snake: serial
     port of its bus adapter}, at least one) with config/driver_dynamixel.yaml (backend
@@ -56,7 +60,8 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
     ValueError on a bad combination.
     """
     drivers: dict = dict(driver_overrides or {})
-    for reserved in ("snake", "backend", "use_sim_time", "port", "attachment_port"):
+    for reserved in ("snake", "backend", "use_sim_time", "port", "attachment_port",
+                     "sim_identity"):
         if reserved in drivers:
             raise ValueError(f"driver parameter {reserved} is set by the bringup itself"
                              + (" (use the port options)" if "port" in reserved else ""))
@@ -119,11 +124,13 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
         sim_params["lockstep"] = bool(lockstep)
     # the first step waits for these drivers: a run does not depend on when they came up
     sim_params.setdefault("wait_for_drivers", list(snakes))
+    # the drivers follow this sim only: a second suite's sim on the domain is not theirs
+    identity = sim_params.setdefault("identity", secrets.token_hex(6))
     specs = [NodeSpec("sim", "sim", "requbis_sim.sim_node", "", "sim.yaml", sim_params)]
     for snake in snakes:
         specs.append(NodeSpec(
             f"driver_{snake}", "driver", "requbis_ros.driver_node", snake, "driver.yaml",
-            {"snake": snake, "use_sim_time": True, **drivers},
+            {"snake": snake, "use_sim_time": True, "sim_identity": identity, **drivers},
         ))
     if gait:
         specs.append(NodeSpec("gait", "gait", "requbis_ros.gait_node", "", "gaits.yaml",

@@ -65,6 +65,7 @@ from __future__ import annotations
 import collections
 import os
 import queue
+import secrets
 import sys
 import threading
 import time
@@ -90,6 +91,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from requbis_ros import node_glue
 from requbis_ros.core import model
+from requbis_ros.core.echo import show
 from requbis_ros.joint_state_cdr import CdrError, JointStateCodec
 from requbis_ros.node_glue import LATCHED, PARAMETERS, RELIABLE, TableNode
 from requbis_ros.waiting import (
@@ -112,6 +114,7 @@ ATTACHED_PERIOD = 0.1  # sim s between looks at the attachment joints
 WAIT_LOG_PERIOD = 10.0  # wall s between two "waiting for the drivers" lines
 SERVICE_WAIT = 120.0  # wall s a service call waits for the loop before it gives up
 THROTTLE_S = 2.0
+FOREIGN_LOGGED = 8  # foreign identities logged per snake (then counted only)
 
 
 def time_msg(ns: int) -> Time:
@@ -136,6 +139,8 @@ class _Bus:
     missed: int = 0
     timeouts: int = 0
     refused: int = 0
+    foreign: int = 0  # goals with another sim's identity (a second suite's): ignored
+    foreign_ids: set = field(default_factory=set)  # (logged once each, up to FOREIGN_LOGGED)
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2000))
 
 
@@ -165,6 +170,10 @@ class SimNode(TableNode, Node):
         if unknown:
             raise ValueError(f"wait_for_drivers names {unknown}, not among the snakes "
                              f"{self.snakes}")
+        # in the frame id of every state; a goal must carry it (another suite's drivers,
+        # following another sim on this domain, would otherwise drive this one)
+        self.identity = node_glue.check_identity("identity", str(prm["identity"])) or \
+            secrets.token_hex(6)
         gt_rate = prm["ground_truth_rate"]
         self.record_dir = str(prm["record_dir"])
         record_fps = prm["record_fps"]
@@ -210,7 +219,7 @@ class SimNode(TableNode, Node):
             names = model.joint_names(s)
             self.buses[s] = _Bus(
                 SnakeServos(self.client_id, self.world.bodies[s], names, lo, hi),
-                JointStateCodec(names),
+                JointStateCodec(names, frame_id=self.identity),
                 self.create_publisher(JointState, f"/{s}/sim/joint_states", RELIABLE),
                 self.create_publisher(Bool, f"/{s}/sim/attached", LATCHED))
             self._waiter.add(self.create_subscription(
@@ -242,7 +251,8 @@ class SimNode(TableNode, Node):
         self.get_logger().info(
             f"world up: {', '.join(self.snakes)}, {self.physics_rate:g} Hz physics, servos "
             f"at {self.servo_rate:g} Hz, real_time_factor {self.real_time_factor:g}, "
-            f"lockstep {'on' if self.lockstep else 'off'}")
+            f"lockstep {'on' if self.lockstep else 'off'}, identity {self.identity} (the "
+            "frame id of its joint states; goals without it are ignored)")
         # after the world is loaded (seconds of CPU that RLIMIT_RTTIME would take for a
         # runaway thread); this thread (the stepping loop) and the middleware's, not the
         # services' executor
@@ -395,6 +405,9 @@ class SimNode(TableNode, Node):
 
         def cb(data: bytes) -> None:
             now = time.monotonic()
+            if not bus.codec.has_frame_id(data):
+                self._foreign_goal(snake, bus, data)
+                return
             try:
                 stamp_ns, got, q, v, _ = JointStateCodec.decode(data)
             except CdrError as e:
@@ -429,6 +442,23 @@ class SimNode(TableNode, Node):
                 bus.answers += 1
 
         return cb
+
+    def _foreign_goal(self, snake: str, bus: _Bus, data: bytes) -> None:
+        """A goal not stamped with this sim's identity: counted, logged once per identity,
+        not applied, no answer in the lockstep."""
+        bus.foreign += 1
+        try:
+            other = JointStateCodec.frame_id_of(data)
+        except CdrError as e:
+            other = f"(unreadable: {e})"
+        if other in bus.foreign_ids or len(bus.foreign_ids) >= FOREIGN_LOGGED:
+            return
+        bus.foreign_ids.add(other)
+        self.get_logger().error(
+            f"{snake}: goals on /{snake}/sim/joint_command for another sim (identity "
+            f"{show(other)}, this sim's is {self.identity}) ignored: a second suite's driver "
+            f"on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')}? (counted as "
+            "foreign_goals on /diagnostics; logged once per identity)")
 
     def _publish_states(self, stamp, stamp_ns: int, count: bool = True) -> None:
         for bus in self.buses.values():
@@ -566,17 +596,19 @@ class SimNode(TableNode, Node):
         for snake, bus in self.buses.items():
             lat = np.array(bus.latencies) * 1e3 if bus.latencies else np.zeros(1)
             behind = bus.ticks and (bus.late + bus.missed) > 0.01 * bus.ticks
-            level = 1 if (behind or bus.timeouts or bus.refused) else 0
+            level = 1 if (behind or bus.timeouts or bus.refused or bus.foreign) else 0
             statuses.append(DiagnosticStatus(
                 level=bytes([level]), name=f"sim: {snake} servos", hardware_id=snake,
                 message=("driver taking part" if bus.member else "no driver answering")
                 + (f"; {bus.timeouts} lockstep timeouts" if bus.timeouts else "")
+                + (f"; {bus.foreign} goals for another sim ignored" if bus.foreign else "")
                 + (f"; {bus.late + bus.missed} of {bus.ticks} ticks late or missed"
                    if behind else ""),
                 values=[KeyValue(key=k, value=str(v)) for k, v in (
                     ("member", bus.member), ("ticks", bus.ticks), ("answers", bus.answers),
                     ("late", bus.late), ("missed", bus.missed), ("timeouts", bus.timeouts),
-                    ("refused", bus.refused),
+                    ("refused", bus.refused), ("foreign_goals", bus.foreign),
+                    ("identity", self.identity),
                     ("answer_p50_ms", f"{np.percentile(lat, 50):.3f}"),
                     ("answer_p99_ms", f"{np.percentile(lat, 99):.3f}"),
                     ("torque_on", bus.servos.torque_on))]))

@@ -62,20 +62,31 @@ def test_node_specs():
     specs = nodes.node_specs(lockstep=False, real_time_factor=0.0, gui=True)
     assert [s.label for s in specs] == EXPECTED
     by = {s.label: s for s in specs}
+    identity = by["sim"].parameters["identity"]  # a new one each time: the drivers follow it
+    assert re.fullmatch(r"[0-9a-f]{12}", identity)
     assert by["sim"].parameters == {"gui": True, "real_time_factor": 0.0, "lockstep": False,
-                                    "wait_for_drivers": ["snake_a", "snake_b"]}
+                                    "wait_for_drivers": ["snake_a", "snake_b"],
+                                    "identity": identity}
     for snake in ("snake_a", "snake_b"):
         d = by[f"driver_{snake}"]
         assert d.namespace == snake and d.executable == "driver"
-        assert d.parameters == {"snake": snake, "use_sim_time": True}
+        assert d.parameters == {"snake": snake, "use_sim_time": True,
+                                "sim_identity": identity}
     assert by["gait"].parameters == {"use_sim_time": True}
     assert by["gait"].namespace == ""
     assert by["mode_manager"].parameters == {"use_sim_time": True}
     assert [s.label for s in nodes.node_specs(gait=False)] == EXPECTED[:3] + EXPECTED[4:]
-    # nothing forced over sim.yaml but the drivers the first step waits for
-    assert nodes.node_specs()[0].parameters == {"wait_for_drivers": ["snake_a", "snake_b"]}
-    assert nodes.node_specs(snakes=("snake_a",))[0].parameters == {
-        "wait_for_drivers": ["snake_a"]}
+    # nothing forced over sim.yaml but the drivers the first step waits for and the identity
+    one, two = nodes.node_specs(), nodes.node_specs(snakes=("snake_a",))
+    assert one[0].parameters["identity"] != two[0].parameters["identity"]  # two suites
+    assert one[0].parameters == {"wait_for_drivers": ["snake_a", "snake_b"],
+                                 "identity": one[0].parameters["identity"]}
+    assert two[0].parameters == {"wait_for_drivers": ["snake_a"],
+                                 "identity": two[0].parameters["identity"]}
+    given = nodes.node_specs(sim_overrides={"identity": "mine"})
+    assert [s.parameters.get("sim_identity") for s in given[1:3]] == ["mine", "mine"]
+    with pytest.raises(ValueError, match="sim_identity is set by the bringup itself"):
+        nodes.node_specs(driver_overrides={"sim_identity": "x"})
 
 
 def test_dry_run_commands():
@@ -388,12 +399,15 @@ def test_launch_file_builds_the_nodes_with_stub_launch(monkeypatch, tmp_path):
     specs = nodes.node_specs(gui=True, real_time_factor=0.5, lockstep=False)
     assert [n.kwargs["executable"] for n in built] == [s.executable for s in specs]
     assert [n.kwargs["namespace"] for n in built] == [s.namespace or None for s in specs]
+    identity = built[0].kwargs["parameters"][-1]["identity"]  # a new one each call
     for n, s in zip(built, specs):
         assert n.kwargs["package"] == "requbis_ros"
         files = [p for p in n.kwargs["parameters"] if isinstance(p, str)]
         dicts = [p for p in n.kwargs["parameters"] if isinstance(p, dict)]
         assert files == ([str(share / "config" / "gaits.yaml")] if s.label == "gait" else [])
-        assert dicts == [s.parameters]
+        same = {k: identity if k in ("identity", "sim_identity") else v
+                for k, v in s.parameters.items()}
+        assert dicts == [same]  # the drivers follow the sim the launch starts
     context["gait"] = "false"
     assert len(opaque.kwargs["function"](context)) == 4
     # the real robot: one driver per given port, no sim, the same list as bringup --real

@@ -51,3 +51,24 @@ def test_decode_refuses_what_is_not_a_joint_state():
     for bad in (b"", b"\x01\x00\x00\x00" + good[4:], good[:20], good[:-9]):
         with pytest.raises(CdrError):
             JointStateCodec.decode(bad)
+
+
+@pytest.mark.parametrize("frame", ["", "a", "3f9c2a71d0e4", "sim é"])
+def test_frame_id_read_from_rclpys_bytes(frame):
+    """The sim's identity travels in the frame id: read back from what rclpy writes, and
+    compared by one slice; another identity (also one that starts the same) is not it."""
+    rng = random.Random(7)
+    names = [f"snake_a_joint_{i}" for i in range(7)]
+    data = serialize_message(message(rng, names, [np.zeros(7)] * 3, frame))
+    assert JointStateCodec.frame_id_of(data) == frame
+    assert JointStateCodec(names, frame).has_frame_id(data)
+    for other in (frame + "x", frame[:-1], "b" + frame):
+        if other != frame:
+            assert not JointStateCodec(names, other).has_frame_id(data)
+
+
+def test_frame_id_of_bytes_that_are_no_joint_state():
+    for bad in (b"", b"\x00\x01\x00\x00" + b"\x00" * 8, b"\x01\x00\x00\x00" + b"\x00" * 20,
+                b"\x00\x01\x00\x00" + b"\x00" * 8 + b"\xff\x00\x00\x00abc"):
+        with pytest.raises(CdrError):
+            JointStateCodec.frame_id_of(bad)

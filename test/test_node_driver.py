@@ -487,6 +487,87 @@ def test_a_second_sim_on_the_domain_is_refused(system):
     system.spin_until(lambda: system.states.count > n + 10, MOVE, "joint states")
 
 
+def _sim_identity(proc) -> str:
+    match = proc.wait_for_log(r"identity ([0-9a-f]+) \(the frame id", START)
+    return match.group(1)
+
+
+def test_a_second_sims_states_and_goals_are_not_used(system):
+    """A second suite on the domain (its sim, its drivers): states with another sim's
+    identity in the frame id are not used by the driver, which follows its sim (logged
+    once), and goals with another identity are ignored by the sim (counted, logged once),
+    so neither suite's nodes drive the other's snakes."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from requbis_ros.joint_state_cdr import JointStateCodec
+
+    ident = _sim_identity(system.sim)
+    assert f"following the sim '{ident}'" in system.driver.log_text(), system.driver.describe()
+    diags = system.ros.subscribe("/diagnostics", DiagnosticArray)
+    intruder = JointStateCodec(NAMES, "intruder")
+    states_pub = system.ros.publisher(f"/{SNAKE}/sim/joint_states", JointState)
+    goals_pub = system.ros.publisher(f"/{SNAKE}/sim/joint_command", JointState)
+    system.ros.wait_for_subscribers(states_pub, 1, START, system.procs)
+    system.ros.wait_for_subscribers(goals_pub, 1, START, system.procs)
+    n, driver_since, sim_since = system.states.count, system.driver.log_offset(), \
+        system.sim.log_offset()
+    before = system.q()
+    far = int((system.sim_now() + 100.0) * 1e9)  # if used, the driver's clock would jump
+    sent = [0]
+
+    def send_some():  # one of each per spin of the client
+        states_pub.publish(intruder.encode(far + sent[0], [0.7] * 7, [0.0] * 7, [0.0] * 7))
+        goals_pub.publish(intruder.encode(far + sent[0], [0.7] * 7))
+        sent[0] += 1
+        return sent[0] >= 40
+
+    system.spin_until(send_some, MOVE, "40 states and goals of another sim sent")
+    system.driver.wait_for_log(
+        r"a second sim \(identity 'intruder'\) publishes on /snake_a/sim/joint_states on "
+        r"ROS domain \d+: its states are not used; this driver follows the sim '"
+        + ident + "'", MOVE, since=driver_since)
+    system.sim.wait_for_log(
+        r"snake_a: goals on /snake_a/sim/joint_command for another sim \(identity "
+        rf"'intruder', this sim's is {ident}\) ignored", MOVE, since=sim_since)
+
+    def counted():  # every foreign goal counted by the sim, none applied
+        for msg in diags.since(0):
+            for st in msg.status:
+                if st.name == "sim: snake_a servos":
+                    values = {kv.key: kv.value for kv in st.values}
+                    if values["foreign_goals"] == "40":
+                        return values
+        return None
+
+    values = system.spin_until(counted, MOVE, "the sim's foreign_goals at 40")
+    assert values["identity"] == ident and values["refused"] == "0", values
+    window = system.states.since(n)
+    assert window and all(msg.header.frame_id == ident for msg in window)
+    moved = max(float(np.max(np.abs(np.array(msg.position) - before))) for msg in window)
+    assert moved < 0.05, moved  # neither the states' 0.7 nor the goals' came through
+    assert max(stamp_s(msg.header.stamp) for msg in window) < far * 1e-9 - 50.0
+    for proc, line in ((system.driver, "a second sim (identity 'intruder')"),
+                       (system.sim, "for another sim (identity 'intruder'")):
+        assert proc.log_text().count(line) == 1, proc.describe()  # once, not per message
+    n = system.states.count  # and both run on
+    system.spin_until(lambda: system.states.count > n + 10, MOVE, "joint states")
+
+
+def test_a_driver_given_another_sims_identity_takes_none_of_its_states(system):
+    """A second suite's driver (bringup gave it its own sim's identity) beside this sim: it
+    never follows this one, and says why it cannot start."""
+    proc = rosproc.start_node("driver", label="driver_other_suite", log_dir=system.logs,
+                              env=system.env, params={"sim_identity": "other-suite",
+                                                      "connect_timeout": 3.0})
+    assert proc.wait_exit(START) == 1, proc.describe()
+    text = proc.log_text()
+    ident = _sim_identity(system.sim)
+    assert ("no joint states of the sim other-suite (sim_identity) on "
+            "/snake_a/sim/joint_states within 3 s;") in text, text
+    assert f"of another sim ({ident}) on ROS domain" in text, text
+    assert "following the sim" not in text, text
+
+
 def test_driver_without_sim_exits_nonzero(system):
     env = rosproc.other_domain_env(system.env)
     proc = rosproc.start_node("driver", label="driver_no_sim", log_dir=system.logs, env=env,

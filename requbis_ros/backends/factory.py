@@ -16,7 +16,8 @@ def make_backend(name: str, joint_names: Sequence[str], lower, upper, **options)
     ``sim`` (alias ``pybullet``): the sim node's servos over its topics
     (:class:`~requbis_ros.backends.sim_bridge.SimBridgeBackend`); options ``snake``,
     ``context`` (rclpy context), ``connect_timeout``, ``state_timeout``,
-    ``attachment_timeout`` (wall s).
+    ``attachment_timeout`` (wall s), ``sim_identity`` (the sim to follow, '' = the first
+    heard).
     ``dynamixel``: see :func:`requbis_ros.backends.dynamixel.from_options`.
     """
     name = ALIASES.get(name, name)
@@ -28,6 +29,7 @@ def make_backend(name: str, joint_names: Sequence[str], lower, upper, **options)
             context=options.get("context"),
             connect_timeout=float(options.get("connect_timeout", 10.0)),
             state_timeout=float(options.get("state_timeout", 2.0)),
+            sim_identity=str(options.get("sim_identity", "") or ""),
             attachment_timeout=float(options.get("attachment_timeout", ATTACHMENT_TIMEOUT)))
     if name == "dynamixel":
         from .dynamixel import from_options

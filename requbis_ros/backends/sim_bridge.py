@@ -20,6 +20,12 @@ held until the next one), switches the torque with ``/<snake>/sim/set_torque``
 - A sim that restarts (its clock goes back) is reported and :meth:`take_resync` makes the
   driver hold the present positions, as after a servo that came back; a sim that stops is
   reported by :meth:`read` and on ``/diagnostics`` and survived.
+- Each sim has an identity, the frame id of its states. The backend follows one sim:
+  ``sim_identity`` (bringup gives its sim's) or else the first it hears, and a new one
+  only after the one followed fell silent for ``state_timeout`` (a restarted sim). States
+  of any other sim (a second suite's on the same domain) are not used, counted and logged
+  once per identity; the goals carry the identity followed, and a sim ignores goals that
+  do not carry its own.
 
 The backend's ROS entities live on a node of their own, ``/<snake>/sim_bridge``: the states
 are taken by :meth:`read` itself, in the control loop's thread
@@ -31,6 +37,7 @@ the bridge shares its process's DDS participant.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from typing import Sequence
@@ -43,8 +50,9 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import SetBool
 
+from ..core.echo import show
 from ..joint_state_cdr import CdrError, JointStateCodec
-from ..node_glue import LATCHED, RELIABLE
+from ..node_glue import LATCHED, RELIABLE, check_identity
 from ..waiting import ManualCallbackGroup, SpinThread, SubscriptionWaiter
 from .base import (
     ATTACHMENT_TIMEOUT,
@@ -57,6 +65,8 @@ from .base import (
     ServoBackend,
 )
 
+FOREIGN_LOGGED = 8  # other sims' identities logged (then counted only)
+
 
 class SimBridgeBackend(ServoBackend):
     """One snake's simulated servos, reached through the sim node's topics."""
@@ -67,7 +77,7 @@ class SimBridgeBackend(ServoBackend):
     def __init__(self, snake: str, joint_names: Sequence[str], lower, upper, *,
                  context=None, connect_timeout: float = 10.0, state_timeout: float = 2.0,
                  service_timeout: float = 5.0,
-                 attachment_timeout: float = ATTACHMENT_TIMEOUT):
+                 attachment_timeout: float = ATTACHMENT_TIMEOUT, sim_identity: str = ""):
         super().__init__(joint_names, lower, upper)
         for name, value in (("connect_timeout", connect_timeout),
                             ("state_timeout", state_timeout),
@@ -83,7 +93,14 @@ class SimBridgeBackend(ServoBackend):
         self.attachment_timeout = float(attachment_timeout)
         self.topic = f"/{snake}/sim"
         self._index = {n: i for i, n in enumerate(self.joint_names)}
-        self._codec = JointStateCodec(self.joint_names)
+        self.fixed_identity = check_identity("sim_identity", sim_identity)
+        self.identity = self.fixed_identity  # of the sim followed
+        self._following = bool(self.fixed_identity)  # (else: none heard yet)
+        self._codec = JointStateCodec(self.joint_names, self.identity)  # the goals
+        self._foreign = 0  # states of another sim, not used
+        self._foreign_at = -float("inf")  # monotonic s of the last of them
+        self._new_sim = False  # following a new identity: resync at its first state
+        self._foreign_ids: set[str] = set()  # logged once each (up to FOREIGN_LOGGED)
         self._lock = threading.Lock()  # events and resync: set by read(), taken by others
         self._state: tuple | None = None  # (stamp ns, q, v, e, monotonic receipt)
         self._seq = 0  # states received
@@ -137,6 +154,11 @@ class SimBridgeBackend(ServoBackend):
         got = self._seq > 0
         if self._bad_names:
             reason = self._bad_names
+        elif not got and self._foreign:
+            reason = (f"no joint states of the sim {self.fixed_identity} (sim_identity) on "
+                      f"{self.topic}/joint_states within {self.connect_timeout:g} s; "
+                      f"{self._foreign} of another sim ({', '.join(sorted(self._foreign_ids))})"
+                      f" on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')} not used")
         elif not got:
             reason = (f"no joint states on {self.topic}/joint_states within "
                       f"{self.connect_timeout:g} s (is the sim running, on this ROS domain?)")
@@ -162,6 +184,9 @@ class SimBridgeBackend(ServoBackend):
 
     def _on_state(self, data: bytes) -> None:
         n = len(self.joint_names)
+        if not (self._following and self._codec.has_frame_id(data)) and \
+                not self._follow(data):
+            return
         try:
             stamp_ns, names, q, v, e = JointStateCodec.decode(data)
         except CdrError as err:
@@ -185,19 +210,62 @@ class SimBridgeBackend(ServoBackend):
             return
         q, v, e = q[order].copy(), v[order].copy(), e[order].copy()
         with self._lock:
-            if self._state is not None and stamp_ns < self._state[0]:
+            if self._state is not None and (stamp_ns < self._state[0] or self._new_sim):
                 self._restarts += 1
                 self._resync = True
                 self._torque_on = True  # a new sim's servos hold their positions
                 self._events.append((DIAG_WARN, (
-                    f"{self.snake}: the sim restarted (its clock went back from "
-                    f"{self._state[0] * 1e-9:.3f} to {stamp_ns * 1e-9:.3f} s): holding the "
-                    "present positions")))
+                    f"{self.snake}: the sim restarted (" + (
+                        f"a new identity, {self.identity}" if self._new_sim else
+                        f"its clock went back from {self._state[0] * 1e-9:.3f} to "
+                        f"{stamp_ns * 1e-9:.3f} s") + "): holding the present positions")))
+            self._new_sim = False
             if self._lost:
                 self._lost = False
                 self._events.append((DIAG_OK, f"{self.snake}: joint states from the sim again"))
             self._state = (stamp_ns, q, v, e, time.monotonic(), data)
             self._seq += 1
+
+    def _follow(self, data: bytes) -> bool:
+        """A state whose frame id is not the identity followed: True when it is to be used
+        (the first sim heard, or a new one after the one followed fell silent for
+        state_timeout: followed from now on), else False (counted; logged once per
+        identity)."""
+        try:
+            other = JointStateCodec.frame_id_of(data)
+        except CdrError as err:
+            self._bad_names = f"the sim's states on {self.topic}/joint_states: {err}"
+            return False
+        state = self._state
+        silent = state is None or time.monotonic() - state[4] > self.state_timeout
+        if not self.fixed_identity and (not self._following or silent):
+            with self._lock:
+                if self._following:
+                    self._events.append((DIAG_WARN, (
+                        f"{self.snake}: following a new sim (identity {show(other)}): the "
+                        f"sim {self.identity} has sent no state for "
+                        f"{time.monotonic() - state[4]:.1f} s")))
+                else:
+                    self._events.append((DIAG_OK, f"{self.snake}: following the sim "
+                                                  f"{show(other)} (its identity)"))
+                self.identity = other
+                self._codec = JointStateCodec(self.joint_names, other)
+                self._new_sim = state is not None
+                self._following = True
+            return True
+        self._foreign += 1
+        self._foreign_at = time.monotonic()
+        if other not in self._foreign_ids and len(self._foreign_ids) < FOREIGN_LOGGED:
+            self._foreign_ids.add(other)
+            with self._lock:
+                self._events.append((DIAG_ERROR, (
+                    f"{self.snake}: a second sim (identity {show(other)}) publishes on "
+                    f"{self.topic}/joint_states on ROS domain "
+                    f"{os.environ.get('ROS_DOMAIN_ID', '0')}: its states are not used; this "
+                    f"driver follows the sim {show(self.identity)}"
+                    + (" (sim_identity)" if self.fixed_identity else "")
+                    + " (logged once per identity; counted as foreign_states)")))
+        return False
 
     def _on_attached(self, msg: Bool) -> None:
         self._attached = bool(msg.data)
@@ -278,10 +346,15 @@ class SimBridgeBackend(ServoBackend):
         age = time.monotonic() - state[4] if state is not None else float("inf")
         values = {"topic": f"{self.topic}/joint_states", "states": self._seq,
                   "restarts": self._restarts, "state_age_s": f"{age:.3f}",
+                  "sim_identity": self.identity, "foreign_states": self._foreign,
                   "sim_time": f"{state[0] * 1e-9:.3f}" if state else ""}
         if lost:
             return [DiagStatus(DIAG_ERROR, "sim bridge", f"no joint states from the sim for "
                                f"{age:.1f} s", self.snake, values)]
+        if time.monotonic() - self._foreign_at < max(self.state_timeout, 5.0):
+            return [DiagStatus(DIAG_WARN, "sim bridge", f"joint states from the sim "
+                               f"{self.identity}; those of another sim on this domain not "
+                               f"used ({self._foreign} so far)", self.snake, values)]
         return [DiagStatus(DIAG_OK, "sim bridge", "joint states from the sim", self.snake,
                            values)]
 
