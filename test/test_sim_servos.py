@@ -269,3 +269,8 @@ def test_the_sim_backend_checks_its_parameters():
         SimBridgeBackend(SNAKE, NAMES, LO, HI, state_timeout=0.0)
     with pytest.raises(BackendError, match="not open"):
         SimBridgeBackend(SNAKE, NAMES, LO, HI).read()
+    for bad in ("two words", "x" * 65, "\u00e9"):  # a sim identity is a frame id we write
+        with pytest.raises(ValueError, match="sim_identity must be 1-64 characters"):
+            make_backend("sim", NAMES, LO, HI, snake=SNAKE, sim_identity=bad)
+    assert make_backend("sim", NAMES, LO, HI, snake=SNAKE,
+                        sim_identity="a1.b-c_D").identity == "a1.b-c_D"
