@@ -52,6 +52,10 @@ period, until each of those drivers takes part, so every driver starts from the 
 first state. ``discovery_wait``: at start the
 sim looks that long for an older sim on its ROS domain (their start times on the latched
 ``/sim/started``) and refuses to run beside one; it also stops when it discovers one later.
+``identity`` ('' = a random one): the frame id of every state it publishes; a goal whose
+frame id is not it (a second suite's driver, following its own sim) is ignored, counted
+(``foreign_goals`` on /diagnostics) and logged once per identity. Bringup gives the sim
+and its drivers (``sim_identity``) one.
 
 Threads: the stepping loop (:meth:`SimNode.run`, the main thread) makes every PyBullet
 call and takes the drivers' commands itself (:class:`requbis_ros.waiting.SubscriptionWaiter`:
