@@ -26,6 +26,7 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
+from requbis_ros import node_glue  # noqa: E402
 from requbis_ros.core import model as m  # noqa: E402
 
 SNAKE = "snake_a"
@@ -286,6 +287,64 @@ def test_the_control_loop_runs_at_a_real_time_priority_or_says_why_not(system):
             assert main == (os.SCHED_OTHER, 0), threads  # the executor: trajectories
             assert fifo50 in others, threads  # the control loop
             assert others.count((os.SCHED_OTHER, 0)) >= 2, threads  # the spin threads
+
+
+def _cpu_s(pid: int, tid: int) -> float:
+    with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+        return int(f.read().split()[0]) * 1e-9
+
+
+def test_a_burst_of_big_trajectories_leaves_the_loop_at_real_time(system):
+    """A hostile review's burst: trajectories of 10 000 points, which the driver's executor
+    (its main thread, at the normal scheduler) deserialises and checks, back to back for
+    three of the runaway guard's windows (sent 8 at a time, below the subscription's depth
+    of 10, the next as soon as the executor has taken them). The guard counts only the
+    real-time threads: it does not fire, the control loop stays at SCHED_FIFO and its
+    /diagnostics OK (the process's CPU, as the guard counted before, fires)."""
+    import os
+
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import serialize_message
+
+    if "SCHED_FIFO refused" in system.driver.log_text():
+        pytest.skip("no privilege for SCHED_FIFO here (the warning is tested above)")
+    pid = system.driver.pid
+    diags = system.ros.subscribe("/diagnostics", DiagnosticArray)
+    hold = serialize_message(trajectory(  # the pose held, for 100 s
+        NAMES, [(0.01 * (i + 1), system.q().tolist()) for i in range(10_000)]))
+
+    def idle() -> bool:  # the executor's thread waits (has taken what was sent)
+        with open(f"/proc/{pid}/task/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "S"
+
+    since, cpu0, sent = system.driver.log_offset(), _cpu_s(pid, pid), 0
+    want = 3 * node_glue.RUNAWAY_WINDOW  # s of the executor's CPU
+    while _cpu_s(pid, pid) - cpu0 < want:
+        chunk = _cpu_s(pid, pid)
+        for _ in range(8):
+            system.pub.publish(hold)
+        sent += 8
+        assert sent <= 400, "the burst took no CPU of the driver's executor"
+        system.spin_until(lambda: idle() and _cpu_s(pid, pid) - chunk > 0.2, MOVE,
+                          "the driver's executor to take 8 of them")
+    system.send(trajectory(NAMES, [(1.0, [0.0] * 6)]))  # the end: after the burst, refused
+    system.driver.wait_for_log("trajectory refused: point 0: 6 positions", MOVE, since=since)
+    after = diags.count
+
+    def loop_statuses():  # the driver's (1 Hz), over two of the guard's windows after it
+        found = [st for msg in diags.since(after) for st in msg.status
+                 if st.name.endswith(": control loop")]
+        return found if len(found) > 2 * node_glue.RUNAWAY_WINDOW else None
+
+    system.spin_until(loop_statuses, MOVE, "the driver's diagnostics")
+    statuses = [st for msg in diags.since(0) for st in msg.status
+                if st.name.endswith(": control loop")]
+    assert [st.message for st in statuses if "normal scheduler" in st.message] == []
+    assert "of a core for" not in system.driver.log_text()[since:]  # the guard's line
+    fifo = [t for t in os.listdir(f"/proc/{pid}/task")
+            if os.sched_getscheduler(int(t)) == os.SCHED_FIFO]
+    assert len(fifo) > 2, fifo  # the loop, the middleware's, the watchdog: not dropped
+    system.home()
 
 
 @pytest.fixture(scope="module")
