@@ -125,7 +125,8 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
     # the first step waits for these drivers: a run does not depend on when they came up
     sim_params.setdefault("wait_for_drivers", list(snakes))
     # the drivers follow this sim only: a second suite's sim on the domain is not theirs
-    identity = sim_params.setdefault("identity", secrets.token_hex(6))
+    # (a letter first: a -p value of digits only would be read as an integer)
+    identity = sim_params.setdefault("identity", f"sim-{secrets.token_hex(6)}")
     specs = [NodeSpec("sim", "sim", "requbis_sim.sim_node", "", "sim.yaml", sim_params)]
     for snake in snakes:
         specs.append(NodeSpec(

@@ -177,7 +177,7 @@ class SimNode(TableNode, Node):
         # in the frame id of every state; a goal must carry it (another suite's drivers,
         # following another sim on this domain, would otherwise drive this one)
         self.identity = node_glue.check_identity("identity", str(prm["identity"])) or \
-            secrets.token_hex(6)
+            f"sim-{secrets.token_hex(6)}"
         gt_rate = prm["ground_truth_rate"]
         self.record_dir = str(prm["record_dir"])
         record_fps = prm["record_fps"]

@@ -63,7 +63,7 @@ def test_node_specs():
     assert [s.label for s in specs] == EXPECTED
     by = {s.label: s for s in specs}
     identity = by["sim"].parameters["identity"]  # a new one each time: the drivers follow it
-    assert re.fullmatch(r"[0-9a-f]{12}", identity)
+    assert re.fullmatch(r"sim-[0-9a-f]{12}", identity)  # not a number to a -p argument
     assert by["sim"].parameters == {"gui": True, "real_time_factor": 0.0, "lockstep": False,
                                     "wait_for_drivers": ["snake_a", "snake_b"],
                                     "identity": identity}

@@ -547,7 +547,7 @@ def test_a_second_sim_on_the_domain_is_refused(system):
 
 
 def _sim_identity(proc) -> str:
-    match = proc.wait_for_log(r"identity ([0-9a-f]+) \(the frame id", START)
+    match = proc.wait_for_log(r"identity (sim-[0-9a-f]{12}) \(the frame id", START)
     return match.group(1)
 
 
