@@ -25,6 +25,10 @@ both are checked before anything starts (a directory that cannot be written or a
 holds a bag, a port that is taken: refused, exit 2), and if one of them exits later the
 robot's nodes run on.
 
+The nodes after the sim start once the sim has said it is up and alone on the ROS domain
+(a byte on a pipe, REQUBIS_READY_FD): a second suite on a domain stops at its sim, before
+any of its drivers, gait node or mode manager could talk to the first suite's.
+
 Every child runs in a session of its own, so a Ctrl-C in the terminal reaches bringup only
 and each child gets exactly one SIGINT, from bringup. SIGINT or SIGTERM stops all children
 (SIGINT, then SIGKILL after --stop-timeout) and exits 0; a second signal kills at once. If a
@@ -38,6 +42,7 @@ import argparse
 import ctypes
 import math
 import os
+import select
 import shlex
 import signal
 import subprocess
@@ -45,7 +50,7 @@ import sys
 import time
 from pathlib import Path
 
-from requbis_ros.node_glue import PARAMETERS, STACKS_SIGNAL, find
+from requbis_ros.node_glue import PARAMETERS, READY_FD_ENV, STACKS_SIGNAL, find
 from requbis_ros.nodes import (
     PACKAGE,
     NodeSpec,
@@ -58,6 +63,7 @@ from requbis_ros.nodes import (
 
 PR_SET_PDEATHSIG = 1
 STACKS_WAIT = 0.5  # s between asking a child that did not stop for its stacks and SIGKILL
+SIM_READY_TIMEOUT = 120.0  # s the other nodes wait for the sim to say it is up
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -152,14 +158,23 @@ class Bringup:
         failed = None
         try:
             for spec in self.specs:
-                if self.signals:
+                if self.signals or failed is not None:
                     break
                 cmd = command(spec, lib, config)
-                proc = subprocess.Popen(cmd, env=env, start_new_session=True,
-                                        preexec_fn=_child_setup(os.getpid()))
+                ready_r = ready_w = None
+                if spec.executable == "sim":  # the others once it runs alone on the domain
+                    ready_r, ready_w = os.pipe()
+                proc = subprocess.Popen(
+                    cmd, env=env if ready_w is None else dict(env, **{READY_FD_ENV: str(ready_w)}),
+                    start_new_session=True, preexec_fn=_child_setup(os.getpid()),
+                    pass_fds=() if ready_w is None else (ready_w,))
                 self.procs.append((spec, proc))
                 print(f"[bringup] started {spec.label} (pid {proc.pid}): {shlex.join(cmd)}",
                       flush=True)
+                if ready_r is not None:
+                    os.close(ready_w)
+                    if not self._wait_ready(spec, proc, ready_r):
+                        failed = (spec, proc.returncode)
             watched = list(self.procs)
             while not self.signals and failed is None:
                 for spec, proc in watched:
@@ -183,6 +198,30 @@ class Bringup:
                   flush=True)
             return 1
         return 0
+
+    def _wait_ready(self, spec: NodeSpec, proc: subprocess.Popen, fd: int) -> bool:
+        """Until the sim says it is up and alone on the domain (a byte on ``fd``); False when
+        it exits first (another sim on the domain: nothing else is started, so no node of
+        this suite talks to the other's). After SIM_READY_TIMEOUT s the others start
+        anyway (a sim that never says, e.g. an older one), with a warning."""
+        deadline = time.monotonic() + SIM_READY_TIMEOUT
+        try:
+            while not self.signals:
+                ready, _, _ = select.select([fd], [], [], 0.1)
+                if ready:
+                    if os.read(fd, 1):
+                        return True
+                    proc.wait()  # the sim closed the pipe: it has exited
+                    return False
+                if proc.poll() is not None:
+                    return False
+                if time.monotonic() > deadline:
+                    print(f"[bringup] {spec.label} has not said it is up after "
+                          f"{SIM_READY_TIMEOUT:g} s; starting the other nodes", flush=True)
+                    return True
+            return True  # a signal: run() stops
+        finally:
+            os.close(fd)
 
     def stop_all(self) -> None:
         signalled = self.signals

@@ -49,6 +49,21 @@ PACKAGE = "requbis_ros"
 # on (main); bringup sends it to a child that did not stop before it kills it
 STACKS_SIGNAL = signal.SIGUSR1
 
+# bringup starts the nodes after the sim only once the sim has said it runs alone on the
+# domain: the sim writes a byte to the pipe whose write end this variable names
+READY_FD_ENV = "REQUBIS_READY_FD"
+
+
+def signal_ready() -> None:
+    """Tell a waiting bringup (READY_FD_ENV) that this node is up; a no-op without one."""
+    fd = os.environ.pop(READY_FD_ENV, "")
+    if fd.isdigit():
+        try:
+            os.write(int(fd), b"1")
+            os.close(int(fd))
+        except OSError:
+            pass  # bringup is gone
+
 # -- QoS -------------------------------------------------------------------------------
 
 #: a latched topic: its last message, also for a late subscriber

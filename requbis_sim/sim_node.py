@@ -234,6 +234,7 @@ class SimNode(TableNode, Node):
                                 self._attachment_cb(s))
         self.create_service(Trigger, "/sim/align_snakes", self._on_align)
         self._watch_for_another_sim(prm["discovery_wait"])
+        node_glue.signal_ready()  # alone on the domain: bringup starts the other nodes
         self.add_on_set_parameters_callback(self._on_set_parameters)  # all declared now
         self._clock_pub = self.create_publisher(Clock, "/clock", RELIABLE)
         self._gt_pubs = {s: self.create_publisher(PoseStamped, f"/{s}/ground_truth", 10)

@@ -253,7 +253,7 @@ def seven_joints(robot, snakes=("snake_a", "snake_b")) -> bool:
 
 def test_bringup_starts_everything(suite):
     proc, robot = suite
-    rosproc.wait_until(lambda: set(children(proc)) == set(EXPECTED), 20.0,
+    rosproc.wait_until(lambda: set(children(proc)) == set(EXPECTED), 60.0,
                        message="a start line per node", procs=[proc])
     deadline = time.monotonic() + 40.0
     robot.spin_until(lambda: robot.sim_time() is not None, 40.0, "/clock")
@@ -262,6 +262,27 @@ def test_bringup_starts_everything(suite):
                      "/clock advancing")
     robot.spin_until(lambda: seven_joints(robot), 40.0,
                      "/snake_a/joint_states and /snake_b/joint_states")
+    assert all(alive(pid) for pid in children(proc).values()), proc.describe()
+
+
+def test_a_second_suite_on_the_domain_stops_at_its_sim(suite, tmp_path):
+    """A second bringup on the same ROS domain: its sim finds the first and exits, and none
+    of its other nodes was started (its drivers, gait node and mode manager would have
+    talked to the first suite's: a review saw the second suite's drivers drive it). The
+    sim looks for another for discovery_wait s, 5 here: discovery takes seconds on a loaded
+    machine (1 s, the default, was too short once beside two busy test runs)."""
+    proc, robot = suite
+    second = rosproc.start_bringup("--sim-param", "discovery_wait:=5.0", log_dir=tmp_path)
+    try:
+        code = second.wait_exit(90)
+    except BaseException:
+        kill_all(second)
+        raise
+    text = second.log_text()
+    assert code == 1 and "another sim (started" in text, text
+    assert set(children(second)) == {"sim"}, text
+    n = robot.sim_time()  # the first suite runs on
+    robot.spin_until(lambda: robot.sim_time() > n, 30.0, "/clock advancing")
     assert all(alive(pid) for pid in children(proc).values()), proc.describe()
 
 
