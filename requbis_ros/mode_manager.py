@@ -73,7 +73,7 @@ from rclpy.qos import QoSProfile, qos_profile_services_default
 from requbis_msgs.msg import ModeState, Stability
 from requbis_msgs.srv import SetAttachment, SetGait, SetMode
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
+from std_msgs.msg import Bool, String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from requbis_ros import node_glue
@@ -145,6 +145,7 @@ class _Snake:
     gait_count: int = 0  # /<snake>/gait messages (the gait node's heartbeat) taken so far
     gait_gone: bool = False  # the gait node's heartbeat stopped (a stop is then moot)
     judged: bool = False  # its pose was compared with the mode this node started with
+    attached: bool | None = None  # its driver's /<snake>/attached (None: not heard)
     seen: dict = field(default_factory=dict)  # peer -> count at the watchdog's last look
     inputs: list = field(default_factory=list)  # LatestMessage of joint states, ground truth
 
@@ -217,7 +218,9 @@ class ModeManager(TableNode, Node):
                     PoseStamped, f"/{name}/ground_truth", self._on_truth(s), LATEST,
                     callback_group=manual)), LatestMessage(self.create_subscription(
                         String, f"/{name}/gait", self._on_gait(s), LATCHED,
-                        callback_group=manual))]
+                        callback_group=manual)), LatestMessage(self.create_subscription(
+                            Bool, f"/{name}/attached", self._on_attached(s), LATCHED,
+                            callback_group=manual))]
             self.snakes[name] = s
         self.roles = dict(zip(self.state.snakes, qd.SNAKES))  # who plays snake_a / snake_b
         self._quad_pub = self.create_publisher(Stability, "/quadruped/stability", 10)
@@ -265,6 +268,11 @@ class ModeManager(TableNode, Node):
             pos = np.array([msg.pose.position.x, msg.pose.position.y, msg.pose.position.z])
             if np.isfinite(r).all() and np.isfinite(pos).all():
                 s.truth, s.truth_pos, s.truth_time = r, pos, self._now()
+        return cb
+
+    def _on_attached(self, s: _Snake):
+        def cb(msg: Bool):
+            s.attached = bool(msg.data)
         return cb
 
     def _on_gait(self, s: _Snake):
@@ -359,15 +367,24 @@ class ModeManager(TableNode, Node):
         feet; a snake stands so only near the known biped motions and, since the model
         alone takes a crawl's arch for a stance, only where ground truth agrees (the real
         robot: initial_mode is trusted)."""
-        if s.q is None or self.state.mode(s.name) not in ("snake", "biped"):
+        if self.state.mode(s.name) not in ("snake", "biped"):
+            s.judged = True  # left the initial mode already (or the quadruped's: not judged)
+            return
+        if s.q is None:
             return
         truth = self._truth(s)
-        if truth is None and self._sim_time() and \
+        if (truth is None and self._sim_time() or s.attached is None) and \
                 time.monotonic() - self._started < self.p["peer_timeout"]:
-            return  # the ground truth may still come
+            return  # the ground truth, or the rack's state, may still come
         s.judged = True
         stands = self._stands([s.name], joined=False)
         said = f"this node started with initial_mode {self.state.mode(s.name)}"
+        if s.attached:  # joined: the quadruped (its way down also detaches them)
+            self._fault(None, [s.name], f"{s.name}'s rack is deployed (/{s.name}/attached) "
+                        f"but {said}: set_mode snake lays both down and detaches them (or "
+                        "start this node with initial_mode quadruped)", known=False,
+                        attached=True)
+            return
         if self.state.mode(s.name) == "biped" and not stands:
             why = (f"{s.name} does not stand on its feet ({said}): set_mode snake lays it "
                    "straight")
@@ -730,8 +747,9 @@ class ModeManager(TableNode, Node):
         self._fault(run, list(run.t.snakes), reason)
 
     def _fault(self, run: _Run | None, snakes: list[str], reason: str,
-               known: bool = True) -> None:
-        mg.fail(self.state, run.t if run else None, snakes, reason, known=known)
+               known: bool = True, attached: bool | None = None) -> None:
+        mg.fail(self.state, run.t if run else None, snakes, reason, attached=attached,
+                known=known)
         faulted = [s for s, m in self.state.modes.items() if m == mg.FAULT]
         for other in [r for r in self._runs if set(r.t.snakes) & set(faulted)]:
             self._runs.remove(other)  # a joined partner's transition stops too

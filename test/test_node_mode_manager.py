@@ -22,7 +22,7 @@ from requbis_msgs.msg import ModeState, Stability  # noqa: E402
 from requbis_msgs.srv import SetAttachment, SetGait, SetMode  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import String  # noqa: E402
+from std_msgs.msg import Bool, String  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from requbis_ros.core import keyframes as kf  # noqa: E402
@@ -213,10 +213,13 @@ def start_robot(tmp_path, silent=(), setup=None):
     bot.proc = rosproc.start_node("mode_manager", params={"use_sim_time": True},
                                   log_dir=tmp_path)
     want = {s: 1 if s in silent else 0 for s in SNAKES}  # WARN: not heard yet
+
+    def up() -> bool:  # (a setup may fault a snake at once: then any level will do)
+        levels = {s: lv for s, (lv, _) in bot.heard().items()}
+        return bot.state.last is not None and bot.set_mode.service_is_ready() and (
+            levels == want if setup is None else set(levels) == set(SNAKES))
     try:
-        bot.run_until(lambda: bot.state.last is not None and bot.set_mode.service_is_ready()
-                      and {s: lv for s, (lv, _) in bot.heard().items()} == want,
-                      30, f"the mode manager up, its /diagnostics {want}")
+        bot.run_until(up, 30, f"the mode manager up, its /diagnostics {want}")
     except BaseException:
         bot.proc.stop()
         ros.close()
@@ -600,6 +603,39 @@ def test_a_restarted_node_over_a_standing_biped_reports_a_fault(tmp_path):
         assert r.accepted, r.message
         m = bot.wait_modes({"snake_a": "snake"}, 90)
         assert "recover done" in m.last_result and np.abs(bot.q["snake_a"]).max() < 1e-6
+    finally:
+        bot.proc.stop()
+        bot.ros.close()
+
+
+def test_a_restarted_node_over_the_joined_quadruped_reports_a_fault(tmp_path):
+    """A mode manager (re)started with initial_mode snake over the joined quadruped (the
+    drivers' /<snake>/attached true): /mode_state said two snakes, not attached, and a
+    rolling gait and a stand were then accepted (a review: the biped fell). Both are in
+    fault, attached, and the recovery lays them down and detaches them."""
+    from requbis_ros.core import creep
+    from requbis_ros.core import quadruped as qd
+
+    home = creep.home_pose(creep.CreepParams())
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+    def joined(bot):
+        bot.q = {s: home[r].copy() for s, r in zip(SNAKES, qd.SNAKES)}
+        bot.attached_pubs = {s: bot.ros.node.create_publisher(Bool, f"/{s}/attached", latched)
+                             for s in SNAKES}
+        for pub in bot.attached_pubs.values():
+            pub.publish(Bool(data=True))
+    bot = start_robot(tmp_path, setup=joined)
+    try:
+        m = bot.wait_modes({"snake_a": "fault", "snake_b": "fault"}, 20)
+        assert m.attached and "rack is deployed" in m.last_result, m.last_result
+        r = bot.request("snake")
+        assert r.accepted, r.message
+        m = bot.wait_modes({"snake_a": "snake", "snake_b": "snake"}, 120)
+        assert not m.attached and "recover done" in m.last_result, m.last_result
+        assert ("snake_a", False) in bot.attach_calls or ("snake_b", False) in bot.attach_calls
+        assert all(np.abs(bot.q[s]).max() < 1e-6 for s in SNAKES)
     finally:
         bot.proc.stop()
         bot.ros.close()

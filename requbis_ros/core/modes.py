@@ -212,7 +212,7 @@ def fail(state: RobotState, t: Transition | None, snakes: Sequence[str], reason:
     """A fault on ``snakes`` (and the transition ``t`` running there, if any); ``known``
     False: the mode they were in is not what they are in (``fault_from`` "")."""
     names = set(snakes) | (set(t.snakes) if t else set())
-    if state.attached:  # joined snakes fail together
+    if state.attached or attached:  # joined snakes fail together
         names |= set(state.snakes)
     for s in names:
         if state.modes[s] != FAULT:
