@@ -520,5 +520,11 @@ def test_a_first_point_far_from_the_joints_at_once_is_refused():
     assert f.sample(10.0) == pytest.approx(here)
     f.set(parse(JOINTS, [1.0], [[1.0] * N], start=10.0, now=10.0), here, 10.0)  # 0.7 rad/s
     f.set(jump, np.full(N, np.nan), 10.0)  # where the joints are is not known: not judged
-    later = parse(JOINTS, [0.0], [[-1.0] * N], start=12.0, now=10.0)
-    f.set(later, here, 10.0)  # starts later: from the setpoint then, not judged here
+    # queued for later: judged from the nearer of the joints and the setpoint then (a
+    # review: stamped 0.5 s ahead, 1.5 rad away at 0 s, it jumped)
+    with pytest.raises(TrajectoryError, match="its first point"):
+        f.set(parse(JOINTS, [0.0], [[-1.0] * N], start=12.0, now=10.0), here, 10.0)
+    f.set(parse(JOINTS, [0.0], [[1.0] * N], start=12.0, now=10.0), here, 10.0)  # the
+    # setpoint at 12 s: the 1 s move above has ended there
+    f.set(parse(JOINTS, [0.0], [here.tolist()], start=13.0, now=10.0), here, 10.0)  # where
+    # the joints are now, though the setpoint at 13 s is 1.0

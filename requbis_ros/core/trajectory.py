@@ -46,9 +46,9 @@ whipped the joints at the servos' full speed until it left the joint limits). Th
 into the first point of a trajectory that starts now (a zero stamp, say) is judged from
 where the joints are measured, not from the setpoint (a hold of the measured pose starts
 there, whatever the setpoint), allowing :data:`CATCH_UP` for the pose's age: a first point
-at 0 s far from the joints would make them jump at the servos' full speed. The move into
-the first point of a trajectory that starts later is not judged (the setpoint it starts
-from is known only then).
+at 0 s far from the joints would make them jump at the servos' full speed. One queued
+for later is judged from the nearer of where the joints are and the setpoint it will take
+over from (stamped 0.5 s ahead, a first point at 0 s 1.5 rad away jumped).
 
 Sizes are checked first and in linear time (more joint names than the driver has, more
 than ``max_points`` points, rows of the wrong length), and a refusal never echoes
@@ -299,21 +299,40 @@ class TrajectoryFollower:
         TrajectoryError, changing nothing, for a trajectory faster than the velocity limits
         (see the module doc: Speeds), one that started before the clock (``traj.late``)
         whose move from the setpoint held at its start into its first point would exceed
-        them, or one that starts now (within CATCH_UP of ``now``) whose first point lies
-        farther from where the joints are (``measured``, NaN where not known) than the
-        limits cover in its time plus CATCH_UP."""
+        them, or one whose first point lies farther from where the joints are
+        (``measured``, NaN where not known; for one queued for later, from the nearer of
+        that and the setpoint it takes over from) than the limits cover in its time plus
+        CATCH_UP."""
         if self._vmax is not None:
             self._check_speeds(traj)
             if traj.late > 0.0:
                 self._check_catch_up(traj)
-            elif measured is not None and now is not None and traj.start - now <= CATCH_UP:
-                self._check_first_move(traj, np.asarray(measured, dtype=float))
+            elif measured is not None and now is not None:
+                self._check_first_move(traj, np.asarray(measured, dtype=float), now)
         self._queue = [t for t in self._queue if t.start < traj.start] + [traj]
 
-    def _check_first_move(self, traj: Trajectory, measured: np.ndarray) -> None:
-        q = measured[list(traj.joints)]
+    def _setpoint_at(self, t: float) -> np.ndarray:
+        """The setpoint at time ``t`` as :meth:`sample` will give it, the queue played."""
+        hold, active, seed = self._hold, self._active, self._seed
+        for q in self._queue:
+            if q.start >= t:  # set() drops these
+                break
+            hold = _evaluate(hold, active, seed, q.start)
+            active, seed = q, hold[list(q.joints)].copy()
+        return _evaluate(hold, active, seed, t)
+
+    def _check_first_move(self, traj: Trajectory, measured: np.ndarray, now: float) -> None:
+        """The move into the first point, from where the joints are (one that starts now)
+        or, for one queued for later, from the nearer of that and the setpoint it will
+        take over from (a review: a first point at 0 s, 1.5 rad away, stamped 0.5 s ahead
+        jumped)."""
+        j = list(traj.joints)
+        q = measured[j]
         p1, t1 = traj.positions[0], float(traj.points_at[0] - traj.start)
-        gap = np.where(np.isfinite(q), np.abs(p1 - q), 0.0)
+        gap = np.where(np.isfinite(q), np.abs(p1 - q), np.inf)
+        if traj.start - now > CATCH_UP:
+            gap = np.minimum(gap, np.abs(p1 - self._setpoint_at(traj.start)[j]))
+        gap = np.where(np.isfinite(gap), gap, 0.0)
         need = gap / (t1 + CATCH_UP)
         vmax = self._vmax[list(traj.joints)]
         ratio = need / vmax
@@ -350,13 +369,7 @@ class TrajectoryFollower:
         return self._names[joint] if self._names else f"joint {joint}"
 
     def _check_catch_up(self, traj: Trajectory) -> None:
-        hold, active, seed = self._hold, self._active, self._seed
-        for q in self._queue:  # the setpoint when traj takes over, as sample() takes it
-            if q.start >= traj.start:  # set() drops these
-                break
-            hold = _evaluate(hold, active, seed, q.start)
-            active, seed = q, hold[list(q.joints)].copy()
-        p0 = _evaluate(hold, active, seed, traj.start)[list(traj.joints)]
+        p0 = self._setpoint_at(traj.start)[list(traj.joints)]  # when traj takes over
         vmax = self._vmax[list(traj.joints)]
         if traj.joined is not None:
             # a stream's next message: the present setpoint lies on (or near) its curve;
