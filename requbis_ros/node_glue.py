@@ -374,7 +374,7 @@ PARAMETERS: dict[str, dict[str, Param]] = {
         Param("record_dir", "", "write rendered frames here; '' = off"),
         Param("record_fps", 5.0, "rendered frames per sim second (> 0 when recording)"),
         Param("record_size", [360, 240], "[width, height] of the frames"),
-        Param("discovery_wait", 1.0, "s to look for another sim on this ROS domain at start",
+        Param("discovery_wait", 3.0, "s to look for another sim on this ROS domain at start",
               low=0.0),
         Param("identity", "", "this sim's identity: the frame id of its joint states, which "
               "its drivers' goals must carry ('' = a random one; bringup gives its drivers "

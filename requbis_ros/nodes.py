@@ -11,6 +11,7 @@ no sim).
 from __future__ import annotations
 
 import math
+import re
 import secrets
 from dataclasses import dataclass, field
 
@@ -195,6 +196,9 @@ def parse_optional(text: str, kind):
     return None if t.lower() in ("", "none") else kind(t)
 
 
+_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
+
+
 def parse_assignment(text: str) -> tuple[str, object]:
     """``name:=value`` with the value read as YAML (as ``-p`` does): ('name', value)."""
     import yaml
@@ -209,7 +213,22 @@ def parse_assignment(text: str) -> tuple[str, object]:
     if parsed is None or isinstance(parsed, dict):  # no ROS parameter holds either
         raise ValueError(f"{name.strip()}: no value a parameter can take: {value!r} (a "
                          "string, number, bool or list)")
-    return name.strip(), parsed
+    if "'" in value or '"' in value:  # quoted: a string as given
+        return name.strip(), parsed
+    if isinstance(parsed, list):
+        return name.strip(), [_float_text(v) for v in parsed]
+    return name.strip(), _float_text(parsed)
+
+
+def _float_text(value):
+    """A string that ROS reads as a double (``5e-2``: YAML 1.1 wants ``5.0e-2``) as that
+    float; any other value as it is."""
+    if isinstance(value, str):
+        try:
+            return float(value) if _FLOAT.fullmatch(value) else value
+        except ValueError:
+            return value
+    return value
 
 
 def ros_arg_value(value) -> str:

@@ -140,6 +140,11 @@ def test_a_misspelt_or_out_of_range_node_parameter_is_refused_before_anything_st
     out = run_bringup("--dry-run", "--sim-param", "lateral_friction:=0.5", "--gait-param",
                       "gaits.rolling.wy:=1.0", "--driver-param", "latency_timer:=1.0")
     assert out.returncode == 0, out.stderr
+    # numbers as ROS reads them (YAML 1.1 takes 5e-2 for a string; a review)
+    out = run_bringup("--dry-run", "--gait-param", "publish_period:=5e-2", "--sim-param",
+                      "anisotropic_friction:=[1e-1,1.0,1.0]")
+    assert out.returncode == 0, out.stderr
+    assert "-p publish_period:=0.05" in out.stdout, out.stdout
 
 
 def test_gait_parameters_reach_the_gait_node():
@@ -268,11 +273,10 @@ def test_bringup_starts_everything(suite):
 def test_a_second_suite_on_the_domain_stops_at_its_sim(suite, tmp_path):
     """A second bringup on the same ROS domain: its sim finds the first and exits, and none
     of its other nodes was started (its drivers, gait node and mode manager would have
-    talked to the first suite's: a review saw the second suite's drivers drive it). The
-    sim looks for another for discovery_wait s, 5 here: discovery takes seconds on a loaded
-    machine (1 s, the default, was too short once beside two busy test runs)."""
+    talked to the first suite's: a review saw the second suite's drivers drive it, and its
+    mode manager's /mode_state make the first suite's gait node roll a biped over)."""
     proc, robot = suite
-    second = rosproc.start_bringup("--sim-param", "discovery_wait:=5.0", log_dir=tmp_path)
+    second = rosproc.start_bringup(log_dir=tmp_path)
     try:
         code = second.wait_exit(90)
     except BaseException:
