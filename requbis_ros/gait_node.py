@@ -234,7 +234,7 @@ class GaitNode(TableNode, Node):
 
         self._modes: dict[str, str] | None = None  # from /mode_state, once one arrives
         self._modes_wall = 0.0  # time.monotonic() of the last /mode_state (or this node's stall)
-        self._modes_silent = ""  # why the mode manager is taken for gone ('' while it speaks)
+        self._modes_silent = False  # the mode manager is taken for gone (it fell silent)
         self._setup_drive()
         self.create_subscription(ModeState, "/mode_state", self._on_mode_state, LATCHED)
         self._legged: dict[str, object] = {}  # gait -> its plan, or the Exception it raised
@@ -410,7 +410,7 @@ class GaitNode(TableNode, Node):
         self._stalled_at = None
         self._modes_wall = time.monotonic()
         if self._modes_silent:
-            self._modes_silent = ""
+            self._modes_silent = False
             self.get_logger().info("/mode_state again: legged gaits may start")
         for name, mode in self._modes.items():
             snake = self._snakes.get(name)
@@ -441,9 +441,7 @@ class GaitNode(TableNode, Node):
         snake gaits go on."""
         if self._modes is None or self._modes_silent or wall - self._modes_wall <= MODES_SILENT:
             return
-        self._modes_silent = (f"no /mode_state for {wall - self._modes_wall:.1f} s: the mode "
-                              "manager is stopped or gone, and legged gaits need it (it "
-                              "watches their falls)")
+        self._modes_silent = True
         stopped, plans = [], set()
         for s in self._snakes.values():
             if s.driven_by is None and (s.legged is not None or (
@@ -455,16 +453,22 @@ class GaitNode(TableNode, Node):
         for agent in self._agents.values():
             if agent.mode in ("biped", "quadruped"):
                 stopped.append(agent.name)
-                self._drive_stop(agent, self._modes_silent)
-        self.get_logger().error(self._modes_silent + (
+                self._drive_stop(agent, self._silence())
+        self.get_logger().error(self._silence() + (
             f"; stopping {', '.join(stopped)} at a rest pose" if stopped else ""))
+
+    def _silence(self) -> str:
+        """Why no legged gait may start while the mode manager is silent."""
+        return (f"no /mode_state for {time.monotonic() - self._modes_wall:.1f} s: the mode "
+                "manager is stopped or gone, and legged gaits need it (it watches their "
+                "falls)")
 
     def _mode_refusal(self, snake: str, gait: str) -> str | None:
         """Why ``gait`` may not start on ``snake`` in the mode the mode manager reports."""
         if self._modes is None:
             return None  # no mode manager: the user knows what the robot is doing
         if gait in LEGGED and self._modes_silent:
-            return self._modes_silent
+            return self._silence()
         need = LEGGED.get(gait, "snake")
         have = self._modes.get(snake)
         if have is None or have == need:
@@ -712,14 +716,14 @@ class GaitNode(TableNode, Node):
                               "the quadruped is driven only when it does")
             have = [modes.get(s) for s in agent.snakes]
             if all(m == "quadruped" for m in have):
-                return (None, self._modes_silent) if self._modes_silent else ("quadruped", "")
+                return (None, self._silence()) if self._modes_silent else ("quadruped", "")
             return None, (f"the snakes are not joined as a quadruped (modes "
                           f"{dict(zip(agent.snakes, have))})")
         if modes is None:
             return "snake", ""  # no mode manager: a snake lies as a snake
         have = modes.get(agent.name)
         if have == "biped" and self._modes_silent:
-            return None, self._modes_silent
+            return None, self._silence()
         if have in ("snake", "biped"):
             return have, ""
         if have == "quadruped":
