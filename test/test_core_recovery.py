@@ -166,3 +166,20 @@ def test_a_linear_progression_stopped_anywhere_straightens_where_it_stands(singl
         assert np.abs(last.q(ONE)).max() < 1e-9 and last.stance == "lying"
         speed = np.abs(q) / last.duration
         assert (speed <= rc.STRAIGHTEN_FRACTION * kf.m.velocity_limits() + 1e-9).all()
+
+
+def test_a_walk_pose_with_its_lifted_foot_come_down_lies_down_at_once(single):
+    """A review: a driver stopped mid-walk, the servos sagging a few degrees: the lifted
+    foot had come down below the path's stance, every route was refused ("no ground plane
+    puts the stance 'foot_b' on the ground") and the biped stood in fault. The tail
+    (biped_to_snake) from the present pose, checked, lays it down. (Poses: the walk's, with
+    the joints 4 deg off at random; these failed before.)"""
+    poses = np.radians([[36.3, 110.0, -3.7, 56.1, -3.6, 53.9, 110.0],
+                        [108.9, 51.1, 3.2, 58.4, 3.4, 110.0, 34.6],
+                        [110.0, 43.9, 0.1, 59.9, 4.0, 109.8, 33.7]])
+    for q in poses:
+        plan = single.plan({ONE: q})
+        assert plan.description.startswith("biped_to_snake from the present pose"), \
+            plan.description
+        last = plan.sequence.keyframes[-1]
+        assert np.abs(last.q(ONE)).max() < 1e-9

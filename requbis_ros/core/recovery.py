@@ -30,7 +30,11 @@ brought the biped down). :class:`WayDown` plans from any pose near a known motio
   is returned; the candidates are tried shortest first. The tail is checked once per
   resting pose (cached): the part before it is what differs from pose to pose.
 
-:meth:`WayDown.plan` raises :class:`NoWayDown` with the reasons when no candidate passes
+For one snake, when no route along the known motions passes, the tail is tried from the
+present pose at once (a pose off every path's stance: a lifted foot come down under the
+servos' sag), then straightening where it stands (every joint slowly to 0, the feet
+checked for as long as they carry it: a crawl's arch). :meth:`WayDown.plan` raises
+:class:`NoWayDown` with the reasons when no candidate passes
 (e.g. a pose far from every known motion). Single-snake poses are keyed
 ``keyframes.DEFAULT_SNAKE``; joined ones by the roles ``snake_a`` / ``snake_b``.
 """
@@ -124,13 +128,13 @@ class WayDown:
 
     def __init__(self, paths: Sequence[Path], tail: kf.KeyframeSequence,
                  check: Callable, tolerance: float = TOLERANCE,
-                 blend_fraction: float = BLEND_FRACTION, straighten: bool = False):
+                 blend_fraction: float = BLEND_FRACTION, fallbacks: bool = False):
         if not paths:
             raise ValueError("no paths")
         self.paths = list(paths)
         self.tail = tail
         self.check = check
-        self.straighten = straighten
+        self.fallbacks = fallbacks  # one snake: the tail at once, then straightening
         self.tolerance = float(tolerance)
         self.blend_fraction = float(blend_fraction)
         self.keys = self.paths[0].keys
@@ -282,13 +286,26 @@ class WayDown:
         try:
             return self._along_known_motions(poses)
         except NoWayDown as e:
-            if not self.straighten:
+            if not self.fallbacks:
                 raise
-            why = str(e)
-        try:
-            return self._straightened(poses)
-        except kf.KeyframeCheckError as e:
-            raise NoWayDown(f"{why}; straightening where it stands: {e}") from None
+            why = [str(e)]
+        for what, fallback in ((f"{self.tail.name} at once", self._tail_at_once),
+                               ("straightening where it stands", self._straightened)):
+            try:
+                return fallback(poses)
+            except kf.KeyframeCheckError as e:
+                why.append(f"{what}: {e}")
+        raise NoWayDown("; ".join(why))
+
+    def _tail_at_once(self, poses: Mapping[str, np.ndarray]) -> Plan:
+        """The tail from the present pose (checked; raises KeyframeCheckError), as the
+        lying down from a standing pose is first tried: where the present pose is off
+        every path's stance (a foot the path has lifted has come down, the servos sagging
+        under load: "no ground plane puts the stance 'foot_b' on the ground")."""
+        stance, _ = kf.resolve_stance(poses[self.keys[0]], kf.STANDING + ("lying",))
+        self.check(self.tail, poses, stance)
+        return Plan(self.tail, f"{self.tail.name} from the present pose ({stance}, "
+                               f"{self.tail.duration:.1f} s)", stance)
 
     def _straightened(self, poses: Mapping[str, np.ndarray]) -> Plan:
         """Straighten where it stands (checked; raises KeyframeCheckError): every joint on
@@ -398,7 +415,7 @@ def biped_way_down(load: Callable[[str], kf.KeyframeSequence] = kf.load_sequence
              Path("biped_to_snake", down, _first(down, one), "both_feet"),
              Path("biped_walk (entry)", entry, stance, "both_feet"),
              Path("biped_walk", cycle, {kf.DEFAULT_SNAKE: c0}, "both_feet")]
-    return WayDown(paths, down, check_single(dt), straighten=True)
+    return WayDown(paths, down, check_single(dt), fallbacks=True)
 
 
 def quadruped_way_down(load: Callable[[str], kf.KeyframeSequence] = kf.load_sequence,
