@@ -562,11 +562,12 @@ else:
         policy.append(os.sched_getscheduler(0))
     loop = threading.Thread(target=control_loop)
     loop.start()
-    t0 = time.monotonic()
-    spent = time.thread_time()
-    while time.monotonic() < t0 + 2.0:  # the executor's burst: 2 s of a core, 6 windows
+    t0, c0 = time.monotonic(), time.thread_time()
+    # the executor's burst: 2 s of CPU, 6 windows of a core where it has one (beside busy
+    # processes it gets less of one, and takes longer)
+    while time.thread_time() - c0 < 2.0 and time.monotonic() < t0 + 30.0:
         sum(range(1000))
-    spent = time.thread_time() - spent
+    spent = time.thread_time() - c0
     done.set()
     loop.join()
     print(REALTIME_DROPPED.is_set(), policy == [os.SCHED_FIFO],
