@@ -480,7 +480,8 @@ def test_thread_priority_refused_is_a_warning_not_an_error(monkeypatch):
     assert "rtprio" in said[0]
 
 
-_RUNAWAY_PROBE = """
+# both probes: a node whose logger keeps what it is told
+_PROBE_HEAD = """
 import os, sys, threading, time
 from requbis_ros.node_glue import REALTIME_DROPPED, realtime_thread, set_thread_priority
 
@@ -490,7 +491,9 @@ class Node:
         return type("L", (), {"info": lambda _, m: said.append(m),
                               "warning": lambda _, m: said.append(m),
                               "error": lambda _, m: said.append(m)})()
+"""
 
+_RUNAWAY_PROBE = _PROBE_HEAD + """
 def spin(until):  # a loop that never waits, at a real-time priority
     while os.sched_getscheduler(0) == os.SCHED_FIFO and time.monotonic() < until:
         pass
@@ -540,17 +543,7 @@ def test_a_real_time_process_that_spins_is_put_back_at_the_normal_scheduler(wher
     assert "of a core" in out and "normal scheduler" in out
 
 
-_BURST_PROBE = """
-import os, sys, threading, time
-from requbis_ros.node_glue import REALTIME_DROPPED, realtime_thread, set_thread_priority
-
-said = []
-class Node:
-    def get_logger(self):
-        return type("L", (), {"info": lambda _, m: said.append(m),
-                              "warning": lambda _, m: said.append(m),
-                              "error": lambda _, m: said.append(m)})()
-
+_BURST_PROBE = _PROBE_HEAD + """
 if not set_thread_priority(Node(), 10, window=0.3):
     print("refused")
 else:
