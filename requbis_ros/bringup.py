@@ -50,7 +50,16 @@ import sys
 import time
 from pathlib import Path
 
-from requbis_ros.node_glue import PARAMETERS, READY_FD_ENV, STACKS_SIGNAL, find
+import yaml
+
+from requbis_ros.node_glue import (
+    PARAMETERS,
+    READY_FD_ENV,
+    STACKS_SIGNAL,
+    config_path,
+    find,
+    steps_per_tick,
+)
 from requbis_ros.nodes import (
     PACKAGE,
     NodeSpec,
@@ -312,6 +321,21 @@ def checked_overrides(flag: str, table: str, given) -> dict:
     return out
 
 
+def check_sim_rates(overrides: dict) -> None:
+    """The sim's physics_rate / servo_rate as it will read them (its defaults, sim.yaml,
+    then ``--sim-param``) whole; ValueError if not (the sim would refuse them at start,
+    after the other nodes had started)."""
+    names = ("physics_rate", "servo_rate")
+    values = {n: PARAMETERS["sim"][n].default for n in names}
+    path = config_path("sim.yaml")
+    if path:
+        with open(path) as f:
+            given = (yaml.safe_load(f) or {}).get("sim", {}).get("ros__parameters", {})
+        values.update({n: float(given[n]) for n in names if n in given})
+    values.update({n: overrides[n] for n in names if n in overrides})
+    steps_per_tick(**values)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog="bringup", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -357,6 +381,8 @@ def main(argv=None) -> int:
             ("--sim-param", "sim", args.sim_param), ("--driver-param", "driver",
                                                      args.driver_param),
             ("--gait-param", "gait", args.gait_param))}
+        if not args.real:
+            check_sim_rates(overrides["sim"])
         specs = node_specs(gui=True if args.gui else None,
                            real_time_factor=args.real_time_factor,
                            lockstep=False if args.no_lockstep else None,

@@ -62,6 +62,7 @@ from std_srvs.srv import Trigger
 
 from requbis_ros.core.echo import show
 from requbis_ros.core.urdf import SNAKES
+from requbis_ros.gait_node import STOP_WORDS
 from requbis_ros.node_glue import LATCHED, LATEST
 from requbis_ros.waiting import LatestMessage, ManualCallbackGroup
 
@@ -531,13 +532,21 @@ class Commander:
 
     def set_gait(self, snake: str, gait: str, speed: float = 1.0, start: float = 0.0) -> Result:
         """``/set_gait``: start, change or stop (``gait="stop"``) a snake's gait; ``start``:
-        the sim time to start at (0: at once)."""
+        the sim time to start at (0: at once). A gait accepted to start at once is waited
+        for until the gait node says it plays it (latched ``/<snake>/gait``): a start the
+        node holds back for its first /clock or joint states has not happened yet, and a
+        script that then waits on sim time would wait beside a snake at rest."""
         if not (isinstance(start, (int, float)) and math.isfinite(start)
                 and 0 <= start < 2**31):
             raise ValueError(f"start must be a sim time in s in [0, 2^31), got {start!r}")
         req = SetGait.Request(snake=snake, gait=gait, speed=float(speed))
         req.start.sec, req.start.nanosec = divmod(round(start * 1e9), 1_000_000_000)
         r = self._call(SetGait, "/set_gait", req, f"/set_gait {snake} {gait}")
+        if r.success and not start and gait not in STOP_WORDS:
+            def plays() -> bool:
+                msg = self.latest(f"/{snake}/gait", String, LATCHED)
+                return msg is not None and msg.data == gait
+            self.spin_until(plays, self.call_timeout, f"{snake} to start {gait}", stall=STALL)
         return Result(bool(r.success), r.message)
 
     def stop_gait(self, snake: str) -> Result:

@@ -440,6 +440,16 @@ def set_niceness(nice: int) -> str:
 IDENTITY = re.compile(r"[A-Za-z0-9_.-]{1,64}")  # a sim's identity (the sim and its drivers)
 
 
+def steps_per_tick(physics_rate: float, servo_rate: float) -> int:
+    """Physics steps per control period of the sim; ValueError unless a whole number
+    (the sim's check, which bringup makes before it starts anything)."""
+    steps = physics_rate / servo_rate
+    if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+        raise ValueError(f"physics_rate / servo_rate must be a whole number of steps, got "
+                         f"{physics_rate:g} / {servo_rate:g} = {steps:.3g}")
+    return int(round(steps))
+
+
 def check_identity(name: str, value: str) -> str:
     """``value`` if '' or a sim identity (1-64 of A-Z a-z 0-9 _ . -), else ValueError."""
     if value and not IDENTITY.fullmatch(value):

@@ -189,11 +189,7 @@ class SimNode(TableNode, Node):
             if len(v) != 4:
                 raise ValueError(f"{s}.spawn needs [x, y, z, yaw], got {v}")
             spawn[s] = Spawn(*map(float, v))
-        steps = self.physics_rate / self.servo_rate
-        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
-            raise ValueError(f"physics_rate / servo_rate must be a whole number of steps, got "
-                             f"{self.physics_rate:g} / {self.servo_rate:g} = {steps:.3g}")
-        self.steps_per_tick = int(round(steps))
+        self.steps_per_tick = node_glue.steps_per_tick(self.physics_rate, self.servo_rate)
         self._gt_period = 1.0 / gt_rate if gt_rate > 0 else 0.0
         self._clock_period = 1.0 / clock_rate
         self._next_clock = 0.0

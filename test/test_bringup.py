@@ -134,9 +134,15 @@ def test_a_misspelt_or_out_of_range_node_parameter_is_refused_before_anything_st
                         "such parameter"),
                        (["--gait-param", "gait.rolling.wy:=1.0"], "the gait node has no "
                         "such parameter"),
-                       (["--sim-param", "real_time_factor:=-3"], "real_time_factor must be")):
+                       (["--sim-param", "real_time_factor:=-3"], "real_time_factor must be"),
+                       # each in range, but not a whole number of physics steps a period
+                       (["--sim-param", "servo_rate:=7"], "240 / 7 = 34.3"),
+                       (["--sim-param", "physics_rate:=100"], "100 / 120 = 0.833")):
         out = run_bringup("--dry-run", *args)
         assert out.returncode == 2 and says in out.stderr, (args, out.stderr)
+    out = run_bringup("--dry-run", "--sim-param", "servo_rate:=60", "--sim-param",
+                      "physics_rate:=480")
+    assert out.returncode == 0, out.stderr
     out = run_bringup("--dry-run", "--sim-param", "lateral_friction:=0.5", "--gait-param",
                       "gaits.rolling.wy:=1.0", "--driver-param", "latency_timer:=1.0")
     assert out.returncode == 0, out.stderr
