@@ -407,7 +407,9 @@ class ModeManager(TableNode, Node):
             s.take_inputs()
         asked = f"set_mode {show(req.mode)} {show_list(req.snakes)}"
         try:
-            transitions = mg.plan(self.state, req.mode, list(req.snakes))
+            transitions = mg.plan(self.state, req.mode, list(req.snakes), bent=[
+                s.name for s in self.snakes.values() if s.q is not None
+                and np.max(np.abs(s.q)) > model.STRAIGHT_TOLERANCE])
         except mg.ModeRefused as e:
             res.accepted, res.message = False, f"refused: {e}"
             self.get_logger().warning(f"{asked}: {res.message}")
@@ -533,8 +535,9 @@ class ModeManager(TableNode, Node):
         A snake asked to rise from the floor must lie upright (sim ground truth); a way
         down that the model refuses from the present pose (or a recovery of a snake that
         stands) is planned (requbis_ros.core.recovery) and checked instead. A snake that
-        faulted in snake mode lies on the floor (its gaits never stand; the crawl's arch
-        on both ends stands by the model's test): it straightens where it lies."""
+        faulted in snake mode, or is straightened in it, lies on the floor (its gaits never
+        stand; the crawl's arch on both ends stands by the model's test): it straightens
+        where it lies."""
         seq = self._sequence(step.sequence)
         starts = {name: self._fresh_q(self.snakes[name]) for name in step.snakes}
         joined = set(seq.snakes) == set(qd.SNAKES)
@@ -547,7 +550,8 @@ class ModeManager(TableNode, Node):
         if step.sequence in WAYS_DOWN:
             way = "fallback"
         elif (step.sequence == RECOVER
-              and any(self.state.fault_from.get(n) != "snake" for n in step.snakes)
+              and any("snake" not in (self.state.fault_from.get(n), run.from_modes.get(n))
+                      for n in step.snakes)
               and self._stands(step.snakes, joined=len(starts) == 2)):
             way = "plan"
         run.seq, run.seq_start, run.targets = seq, None, {}

@@ -252,7 +252,8 @@ class World:
         return attachment_sim.pair_state(self.client_id, self.bodies[a], self.bodies[b])
 
     def place_beside(self, first: str | None = None, second: str | None = None,
-                     gap: float = 0.0005, straight_tol: float = math.radians(5.0)) -> str:
+                     gap: float = 0.0005,
+                     straight_tol: float = model.STRAIGHT_TOLERANCE) -> str:
         """Move ``second`` (default the second snake) to lie straight in the attached pose
         beside ``first`` where it lies now (``gap`` m more between the faces): what the
         paper assumes before attaching ("the location of one snake is known relative to
@@ -268,7 +269,8 @@ class World:
             j = int(np.argmax(np.abs(q)))
             if abs(q[j]) > straight_tol:
                 raise ValueError(f"{snake} is not lying straight (joint_{j} at "
-                                 f"{math.degrees(q[j]):.0f} deg): lie down first")
+                                 f"{math.degrees(q[j]):.0f} deg): lie down first (set_mode "
+                                 "snake straightens a snake that lies bent)")
         pos, orn = p.getBasePositionAndOrientation(self.bodies[first], physicsClientId=c)
         lpos, lorn = p.getDynamicsInfo(self.bodies[first], -1, physicsClientId=c)[3:5]
         upos, uorn = p.multiplyTransforms(pos, orn, *p.invertTransform(lpos, lorn))

@@ -116,6 +116,24 @@ def test_fault_and_recovery():
     assert s.modes[A] == "snake" and A not in s.faults
 
 
+def test_a_bent_snake_straightens_on_a_request_for_snake():
+    s = state()
+    assert mg.plan(s, "snake") == []  # both lie straight: nothing to do
+    (t,) = mg.plan(s, "snake", bent=[B])
+    assert (t.name, t.snakes, t.target) == ("straighten", (B,), "snake")
+    assert [st.kind for st in t.steps] == ["stop_gait", "keyframes"]
+    assert t.steps[-1].sequence == "recover"
+    assert names(mg.plan(s, "snake", [A], bent=[B])) == []  # only the snakes named
+    assert names(mg.plan(s, "biped", [B], bent=[B])) == [("snake->biped", (B,))]
+    mg.begin(s, [t])
+    mg.finish(s, t)
+    assert s.modes == {A: "snake", B: "snake"}
+    (t,) = mg.plan(s, "biped", [A])
+    mg.begin(s, [t])
+    mg.finish(s, t)
+    assert mg.plan(s, "snake", [A], bent=[A])[0].name == "biped->snake"  # a biped lies down
+
+
 def test_a_fault_while_joined_takes_both_and_recovers_both():
     s = state("quadruped", "quadruped", attached=True)
     mg.fail(s, None, [B], "driver snake_b: servo 9 silent")

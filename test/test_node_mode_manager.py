@@ -581,6 +581,23 @@ def test_a_snake_faulted_mid_crawl_straightens_where_it_lies(robot):
     assert "recover done" in m.last_result and np.abs(robot.q["snake_a"]).max() < 1e-6
 
 
+def test_a_snake_left_bent_by_a_stopped_gait_straightens_on_set_mode_snake(robot):
+    """A review: a crawl stopped where it was left the snake bent (the stop holds the pose),
+    the sim's alignment refused it ("not lying straight"), and ``set_mode snake`` answered
+    "already snake": no call straightened it. Now it straightens (the crawl's arch, which
+    the model's test takes for a stance, lies: it straightens where it lies); a snake that
+    lies straight is left alone."""
+    arch = np.array([-0.01, 0.84, 0.0, 0.85, 0.0, 1.17, -0.01])
+    robot.q["snake_a"] = arch.copy()
+    robot.run_until(lambda: robot.request("snake", ["snake_a"]).message
+                    == "accepted: straighten [snake_a]", 10, "the straightening accepted")
+    m = robot.wait_modes({"snake_a": "snake"}, 60)
+    assert "straighten done" in m.last_result and np.abs(robot.q["snake_a"]).max() < 1e-6
+    assert ("snake_a", "stop") in robot.gait_calls  # its gait stopped first
+    r = robot.request("snake")
+    assert r.accepted and r.message == "already snake", r.message
+
+
 def test_a_restarted_node_over_a_standing_biped_reports_a_fault(tmp_path):
     """A mode manager (re)started with initial_mode snake over a biped that stands (its
     pose and ground truth): /mode_state said snake, and a rolling gait then rolled the

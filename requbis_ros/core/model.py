@@ -60,6 +60,9 @@ YAW_JOINTS = tuple(i for i, a in enumerate(JOINT_AXES) if a == "z")
 # Joint limits: the paper asks for at least +-90 deg; the lab's keyframes reach 102.5 deg.
 # The aluminium U-brackets collide at about +-120 deg; we keep a 10 deg margin below that.
 JOINT_LIMIT = math.radians(110.0)
+# a snake lies straight when every joint is within this of 0: what the sim's alignment
+# asks of both snakes, and short of which ``set_mode snake`` straightens a snake
+STRAIGHT_TOLERANCE = math.radians(5.0)
 
 CENTRE_LINK = 3  # carries servo 3's housing and the attachment module (rack + magnets)
 ATTACHMENT_MASS = 0.0215  # kg, half of the 43 g mechanism pair (paper: 43 g, 3.21 %)

@@ -24,6 +24,8 @@ Transitions (name: from -> to, snakes, steps):
   the creep's stance, then the body levels and comes down);
 - ``recover``: fault -> snake, per snake (both when joined): stop the gait, keyframes
   ``recover`` (lie down straight from wherever the snake is), detach when joined.
+- ``straighten``: snake -> snake, per snake, for a snake that lies bent (a stopped gait
+  leaves it so; the caller says which: ``bent``): stop its gait, keyframes ``recover``.
 
 Several requests may run at once on different snakes: the two snakes are two agents while
 split. A request is atomic: either every transition it needs is allowed and they all
@@ -117,8 +119,10 @@ def _refuse_unknown(state: RobotState, mode: str, snakes: Sequence[str]) -> tupl
     return tuple(snakes) if snakes else state.snakes
 
 
-def plan(state: RobotState, mode: str, snakes: Sequence[str] = ()) -> list[Transition]:
-    """The transitions that take ``snakes`` (empty: both) to ``mode``.
+def plan(state: RobotState, mode: str, snakes: Sequence[str] = (),
+         bent: Sequence[str] = ()) -> list[Transition]:
+    """The transitions that take ``snakes`` (empty: both) to ``mode``; ``bent``: the snakes
+    that do not lie straight (a request for ``snake`` straightens those in snake mode).
 
     Returns [] when they are already there. Raises ModeRefused for an unknown mode or
     snake, a snake in a running transition, a transition not allowed from the present
@@ -169,6 +173,10 @@ def plan(state: RobotState, mode: str, snakes: Sequence[str] = ()) -> list[Trans
             _stop(state.snakes), Step("keyframes", state.snakes, "recover"),
             Step("detach", state.snakes)), False)]
     for s, m in modes.items():
+        if m == mode == "snake" and s in bent:
+            out.append(Transition("straighten", (s,), "snake", (
+                _stop([s]), Step("keyframes", (s,), "recover")), state.attached))
+            continue
         if m == mode:
             continue
         if m == "quadruped":
