@@ -97,6 +97,7 @@ STATES_QOS = QoSProfile(depth=60, reliability=ReliabilityPolicy.BEST_EFFORT)
 STOP_WORDS = ("", "stop")
 MAX_CYCLE_TIME = 3600.0  # s: a speed at which one cycle takes longer is refused
 MAX_START_AHEAD = 3600.0  # s a start time may lie ahead of the clock
+ANCHOR_AHEAD = 5.0  # s the drivers' clock may run ahead of this node's for a start (_anchor)
 STALL = 1.0  # steady s between two runs of the stream's timer that mean the node was stalled
 MODES_WAIT = 2.0  # steady s the stream waits after a stall for /mode_state (sent at 1 Hz)
 MODES_SILENT = 3.0  # steady s without /mode_state (1 Hz) that mean the mode manager is gone
@@ -174,6 +175,7 @@ class _Snake:
     start_state: tuple[int, np.ndarray] | None = None  # (stamp ns, pose) at that start
     sent_until: float | None = None  # node s where the points of the last message end
     measured: np.ndarray | None = None  # last joint_states positions, joint order
+    measured_ns: int = 0  # their stamp (the driver's clock)
     states: LatestMessage | None = None  # joint_states, taken when a start needs the pose
     commanded: np.ndarray | None = None  # last commanded positions
     driven_by: str | None = None  # the agent whose cmd_vel drives it (drive_ros)
@@ -347,6 +349,18 @@ class GaitNode(TableNode, Node):
             self._epoch_ns = ns - ns % 1_000_000_000
         return ns, (ns - self._epoch_ns) * 1e-9
 
+    def _anchor(self, snakes, t: float) -> float:
+        """Where a start from rest begins (node s): the later of ``t`` (this node's clock)
+        and the stamps of the snakes' newest joint states, the drivers' clock that judges
+        the trajectories, when those lie ahead by less than ANCHOR_AHEAD. Under load this
+        node's /clock (20 Hz, best effort) lagged the drivers' by a second at
+        real_time_factor 0 (a loaded run: a crawl's start came 0.9 s late, the driver
+        refused it and every message of the stream after it)."""
+        ahead = [(s.measured_ns - self._epoch_ns) * 1e-9 - t for s in snakes
+                 if s.measured_ns and self._epoch_ns is not None]
+        ahead = [a for a in ahead if 0.0 < a < ANCHOR_AHEAD]
+        return t + max(ahead, default=0.0)
+
     # --- callbacks -----------------------------------------------------------------------
 
     def _joint_states_cb(self, snake: _Snake):
@@ -357,9 +371,9 @@ class GaitNode(TableNode, Node):
             if all(j in pos for j in snake.joints):
                 q = np.array([pos[j] for j in snake.joints], dtype=float)
                 if np.all(np.isfinite(q)):
-                    snake.measured = q
-                    start = snake.pending[2] if snake.pending else 0
                     stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                    snake.measured, snake.measured_ns = q, stamp
+                    start = snake.pending[2] if snake.pending else 0
                     if start and snake.start_state is None and stamp >= start:
                         snake.start_state = (stamp, q)
 
@@ -602,7 +616,7 @@ class GaitNode(TableNode, Node):
             if busy:
                 raise ValueError(f"{', '.join(busy)} plays a gait: stop it first")
             # a joint read a hair past its limit (the servo's give) starts from the limit
-            motion = LeggedMotion(g, speed, now[1], {
+            motion = LeggedMotion(g, speed, self._anchor(snakes, now[1]), {
                 s.name: np.clip(s.measured, self._lo, self._hi) for s in snakes})
         except ValueError as e:
             return False, str(e)
@@ -1045,7 +1059,7 @@ class GaitNode(TableNode, Node):
             pose = snake.measured if snake.measured is not None else snake.commanded
             if pose is None:
                 return False
-            t = now[1]
+            t = self._anchor([snake], now[1])
         snake.pending, snake.start_state = None, None
         pose = np.clip(pose, self._lo, self._hi)
         # the blend starts ahead by what a message may lag and still reach the driver

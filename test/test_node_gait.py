@@ -17,6 +17,7 @@ import yaml
 
 rclpy = pytest.importorskip("rclpy")
 import rosproc  # noqa: E402  (test/rosproc.py)
+from rclpy.duration import Duration  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from requbis_msgs.msg import ModeState  # noqa: E402
 from requbis_msgs.srv import SetGait  # noqa: E402
@@ -103,6 +104,7 @@ class Client:
                                           lambda m, s=s: self.gait.__setitem__(s, m.data), latched)
             self.js_pubs[s] = self.node.create_publisher(JointState, f"/{s}/joint_states", 10)
         self.poses = dict(START_POSE)
+        self.ahead = {s: 0.0 for s in SNAKES}  # s the joint states' stamps lie ahead of now
         self.published = {s: [] for s in SNAKES}  # (stamp, pose) of each joint state sent
         self.node.create_timer(0.05, self._publish_joint_states)
         self.cli = self.node.create_client(SetGait, "/set_gait")
@@ -111,7 +113,8 @@ class Client:
     def _publish_joint_states(self):
         for s, q in self.poses.items():
             msg = JointState(name=model.joint_names(s), position=[float(x) for x in q])
-            msg.header.stamp = self.node.get_clock().now().to_msg()
+            msg.header.stamp = (self.node.get_clock().now()
+                                + Duration(seconds=self.ahead[s])).to_msg()
             self.js_pubs[s].publish(msg)
             self.published[s].append((stamp(msg), np.array(q, dtype=float)))
 
@@ -342,6 +345,28 @@ def test_start_waits_for_the_pose(node):
     for m in msgs:
         check_well_formed(m, "snake_c")
     assert client.call("snake_c", "stop").success
+
+
+def test_a_start_begins_on_the_drivers_clock_when_this_nodes_lags(node):
+    """A loaded run at real_time_factor 0: the gait node's /clock lagged the driver's by a
+    second, its crawl started 0.9 s in the past by the driver's clock, and the driver
+    refused the start and every message after it. A start from rest begins start_lead
+    after the later of the node's clock and the joint states' stamps (a stamp more than
+    5 s ahead is of something else, and not followed)."""
+    client, _ = node
+    for ahead, want in ((1.5, 1.5), (30.0, 0.0)):
+        client.ahead["snake_c"] = ahead
+        n = len(client.published["snake_c"])
+        client.spin_until(lambda: len(client.published["snake_c"]) > n + 2, 5.0,
+                          "joint states stamped ahead")
+        before = len(client.trajs["snake_c"])
+        now = client.node.get_clock().now().nanoseconds * 1e-9
+        assert client.call("snake_c", "rolling", 1.0).success
+        client.wait_count("snake_c", before + 1)
+        first = client.trajs["snake_c"][before]
+        assert stamp(first) - now == pytest.approx(want + LEAD, abs=0.5), (ahead, LEAD)
+        assert client.call("snake_c", "stop").success
+    client.ahead["snake_c"] = 0.0
 
 
 def test_a_start_time_starts_from_the_pose_of_that_instant(node):
