@@ -431,6 +431,8 @@ class ModeManager(TableNode, Node):
                 return res
         for t in transitions:
             self._runs.append(_Run(t, {s: self.state.mode(s) for s in t.snakes}))
+            for name in t.snakes:  # it leaves the initial mode: nothing left to judge
+                self.snakes[name].judged = True
         mg.begin(self.state, transitions)
         names = "; ".join(f"{t.name} [{', '.join(t.snakes)}]" for t in transitions)
         res.accepted, res.message = True, f"accepted: {names}"
