@@ -432,20 +432,24 @@ class RosClient:
 
 
 def set_parameters(client: RosClient, node: str, values: Mapping[str, Any],
-                   timeout: float = 10.0) -> list:
+                   timeout: float = 10.0, pause: Callable[[], Any] | None = None) -> list:
     """Set parameters of a running node through its ``<node>/set_parameters`` service, one
-    request; returns the rcl_interfaces SetParametersResult of each (in order)."""
+    request; returns the rcl_interfaces SetParametersResult of each (in order). ``pause``:
+    what to do between looks (default: spin ``client``), e.g. a fake world's step, which must
+    go on meanwhile (a new client's discovery can take seconds on a loaded machine)."""
     from rcl_interfaces.srv import SetParameters
     from rclpy.parameter import Parameter
 
     name = node if node.startswith("/") else "/" + node
     cli = client.node.create_client(SetParameters, f"{name}/set_parameters")
+    pause = pause or (lambda: client.spin_once(0.02))
     try:
-        client.spin_until(cli.service_is_ready, timeout, f"{name}/set_parameters")
+        wait_until(cli.service_is_ready, timeout, message=f"{name}/set_parameters",
+                   pause=pause)
         req = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg()
                                                 for k, v in values.items()])
         fut = cli.call_async(req)
-        client.spin_until(fut.done, timeout, f"{name}/set_parameters answered")
+        wait_until(fut.done, timeout, message=f"{name}/set_parameters answered", pause=pause)
         return list(fut.result().results)
     finally:
         client.node.destroy_client(cli)

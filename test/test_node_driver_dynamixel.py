@@ -231,7 +231,10 @@ def test_autostart_configures_and_activates(system):
         v = s.values(st)
         assert v["voltage_V"] == "12.0" and v["temperature_C"] == "30"
         assert v["model"] == ("MX-28" if i in (1, 7) else "AX-12A")
-    assert list(s.states.last.name) == NAMES
+    # every joint, in order (a tick's joint states leave out a servo that did not answer in
+    # it: on a loaded machine the emulator can be late for one)
+    s.spin_until(lambda: s.states.last is not None and list(s.states.last.name) == NAMES,
+                 WAIT, f"joint states of {NAMES}")
 
 
 def test_trajectory_moves_the_goal_registers(system):

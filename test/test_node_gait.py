@@ -498,6 +498,7 @@ def test_after_a_stall_the_stream_waits_for_the_modes(node):
         n = len(client.trajs["snake_a"])
         client.spin_until(lambda: len(client.trajs["snake_a"]) > n + 2
                           and client.gait["snake_a"] == "linear_progression", 10.0, "streaming")
+        t_stop = client.node.get_clock().now().nanoseconds * 1e-9
         os.kill(proc.pid, signal.SIGSTOP)
         try:
             pub.publish(ModeState(snakes=list(SNAKES), modes=["fault", "snake", "snake"]))
@@ -507,7 +508,10 @@ def test_after_a_stall_the_stream_waits_for_the_modes(node):
             os.kill(proc.pid, signal.SIGCONT)
         client.spin_until(lambda: client.gait["snake_a"] == "stop", 10.0, "snake_a /gait = stop")
         client.spin_for(4 * PERIOD)
-        assert len(client.trajs["snake_a"]) == count, "streamed after the stall"
+        # a message the node was publishing when it was stopped goes out after it resumes (a
+        # loaded run); one planned after the stall would be stamped after it
+        late = [stamp(m) - t_stop for m in client.trajs["snake_a"][count:]]
+        assert all(t < 0.5 for t in late), f"streamed after the stall: {late}"
         client.spin_until(lambda: "streaming again after the next /mode_state"
                           in proc.log_text(), 5.0, "the stall in the log")
     finally:

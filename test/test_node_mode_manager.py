@@ -548,9 +548,12 @@ def test_a_snake_on_its_side_is_refused_before_it_moves_and_parameters_at_runtim
             ("joint_state_timeout", -1.0, "must be > 0"),
             ("fall_tilt_deg", math.inf, "must be a finite number"),
             ("settle_time", "long", "")):  # a string for a double: rclpy refuses the type
-        (res,) = rosproc.set_parameters(robot.ros, "mode_manager", {name: value})
+        # the world goes on meanwhile: its clock stopped 1.5 s is a dead sim (a loaded run)
+        (res,) = rosproc.set_parameters(robot.ros, "mode_manager", {name: value},
+                                        pause=robot.step)
         assert not res.successful and why in res.reason, (name, res.reason)
-    (res,) = rosproc.set_parameters(robot.ros, "mode_manager", {"upright_tilt_deg": 85.0})
+    (res,) = rosproc.set_parameters(robot.ros, "mode_manager", {"upright_tilt_deg": 85.0},
+                                    pause=robot.step)
     assert res.successful, res.reason
     r = robot.request("biped", ["snake_b"])
     assert r.accepted
@@ -575,6 +578,8 @@ def test_a_snake_faulted_mid_crawl_straightens_where_it_lies(robot):
     robot.silent.add("snake_a")
     robot.wait_modes({"snake_a": "fault"}, 20)
     robot.silent.discard("snake_a")
+    t0 = robot.t  # its driver speaks again before the recovery is asked for (a loaded run:
+    robot.run_until(lambda: robot.t - t0 > 0.5, 10)  # "no joint states from snake_a")
     r = robot.request("snake", ["snake_a"])
     assert r.accepted, r.message
     m = robot.wait_modes({"snake_a": "snake"}, 60)
