@@ -6,7 +6,9 @@
 Writes ``<dir>/<name>.mcap`` and ``<dir>/metadata.yaml`` (:mod:`requbis_ros.bag`: what
 ``ros2 bag info/play`` and Foxglove read): every topic it finds, as the publishers
 serialized it (:class:`requbis_ros.topic_tap.TopicTap`: raw subscriptions, taken every
-``batch_period`` without an executor), with its receive and publish time; plus ``/tf``
+``batch_period`` without an executor; a shared-memory receive port deep enough for the
+seconds this batch-scheduled process may wait for a core on a saturated machine,
+:func:`requbis_ros.topic_tap.deep_receive_port`), with its receive and publish time; plus ``/tf``
 made from the joint states and ground truth (:class:`requbis_ros.topic_tap.TfSynth`),
 ``/tf_static`` and ``/robot_description``, so a viewer shows the robot with no other
 package.
@@ -48,6 +50,7 @@ from requbis_ros.topic_tap import (
     TfSynth,
     TopicTap,
     batch_scheduling,
+    deep_receive_port,
 )
 
 OK, WARN, ERROR = b"\x00", b"\x01", b"\x02"
@@ -178,9 +181,23 @@ class RecorderNode(TableNode, Node):
 
 def main(args=None) -> int:
     batch_scheduling()
-    return node_glue.main(RecorderNode, args, name="recorder", what="refused",
-                          errors=(bag.BagError, ValueError, ParameterException),
-                          spin=RecorderNode.run, close=RecorderNode.close, stop=STOP)
+    done, note = deep_receive_port()  # messages kept while this process is not scheduled
+
+    def make_node() -> RecorderNode:
+        try:
+            node = RecorderNode()
+        finally:
+            done()  # the participant has read the profile
+        if note:
+            node.get_logger().info(f"receive port left at the middleware's default: {note}")
+        return node
+
+    try:
+        return node_glue.main(make_node, args, name="recorder", what="refused",
+                              errors=(bag.BagError, ValueError, ParameterException),
+                              spin=RecorderNode.run, close=RecorderNode.close, stop=STOP)
+    finally:
+        done()  # also when rclpy.init failed
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ import collections
 import importlib
 import os
 import struct
+import tempfile
 import time
 from dataclasses import dataclass, field
 
@@ -60,6 +61,73 @@ def batch_scheduling() -> None:
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     except (AttributeError, OSError):
         pass  # not Linux: ordinary scheduling
+
+
+SHM_PORT_MESSAGES = 16384  # a tap's shared-memory receive port, in messages (see below)
+_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <transport_descriptors>
+      <transport_descriptor>
+        <transport_id>requbis_tap_shm</transport_id>
+        <type>SHM</type>
+        <port_queue_capacity>{messages}</port_queue_capacity>
+      </transport_descriptor>
+      <transport_descriptor>
+        <transport_id>requbis_tap_udp</transport_id>
+        <type>UDPv4</type>
+      </transport_descriptor>
+    </transport_descriptors>
+    <participant profile_name="requbis_tap" is_default_profile="true">
+      <rtps>
+        <userTransports>
+          <transport_id>requbis_tap_shm</transport_id>
+          <transport_id>requbis_tap_udp</transport_id>
+        </userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
+      </rtps>
+    </participant>
+  </profiles>
+</dds>
+"""
+_PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+def deep_receive_port(messages: int = SHM_PORT_MESSAGES):
+    """Before rclpy.init: this process's Fast DDS participant gets a shared-memory receive
+    port of ``messages`` messages (the same transports as Fast DDS's builtin ones: SHM and
+    UDPv4). Returns ``(done, note)``: call ``done()`` once the node exists (the profile is
+    read when the participant is made; its file is removed then); ``note`` says why
+    nothing was changed, else ''.
+
+    Why: every message of the graph to a tap passes through that one port, whose default
+    capacity (512) is 0.18 s of the free-running stack's traffic (2800 messages/s). A tap's
+    process runs SCHED_BATCH beside a stack that saturates the cores, and is now and then
+    not scheduled for longer than that (receive latencies of 0.3 s seen): the port
+    overflows, the messages pushed meanwhile are dropped, and the publishers cannot send
+    them again (histories of depth 1 to 10 have moved on): lost from the bag, on every topic
+    at once. 16384 messages hold several seconds of it (a port holds descriptors; the data stay in
+    the senders' segments)."""
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return (lambda: None), "not Fast DDS: its default receive queues"
+    for var in _PROFILE_VARS:
+        if os.environ.get(var):
+            return (lambda: None), f"{var} is set: that profile is used as it is"
+    fd, path = tempfile.mkstemp(prefix="requbis-tap-", suffix=".xml")
+    with os.fdopen(fd, "w") as f:
+        f.write(_PROFILE.format(messages=int(messages)))
+    for var in _PROFILE_VARS:  # Fast DDS 2 reads the first, 3 the second
+        os.environ[var] = path
+
+    def done() -> None:
+        for var in _PROFILE_VARS:
+            os.environ.pop(var, None)
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+    return done, ""
 
 
 def message_class(type_name: str):

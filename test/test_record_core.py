@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import io
+import os
 import shutil
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -326,3 +327,29 @@ def test_a_disk_that_fills_at_the_metadata_is_a_full_disk_too(tmp_path, monkeypa
         assert reader.message_count == s.messages > 0
     info = bag.read_info(tmp_path / "full")
     assert info.closed and sum(t.count for t in info.topics.values()) == s.messages
+
+
+def test_deep_receive_port_profile_is_written_and_removed(monkeypatch):
+    """The tap's Fast DDS profile (a deep shared-memory receive port) is offered to the
+    participant through the profile variables and removed after; a user's profile stays."""
+    from requbis_ros import topic_tap
+
+    for var in topic_tap._PROFILE_VARS:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.delenv("RMW_IMPLEMENTATION", raising=False)
+    done, note = topic_tap.deep_receive_port(4096)
+    path = Path(os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"])
+    assert note == "" and os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] == str(path)
+    root = ET.parse(path).getroot()
+    ns = {"d": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    assert root.find(".//d:port_queue_capacity", ns).text == "4096"
+    assert {e.text for e in root.findall(".//d:userTransports/d:transport_id", ns)} == {
+        e.text for e in root.findall(".//d:transport_descriptor/d:transport_id", ns)}
+    done()
+    assert not path.exists()
+    assert not any(var in os.environ for var in topic_tap._PROFILE_VARS)
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", "/somewhere/mine.xml")
+    done, note = topic_tap.deep_receive_port()
+    assert "FASTRTPS_DEFAULT_PROFILES_FILE" in note
+    done()
+    assert os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/somewhere/mine.xml"
