@@ -541,7 +541,12 @@ class ModeManager(TableNode, Node):
         stand; the crawl's arch on both ends stands by the model's test): it straightens
         where it lies."""
         seq = self._sequence(step.sequence)
-        starts = {name: self._fresh_q(self.snakes[name]) for name in step.snakes}
+        # a joint read a hair past its limit (the servo's give) starts from the limit: the
+        # driver refuses a point outside them (a review: the way down of a walk from joint_1
+        # read at 1.9212 rad was refused, and the biped faulted)
+        lo, hi = model.joint_limits()
+        starts = {name: np.clip(self._fresh_q(self.snakes[name]), lo, hi)
+                  for name in step.snakes}
         joined = set(seq.snakes) == set(qd.SNAKES)
         stances = {name: (JOINED_START_STANCE if joined else START_STANCE).get(
             run.from_modes.get(name, "")) for name in starts}

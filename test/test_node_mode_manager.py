@@ -603,6 +603,23 @@ def test_a_snake_left_bent_by_a_stopped_gait_straightens_on_set_mode_snake(robot
     assert r.accepted and r.message == "already snake", r.message
 
 
+def test_a_joint_read_past_its_limit_starts_a_sequence_from_the_limit(robot):
+    """A review: a biped's way down was planned from joint_1 read at 1.9212 rad (the
+    servo's give past the 1.9199 limit), its first point lay there, the driver refused the
+    trajectory and the biped faulted. The sequence starts from the limit."""
+    lo, hi = model.joint_limits()
+    robot.q["snake_a"] = np.zeros(7)
+    robot.q["snake_a"][1] = hi[1] + 0.0015  # bent: set_mode snake straightens it
+    before = robot.traj["snake_a"].count
+    robot.run_until(lambda: robot.request("snake", ["snake_a"]).message
+                    == "accepted: straighten [snake_a]", 10, "the straightening accepted")
+    robot.run_until(lambda: robot.traj["snake_a"].count > before, 30, "its trajectory")
+    msg = robot.traj["snake_a"].last
+    pos = np.array([p.positions for p in msg.points])
+    assert np.all(pos >= lo - 1e-12) and np.all(pos <= hi + 1e-12), pos[:2]
+    robot.wait_modes({"snake_a": "snake"}, 60)
+
+
 def test_a_restarted_node_over_a_standing_biped_reports_a_fault(tmp_path):
     """A mode manager (re)started with initial_mode snake over a biped that stands (its
     pose and ground truth): /mode_state said snake, and a rolling gait then rolled the
