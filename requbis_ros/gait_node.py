@@ -97,7 +97,7 @@ STATES_QOS = QoSProfile(depth=60, reliability=ReliabilityPolicy.BEST_EFFORT)
 STOP_WORDS = ("", "stop")
 MAX_CYCLE_TIME = 3600.0  # s: a speed at which one cycle takes longer is refused
 MAX_START_AHEAD = 3600.0  # s a start time may lie ahead of the clock
-ANCHOR_AHEAD = 5.0  # s the drivers' clock may run ahead of this node's for a start (_anchor)
+ANCHOR_AHEAD = 5.0  # s joint states may be stamped ahead of this node's clock for a start
 STALL = 1.0  # steady s between two runs of the stream's timer that mean the node was stalled
 MODES_WAIT = 2.0  # steady s the stream waits after a stall for /mode_state (sent at 1 Hz)
 MODES_SILENT = 3.0  # steady s without /mode_state (1 Hz) that mean the mode manager is gone
@@ -375,7 +375,12 @@ class GaitNode(TableNode, Node):
                     snake.measured, snake.measured_ns = q, stamp
                     start = snake.pending[2] if snake.pending else 0
                     if start and snake.start_state is None and stamp >= start:
-                        snake.start_state = (stamp, q)
+                        # not a stamp far ahead of this node's clock (a review: a fake
+                        # joint state 1000 s ahead set the start, and every message of
+                        # the stream was refused)
+                        now = self._now()
+                        if now is None or stamp - now[0] < ANCHOR_AHEAD * 1e9:
+                            snake.start_state = (stamp, q)
 
         return cb
 
@@ -616,7 +621,9 @@ class GaitNode(TableNode, Node):
             if busy:
                 raise ValueError(f"{', '.join(busy)} plays a gait: stop it first")
             # a joint read a hair past its limit (the servo's give) starts from the limit
-            motion = LeggedMotion(g, speed, self._anchor(snakes, now[1]), {
+            # ahead by what a message may lag, as a snake gait's start (a review at
+            # real_time_factor 0 under load: the walk's first message came 1.26 s late)
+            motion = LeggedMotion(g, speed, self._anchor(snakes, now[1]) + self._start_lead, {
                 s.name: np.clip(s.measured, self._lo, self._hi) for s in snakes})
         except ValueError as e:
             return False, str(e)
@@ -1095,7 +1102,10 @@ class GaitNode(TableNode, Node):
             return f"{snake.name} already stopped"
         now = self._now()
         if now is not None:
-            pose, _ = snake.motion.state(now[1])
+            # where the driver's setpoint is now: the curve at its clock (a review: on this
+            # node's lagging clock the hold lay 0.375 rad behind the joints, and was refused)
+            snake.states.take()
+            pose, _ = snake.motion.state(self._anchor([snake], now[1]))
             # stamp 0: the driver holds it from its own now (a stamp of the gait's now,
             # a point at 0 s, would end in the past on the driver's clock: refused)
             self._send(snake, 0, [0], pose[None, :], np.zeros((1, len(pose))))

@@ -369,6 +369,24 @@ def test_a_start_begins_on_the_drivers_clock_when_this_nodes_lags(node):
     client.ahead["snake_c"] = 0.0
 
 
+def test_a_start_time_is_not_taken_from_joint_states_stamped_far_ahead(node):
+    """A review: joint states faked 1000 s ahead of the clock set a timed start's instant,
+    and the stream that followed, stamped 1000 s ahead, was refused by the driver. Such a
+    joint state is not taken for the start: the first one stamped near the clock is."""
+    client, _ = node
+    client.ahead["snake_c"] = 1000.0
+    start = client.node.get_clock().now().nanoseconds * 1e-9 + 0.5
+    res = client.call("snake_c", "rolling", 1.0, start=start)
+    assert res.success, res.message
+    n = len(client.published["snake_c"])
+    client.spin_until(lambda: len(client.published["snake_c"]) > n + 15, 10.0,
+                      "joint states stamped far ahead, past the start")
+    assert client.gait["snake_c"] != "rolling"  # not started from those
+    client.ahead["snake_c"] = 0.0
+    client.spin_until(lambda: client.gait["snake_c"] == "rolling", 10.0, "the start")
+    assert client.call("snake_c", "stop").success
+
+
 def test_a_start_time_starts_from_the_pose_of_that_instant(node):
     """The blend starts start_lead after the first joint states
     stamped at or after the start, from their pose; the first message is stamped then."""
