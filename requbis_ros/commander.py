@@ -535,7 +535,8 @@ class Commander:
         the sim time to start at (0: at once). A gait accepted to start at once is waited
         for until the gait node says it plays it (latched ``/<snake>/gait``): a start the
         node holds back for its first /clock or joint states has not happened yet, and a
-        script that then waits on sim time would wait beside a snake at rest."""
+        script that then waits on sim time would wait beside a snake at rest. TimeoutError
+        when it does not start within ``call_timeout`` (the start then cancelled)."""
         if not (isinstance(start, (int, float)) and math.isfinite(start)
                 and 0 <= start < 2**31):
             raise ValueError(f"start must be a sim time in s in [0, 2^31), got {start!r}")
@@ -546,7 +547,13 @@ class Commander:
             def plays() -> bool:
                 msg = self.latest(f"/{snake}/gait", String, LATCHED)
                 return msg is not None and msg.data == gait
-            self.spin_until(plays, self.call_timeout, f"{snake} to start {gait}", stall=STALL)
+            try:
+                self.spin_until(plays, self.call_timeout, f"{snake} to start {gait}",
+                                stall=STALL)
+            except TimeoutError as e:  # not left to start later, behind the caller's back
+                stop = self._call(SetGait, "/set_gait", SetGait.Request(
+                    snake=snake, gait="stop", speed=1.0), f"/set_gait {snake} stop")
+                raise TimeoutError(f"{e}; the start is cancelled: {stop.message}") from None
         return Result(bool(r.success), r.message)
 
     def stop_gait(self, snake: str) -> Result:

@@ -113,6 +113,26 @@ def test_no_stack_is_a_clear_error_not_a_hang():
         alone.close()
 
 
+def test_a_start_that_never_comes_times_out_and_is_cancelled(tmp_path):
+    """A gait node with no driver (no joint states: a start waits for the pose): set_gait
+    gives up after call_timeout and cancels the start, which would otherwise begin behind
+    the caller's back when a driver came (a review: 12 s after the exception)."""
+    env = rosproc.other_domain_env(os.environ)
+    gait = rosproc.start_node("gait", env=env, log_dir=tmp_path)
+    alone = Commander(domain=int(env["ROS_DOMAIN_ID"]))
+    try:
+        alone.wait_ready(60.0, sim=False, modes=False)
+        alone.call_timeout = 3.0
+        with pytest.raises(TimeoutError, match=r"snake_a to start linear_progression; the "
+                           r"start is cancelled: snake_a stopped \(its pending start is "
+                           r"cancelled\)"):
+            alone.set_gait("snake_a", "linear_progression")
+        assert alone.stop_gait("snake_a") == Result(True, "snake_a already stopped")
+    finally:
+        alone.close()
+        assert gait.stop() == 0
+
+
 def test_bad_arguments_and_a_closed_commander_are_clear_errors():
     """What a script gets wrong is a ValueError naming it, before anything is sent; a
     closed commander says so (it gave rclpy's InvalidHandle, or stale readings)."""
