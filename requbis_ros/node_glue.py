@@ -349,9 +349,10 @@ PARAMETERS: dict[str, dict[str, Param]] = {
               "config/keyframes)", why="the keyframes are loaded from it at start")),
     "sim": _table(
         Param("gui", False, "open the PyBullet GUI (needs a display)"),
-        Param("physics_rate", 240.0, "physics steps per sim second", **_POSITIVE),
+        Param("physics_rate", 240.0, "physics steps per sim second", low=20.0, high=10000.0),
+        # at least 20: a tick at most 50 ms, a quarter of the drivers' watchdog_timeout
         Param("servo_rate", 120.0, "servo states (control periods) per sim second; "
-              "physics_rate / servo_rate must be whole", **_POSITIVE),
+              "physics_rate / servo_rate must be whole", low=20.0, high=1000.0),
         Param("clock_rate", 20.0, "/clock messages per sim second", **_POSITIVE),
         Param("real_time_factor", 1.0, "sim seconds per wall second; 0 = as fast as "
               "possible", low=0.0),

@@ -136,7 +136,7 @@ def test_a_misspelt_or_out_of_range_node_parameter_is_refused_before_anything_st
                         "such parameter"),
                        (["--sim-param", "real_time_factor:=-3"], "real_time_factor must be"),
                        # each in range, but not a whole number of physics steps a period
-                       (["--sim-param", "servo_rate:=7"], "240 / 7 = 34.3"),
+                       (["--sim-param", "servo_rate:=70"], "240 / 70 = 3.43"),
                        (["--sim-param", "physics_rate:=100"], "100 / 120 = 0.833")):
         out = run_bringup("--dry-run", *args)
         assert out.returncode == 2 and says in out.stderr, (args, out.stderr)
