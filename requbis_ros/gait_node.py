@@ -353,10 +353,9 @@ class GaitNode(TableNode, Node):
         """The drivers' time as near as this node knows it (node s), where a start from rest
         begins and a stop holds: the later of ``t`` (this node's clock) and the stamps of the
         snakes' newest joint states, the drivers' clock that judges the trajectories, when
-        those lie ahead by less than ANCHOR_AHEAD. Under load this
-        node's /clock (20 Hz, best effort) lagged the drivers' by a second at
-        real_time_factor 0 (a loaded run: a crawl's start came 0.9 s late, the driver
-        refused it and every message of the stream after it)."""
+        those lie ahead by less than ANCHOR_AHEAD. Under load this node's /clock (20 Hz,
+        best effort) lagged the drivers' by a second at real_time_factor 0 (a loaded run: a
+        crawl's start came 0.9 s late, the driver refused it and every message after it)."""
         ahead = [(s.measured_ns - self._epoch_ns) * 1e-9 - t for s in snakes
                  if s.measured_ns and self._epoch_ns is not None]
         ahead = [a for a in ahead if 0.0 < a < ANCHOR_AHEAD]
