@@ -276,6 +276,9 @@ _TAP = [  # the recorder's and the live view's
     Param("exclude", [""], "topics not to take"),
     Param("snakes", list(SNAKES), "snakes whose TF is made", choices=SNAKES),
     Param("tf_rate", 50.0, "TF per joint-state second without ground truth", **_POSITIVE),
+    Param("best_effort", True, "take topics that are not latched best effort (false: "
+          "reliable when every publisher is, as rosbag2 does); a best-effort reader costs "
+          "the publishers no acknowledgements"),
 ]
 
 PARAMETERS: dict[str, dict[str, Param]] = {

@@ -79,7 +79,8 @@ class RecorderNode(TableNode, Node):
         self.reason = ""  # why recording stopped early
         made = {TF_TOPIC, TF_STATIC_TOPIC, DESCRIPTION_TOPIC} if self.make_tf else set()
         self.tap = TopicTap(self, self._on_topic, self._on_message, depth=p["depth"],
-                            exclude=[t for t in p["exclude"] if t], skip=made)
+                            exclude=[t for t in p["exclude"] if t], skip=made,
+                            best_effort=p["best_effort"])
         self.synth = TfSynth(self.snakes, p["tf_rate"]) if self.make_tf else None
         if self.make_tf:
             now = time.time_ns()

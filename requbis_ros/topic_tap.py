@@ -9,9 +9,15 @@ every batch period (e.g. 50 ms), which takes every message waiting in every subs
 (each rcl take a few microseconds; an executor wake-up per message would cost about
 1.3 ms of CPU here). The middleware keeps the messages between two batches (history
 ``depth``), and stamps each with its receive time and the publisher's send time, so
-batching changes no time in the bag. QoS as rosbag2 chooses it: reliable unless a
-publisher is best effort, transient local when every publisher is (latched topics: their
-last message comes on subscribing), depth ``depth``. A topic is taken once it has a
+batching changes no time in the bag. QoS: transient local and reliable when every
+publisher is transient local (latched topics: their last message comes on subscribing);
+the other topics best effort (``best_effort``, the default), or as rosbag2 chooses,
+reliable unless a publisher is best effort (``best_effort=False``); depth ``depth``.
+A best-effort reader costs its publishers no acknowledgements: on a saturated machine the
+stack ran 8-10 % faster beside the recorder, whose CPU per message fell by a quarter, and
+lost nothing (docs/benchmarks.md, 2026-12-21); what it risks, a message lost when the
+receive port overflows, a reliable reader risks too (the publishers' histories are 1-10
+deep), and the recorder counts it (its ``lost`` on /diagnostics). A topic is taken once it has a
 publisher; hidden topics (a name part starting with ``_``) and ``exclude`` are left out.
 
 :class:`TfSynth` makes ``/tf`` (tf2_msgs/TFMessage, CDR; :mod:`requbis_ros.core.tf_frames`)
@@ -175,8 +181,10 @@ class TopicTap:
     ``on_message(topic, data, recv_ns, pub_ns, seq)`` for each message taken."""
 
     def __init__(self, node, on_topic, on_message, *, depth: int = 500, exclude=(),
-                 skip=(), discover_period: float = 0.5, logger=None):
+                 skip=(), best_effort: bool = True, discover_period: float = 0.5,
+                 logger=None):
         self.node = node
+        self.best_effort = bool(best_effort)
         self.on_topic, self.on_message = on_topic, on_message
         self.depth = int(depth)
         self.exclude = set(exclude)
@@ -228,8 +236,9 @@ class TopicTap:
         except msgdefs.DefinitionNotFound as e:
             self._log.warning(f"{name}: {e}; recorded without a message definition")
             definition = ""
-        reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
         latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+        reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos
+                       ) and (latched or not self.best_effort)
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.depth,
                          reliability=ReliabilityPolicy.RELIABLE if reliable
                          else ReliabilityPolicy.BEST_EFFORT,

@@ -353,3 +353,51 @@ def test_deep_receive_port_profile_is_written_and_removed(monkeypatch):
     assert "FASTRTPS_DEFAULT_PROFILES_FILE" in note
     done()
     assert os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/somewhere/mine.xml"
+
+
+def test_tap_takes_latched_topics_reliable_and_the_others_as_asked():
+    """QoS of the tap's subscriptions: latched topics reliable and transient local; the
+    others best effort by default (no acknowledgements for the publishers), reliable where
+    every publisher is with ``best_effort=False`` (rosbag2's rule)."""
+    from types import SimpleNamespace
+
+    from rclpy.qos import DurabilityPolicy as D
+    from rclpy.qos import QoSProfile
+    from rclpy.qos import ReliabilityPolicy as R
+
+    from requbis_ros.topic_tap import TopicTap
+
+    offers = {"/latched": [(R.RELIABLE, D.TRANSIENT_LOCAL)],
+              "/reliable": [(R.RELIABLE, D.VOLATILE), (R.RELIABLE, D.VOLATILE)],
+              "/mixed": [(R.RELIABLE, D.VOLATILE), (R.BEST_EFFORT, D.VOLATILE)]}
+
+    class Node:
+        def __init__(self):
+            self.qos = {}
+
+        def get_topic_names_and_types(self):
+            return [(t, ["std_msgs/msg/String"]) for t in offers]
+
+        def get_publishers_info_by_topic(self, topic):
+            return [SimpleNamespace(qos_profile=QoSProfile(depth=5, reliability=r, durability=d),
+                                    topic_type_hash="") for r, d in offers[topic]]
+
+        def create_subscription(self, cls, topic, cb, qos, **kw):
+            self.qos[topic] = (qos.reliability, qos.durability)
+            return object()
+
+        def count_publishers(self, topic):
+            return len(offers[topic])
+
+    def taken(**kw):
+        node = Node()
+        TopicTap(node, lambda t: None, lambda *a: None, logger=SimpleNamespace(
+            warning=print), **kw).discover(force=True)
+        return node.qos
+
+    assert taken() == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
+                       "/reliable": (R.BEST_EFFORT, D.VOLATILE),
+                       "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
+    assert taken(best_effort=False) == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
+                                        "/reliable": (R.RELIABLE, D.VOLATILE),
+                                        "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
