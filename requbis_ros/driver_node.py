@@ -743,6 +743,7 @@ def _spin(node: DriverNode) -> None:
                 raise StartupError(node.last_error or "configure failed")
             if node.trigger_activate() != SUCCESS:
                 raise StartupError(node.last_error or "activate failed")
+            node_glue.freeze_heap()  # the backend's objects too
         executor.add_node(node)
         executor.spin()
     except KeyboardInterrupt:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import copy
 import faulthandler
+import gc
 import math
 import os
 import re
@@ -773,6 +774,16 @@ def after_sigint(timeout: float = 2.0) -> None:
         time.sleep(0.002)
 
 
+def freeze_heap() -> None:
+    """Leave the objects made so far (modules, the node, its backend) out of every later
+    garbage collection (``gc.freeze``). A full collection of a driver's 42 000 objects of
+    its start held the GIL for 110 ms, and the other driver's for 158 ms 27 ms later (their
+    allocation counts run in step), in a 60 s busstream run: each control loop, real-time
+    priority or not, waited 11-16 ticks. Frozen, a full collection takes 0.4-1.4 ms.
+    Call once the node is up; objects made later are collected as before."""
+    gc.freeze()
+
+
 def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple = (ConfigError,),
          exit_code: int = 1, spin: Callable | None = None, close: Callable | None = None,
          stop=None) -> int:
@@ -809,6 +820,7 @@ def main(make_node: Callable, args=None, *, name: str, what: str, errors: tuple 
             node = make_node()
         except ValueError as e:  # also rclpy's own, e.g. an empty list for a parameter
             raise _StartError(str(e)) from None
+        freeze_heap()
         (spin or rclpy.spin)(node)
     except KeyboardInterrupt:
         after_sigint()

@@ -579,3 +579,34 @@ def test_a_burst_of_the_executors_thread_keeps_the_control_loop_at_real_time():
     dropped, loop_fifo, main_other, spent = out.split("\n")[0].split()
     assert float(spent) > 1.0, out  # the burst did use a core for 3 windows and more
     assert (dropped, loop_fifo, main_other) == ("False", "True", "True"), out
+
+
+_FREEZE_CHILD = """
+import gc, sys
+from requbis_ros import node_glue
+
+class Node:
+    def destroy_node(self):
+        pass
+
+def spin(node):
+    made_after = [[k] for k in range(1000)]  # objects of the run: collected as ever
+    print(gc.get_freeze_count(), len(gc.get_objects()), flush=True)
+
+sys.exit(node_glue.main(Node, [], name="frozen", what="x", spin=spin))
+"""
+
+
+def test_a_node_process_leaves_the_objects_of_its_start_out_of_the_collections():
+    """node_glue.main freezes the heap before it spins: a full collection of the start's
+    objects held a driver's GIL (its control loop) for 110-160 ms."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _FREEZE_CHILD], capture_output=True,
+                         text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    frozen, tracked = (int(v) for v in out.stdout.split())
+    assert frozen > 10_000  # rclpy and the suite's modules
+    assert 1000 <= tracked < 5_000  # what collections still scan: the run's own
