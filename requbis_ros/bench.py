@@ -239,12 +239,15 @@ def _latency_samples(pub, waiter, got: list, name: str, joint: int, samples: int
     from builtin_interfaces.msg import Duration
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-    # steps of 0.2 rad at once: the driver refuses a first point farther from the joints
-    # than their speed covers in core.trajectory.CATCH_UP (50 ms)
-    lat, target = [], 0.1
+    # steps of 0.2 rad at once about the goal the joint holds (the crawl stopped it
+    # anywhere): the driver refuses a first point farther from the joints than their
+    # speed covers in core.trajectory.CATCH_UP (50 ms)
+    centre, step = got[-1][1], 0.1
+    lat = []
     phase = np.random.default_rng(0)
     for k in range(samples + 5):
-        target = -target
+        step = -step
+        target = centre + step
         msg = JointTrajectory(joint_names=[name])
         msg.points = [JointTrajectoryPoint(positions=[target], time_from_start=Duration())]
         # this loop wakes on the goals, which leave right after each tick: publishing
