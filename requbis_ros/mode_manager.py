@@ -102,6 +102,11 @@ WATCHDOG_PERIOD = 0.25  # s (steady) between two looks at the peers
 RISE = ("snake_to_biped", "snakes_to_quadruped")  # sequences that rise from the floor
 WAYS_DOWN = ("biped_to_snake", "quadruped_to_snakes")  # planned anew when refused
 RECOVER = "recover"  # lie down straight from a fault (planned when standing)
+#: s (steady) after its start that this node waits for each driver's latched
+#: /<snake>/attached before it judges the snake without it: a latched message missed at
+#: matching comes with its writer's next heartbeat (Fast DDS: every 3 s), and a restarted
+#: node over the joined quadruped judged it two free snakes when the message came 1.5 s late
+RACK_WAIT = 5.0
 SERVICE_DEPTH = 100  # /set_mode requests waiting at once; more are dropped by the middleware
 
 
@@ -361,7 +366,7 @@ class ModeManager(TableNode, Node):
 
     def _judge_start(self, s: _Snake) -> None:
         """Once, when its pose is known (and ground truth, in simulation, or peer_timeout
-        after this node started): a snake whose pose contradicts the mode this node started
+        after this node started; and its driver's /<snake>/attached, or RACK_WAIT): a snake whose pose contradicts the mode this node started
         in (``initial_mode``; a restarted node over a standing biped) is put in fault, with
         the reason, before a gait can take it for what it is not. A biped stands on its
         feet; a snake stands so only near the known biped motions and, since the model
@@ -373,8 +378,9 @@ class ModeManager(TableNode, Node):
         if s.q is None:
             return
         truth = self._truth(s)
-        if (truth is None and self._sim_time() or s.attached is None) and \
-                time.monotonic() - self._started < self.p["peer_timeout"]:
+        waited = time.monotonic() - self._started
+        if truth is None and self._sim_time() and waited < self.p["peer_timeout"] or \
+                s.attached is None and waited < RACK_WAIT:
             return  # the ground truth, or the rack's state, may still come
         s.judged = True
         stands = self._stands([s.name], joined=False)
