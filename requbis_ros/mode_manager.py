@@ -366,12 +366,13 @@ class ModeManager(TableNode, Node):
 
     def _judge_start(self, s: _Snake) -> None:
         """Once, when its pose is known (and ground truth, in simulation, or peer_timeout
-        after this node started; and its driver's /<snake>/attached, or RACK_WAIT): a snake whose pose contradicts the mode this node started
-        in (``initial_mode``; a restarted node over a standing biped) is put in fault, with
-        the reason, before a gait can take it for what it is not. A biped stands on its
-        feet; a snake stands so only near the known biped motions and, since the model
-        alone takes a crawl's arch for a stance, only where ground truth agrees (the real
-        robot: initial_mode is trusted)."""
+        after this node started; and its driver's /<snake>/attached, or RACK_WAIT): a
+        snake whose pose contradicts the mode this node started in (``initial_mode``; a
+        restarted node over a standing biped) is put in fault, with the reason, before a
+        gait can take it for what it is not. A biped stands on its feet; a snake stands so
+        only near the known biped motions and, since the model alone takes a crawl's arch
+        for a stance, only where ground truth agrees (the real robot: initial_mode is
+        trusted)."""
         if self.state.mode(s.name) not in ("snake", "biped"):
             s.judged = True  # left the initial mode already (or the quadruped's: not judged)
             return

@@ -17,8 +17,9 @@ A best-effort reader costs its publishers no acknowledgements: on a saturated ma
 stack ran 8-10 % faster beside the recorder, whose CPU per message fell by a quarter, and
 lost nothing (docs/benchmarks.md, 2026-12-21); what it risks, a message lost when the
 receive port overflows, a reliable reader risks too (the publishers' histories are 1-10
-deep), and the recorder counts it (its ``lost`` on /diagnostics). A topic is taken once it has a
-publisher; hidden topics (a name part starting with ``_``) and ``exclude`` are left out.
+deep), and the recorder counts it (its ``lost`` on /diagnostics). A topic is taken once
+it has a publisher; hidden topics (a name part starting with ``_``) and ``exclude`` are
+left out.
 
 :class:`TfSynth` makes ``/tf`` (tf2_msgs/TFMessage, CDR; :mod:`requbis_ros.core.tf_frames`)
 from the joint states the tap sees: with a snake's ground truth (sim), one message per
