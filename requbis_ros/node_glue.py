@@ -277,9 +277,10 @@ _TAP = [  # the recorder's and the live view's
     Param("exclude", [""], "topics not to take"),
     Param("snakes", list(SNAKES), "snakes whose TF is made", choices=SNAKES),
     Param("tf_rate", 50.0, "TF per joint-state second without ground truth", **_POSITIVE),
-    Param("best_effort", True, "take topics that are not latched best effort (false: "
-          "reliable when every publisher is, as rosbag2 does); a best-effort reader costs "
-          "the publishers no acknowledgements"),
+    Param("best_effort", False, "take topics that are not latched best effort: the "
+          "publishers then keep no acknowledgements for this reader, but big messages "
+          "(UDP fragments) are lost when it falls behind; false: reliable when every "
+          "publisher is, as rosbag2 does"),
 ]
 
 PARAMETERS: dict[str, dict[str, Param]] = {

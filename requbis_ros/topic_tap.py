@@ -11,13 +11,13 @@ every batch period (e.g. 50 ms), which takes every message waiting in every subs
 ``depth``), and stamps each with its receive time and the publisher's send time, so
 batching changes no time in the bag. QoS: transient local and reliable when every
 publisher is transient local (latched topics: their last message comes on subscribing);
-the other topics best effort (``best_effort``, the default), or as rosbag2 chooses,
-reliable unless a publisher is best effort (``best_effort=False``); depth ``depth``.
-A best-effort reader costs its publishers no acknowledgements: on a saturated machine the
-stack ran 8-10 % faster beside the recorder, whose CPU per message fell by a quarter, and
-lost nothing (docs/benchmarks.md, 2026-12-21); what it risks, a message lost when the
-receive port overflows, a reliable reader risks too (the publishers' histories are 1-10
-deep), and the recorder counts it (its ``lost`` on /diagnostics). A topic is taken once
+the others as rosbag2 chooses, reliable unless a publisher is best effort, or best effort
+(``best_effort=True``); depth ``depth``. A best-effort reader costs its publishers no
+acknowledgements: on a saturated machine the stack ran 8-10 % faster beside the recorder,
+whose CPU per message fell by a quarter (docs/benchmarks.md, 2026-12-21); but a message
+too big for the sender's shared-memory segment goes in UDP fragments, and a best-effort
+reader that falls behind loses them for good (a loaded test run: not one of 12 815 images
+recorded). A topic is taken once
 it has a publisher; hidden topics (a name part starting with ``_``) and ``exclude`` are
 left out.
 
@@ -182,7 +182,7 @@ class TopicTap:
     ``on_message(topic, data, recv_ns, pub_ns, seq)`` for each message taken."""
 
     def __init__(self, node, on_topic, on_message, *, depth: int = 500, exclude=(),
-                 skip=(), best_effort: bool = True, discover_period: float = 0.5,
+                 skip=(), best_effort: bool = False, discover_period: float = 0.5,
                  logger=None):
         self.node = node
         self.best_effort = bool(best_effort)

@@ -357,8 +357,8 @@ def test_deep_receive_port_profile_is_written_and_removed(monkeypatch):
 
 def test_tap_takes_latched_topics_reliable_and_the_others_as_asked():
     """QoS of the tap's subscriptions: latched topics reliable and transient local; the
-    others best effort by default (no acknowledgements for the publishers), reliable where
-    every publisher is with ``best_effort=False`` (rosbag2's rule)."""
+    others reliable where every publisher is (rosbag2's rule), best effort with
+    ``best_effort=True`` (no acknowledgements for the publishers)."""
     from types import SimpleNamespace
 
     from rclpy.qos import DurabilityPolicy as D
@@ -396,8 +396,8 @@ def test_tap_takes_latched_topics_reliable_and_the_others_as_asked():
         return node.qos
 
     assert taken() == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
-                       "/reliable": (R.BEST_EFFORT, D.VOLATILE),
+                       "/reliable": (R.RELIABLE, D.VOLATILE),
                        "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
-    assert taken(best_effort=False) == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
-                                        "/reliable": (R.RELIABLE, D.VOLATILE),
-                                        "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
+    assert taken(best_effort=True) == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
+                                       "/reliable": (R.BEST_EFFORT, D.VOLATILE),
+                                       "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
