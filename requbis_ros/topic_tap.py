@@ -9,17 +9,13 @@ every batch period (e.g. 50 ms), which takes every message waiting in every subs
 (each rcl take a few microseconds; an executor wake-up per message would cost about
 1.3 ms of CPU here). The middleware keeps the messages between two batches (history
 ``depth``), and stamps each with its receive time and the publisher's send time, so
-batching changes no time in the bag. QoS: transient local and reliable when every
-publisher is transient local (latched topics: their last message comes on subscribing);
-the others as rosbag2 chooses, reliable unless a publisher is best effort, or best effort
-(``best_effort=True``); depth ``depth``. A best-effort reader costs its publishers no
-acknowledgements: on a saturated machine the stack ran 8-10 % faster beside the recorder,
-whose CPU per message fell by a quarter (docs/benchmarks.md, 2026-12-21); but a message
-too big for the sender's shared-memory segment goes in UDP fragments, and a best-effort
-reader that falls behind loses them for good (a loaded test run: not one of 12 815 images
-recorded). A topic is taken once
-it has a publisher; hidden topics (a name part starting with ``_``) and ``exclude`` are
-left out.
+batching changes no time in the bag. QoS as rosbag2 chooses it: reliable unless a
+publisher is best effort, transient local when every publisher is (latched topics: their
+last message comes on subscribing), depth ``depth``; with ``best_effort=True`` the topics
+that are not latched best effort (no acknowledgements for the publishers, but big
+messages, sent in UDP fragments, lost when the reader falls behind: docs/DESIGN.md). A
+topic is taken once it has a publisher; hidden topics (a name part starting with ``_``)
+and ``exclude`` are left out.
 
 :class:`TfSynth` makes ``/tf`` (tf2_msgs/TFMessage, CDR; :mod:`requbis_ros.core.tf_frames`)
 from the joint states the tap sees: with a snake's ground truth (sim), one message per
