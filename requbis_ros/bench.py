@@ -29,7 +29,7 @@ its own; ``bench.load_avg_1min`` records the machine's load at the end.
   snake_b crawling on, ``latency.trajectory_to_motor_p50_ms`` / ``_p99_ms``: from
   publishing a one-point JointTrajectory (zero stamp: now; at a uniformly random phase of
   the control period) to the goal for that joint
-  arriving on ``/snake_a/sim/joint_command`` (taken there by this process without an
+  arriving on ``/snake_a/_sim/joint_command`` (taken there by this process without an
   executor; the sim applies a goal as it arrives), ``latency.control_period_ms``.
 - ``gaits`` (``--cycles``, ``--gait-rtf``): per snake gait, ground truth of the snake's
   centre link over whole cycles after one settling cycle, in body lengths (0.674 m) per
@@ -218,7 +218,7 @@ def bench_realtime(seconds: float, samples: int) -> dict:
         waiter = SubscriptionWaiter(c.context)
         got: list = []
         waiter.add(c.node.create_subscription(
-            JointState, "/snake_a/sim/joint_command", lambda msg: got.append(
+            JointState, "/snake_a/_sim/joint_command", lambda msg: got.append(
                 (time.perf_counter(), msg.position[joint])),
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
             callback_group=ManualCallbackGroup()))

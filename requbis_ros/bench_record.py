@@ -98,9 +98,7 @@ def bench_record(seconds: float = 8.0, pairs: int = 6) -> dict:
                                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                            env=c.suite.env)
                     # measured once it has subscribed to the stack's topics
-                    want = {f"/{s}/{t}" for s in SNAKES
-                            for t in ("joint_states", "sim/joint_states", "sim/joint_command",
-                                      "ground_truth")}
+                    want = {f"/{s}/{t}" for s in SNAKES for t in ("joint_states", "ground_truth")}
                     c.spin_until(lambda: want <= _subscribed(c.node), 60,
                                  "the recorder's subscriptions")
                     cpu0 = _cpu_seconds(rec.pid)

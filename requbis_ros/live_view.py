@@ -87,7 +87,7 @@ class LiveViewNode(TableNode, Node):
         self.latched: dict[int, bytes] = {}  # channel id -> last message, re-sent on subscribe
         self.tap = TopicTap(self, self._on_topic, self._on_message, depth=p["depth"],
                             exclude=[t for t in p["exclude"] if t],
-                            best_effort=p["best_effort"],
+                            best_effort=p["best_effort"], include_hidden=p["include_hidden"],
                             skip={TF_TOPIC, TF_STATIC_TOPIC, DESCRIPTION_TOPIC})
         self.synth = TfSynth(self.snakes, p["tf_rate"])
         tf_def = msgdefs.definition(tf_frames.TF_MESSAGE_TYPE)

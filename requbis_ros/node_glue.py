@@ -76,6 +76,14 @@ LATEST = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
 RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def sim_bus(snake: str) -> str:
+    """The namespace of a snake's sim bridge (the sim's servo states, goals, torque and
+    rack: what the TTL bus is on the robot). Hidden (a name part starting with ``_``): no
+    interface of the suite, so the recorder and the live view leave it out as rosbag2's
+    ``record -a`` does, and a bag of a simulated run has the topics of a real one."""
+    return f"/{snake}/_sim"
+
+
 class ConfigError(ValueError):
     """The node's parameters are unusable; the message says why."""
 
@@ -275,6 +283,9 @@ _PRIORITY = Param("thread_priority", 50, "SCHED_FIFO priority of the control loo
                   "scheduler", low=0, high=98, why="it is applied at start")
 _TAP = [  # the recorder's and the live view's
     Param("exclude", [""], "topics not to take"),
+    Param("include_hidden", False, "also take the hidden topics (a name part starting with "
+          "_: the sim bridge's /<snake>/_sim/*, 120 Hz each way), as rosbag2's "
+          "--include-hidden-topics"),
     Param("snakes", list(SNAKES), "snakes whose TF is made", choices=SNAKES),
     Param("tf_rate", 50.0, "TF per joint-state second without ground truth", **_POSITIVE),
     Param("best_effort", False, "take topics that are not latched best effort: the "

@@ -80,7 +80,7 @@ class RecorderNode(TableNode, Node):
         made = {TF_TOPIC, TF_STATIC_TOPIC, DESCRIPTION_TOPIC} if self.make_tf else set()
         self.tap = TopicTap(self, self._on_topic, self._on_message, depth=p["depth"],
                             exclude=[t for t in p["exclude"] if t], skip=made,
-                            best_effort=p["best_effort"])
+                            best_effort=p["best_effort"], include_hidden=p["include_hidden"])
         self.synth = TfSynth(self.snakes, p["tf_rate"]) if self.make_tf else None
         if self.make_tf:
             now = time.time_ns()

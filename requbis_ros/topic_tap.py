@@ -14,8 +14,9 @@ publisher is best effort, transient local when every publisher is (latched topic
 last message comes on subscribing), depth ``depth``; with ``best_effort=True`` the topics
 that are not latched best effort (no acknowledgements for the publishers, but big
 messages, sent in UDP fragments, lost when the reader falls behind: docs/DESIGN.md). A
-topic is taken once it has a publisher; hidden topics (a name part starting with ``_``)
-and ``exclude`` are left out.
+topic is taken once it has a publisher; ``exclude`` is left out, and so are hidden topics
+(a name part starting with ``_``, e.g. the sim bridge's) unless ``include_hidden``, as
+rosbag2's ``record -a`` leaves them out.
 
 :class:`TfSynth` makes ``/tf`` (tf2_msgs/TFMessage, CDR; :mod:`requbis_ros.core.tf_frames`)
 from the joint states the tap sees: with a snake's ground truth (sim), one message per
@@ -178,9 +179,10 @@ class TopicTap:
     ``on_message(topic, data, recv_ns, pub_ns, seq)`` for each message taken."""
 
     def __init__(self, node, on_topic, on_message, *, depth: int = 500, exclude=(),
-                 skip=(), best_effort: bool = False, discover_period: float = 0.5,
-                 logger=None):
+                 skip=(), best_effort: bool = False, include_hidden: bool = False,
+                 discover_period: float = 0.5, logger=None):
         self.node = node
+        self.include_hidden = bool(include_hidden)
         self.best_effort = bool(best_effort)
         self.on_topic, self.on_message = on_topic, on_message
         self.depth = int(depth)
@@ -200,7 +202,8 @@ class TopicTap:
         self._next_discover = now + self.discover_period
         added = []
         for name, types in self.node.get_topic_names_and_types():
-            if name in self.topics or name in self.exclude or hidden(name):
+            if name in self.topics or name in self.exclude or (
+                    hidden(name) and not self.include_hidden):
                 continue
             if name in self.skip:
                 self._skip(name, "made by this node")

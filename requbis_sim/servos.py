@@ -3,8 +3,8 @@
 Only the sim process touches PyBullet. :class:`SnakeServos` is what a snake's seven
 Dynamixel servos are to the bus: goal registers that hold until the next goal, torque on or
 off, and what the servos measure. The sim node (:mod:`requbis_sim.sim_node`) feeds it the
-goals the driver sends on ``/<snake>/sim/joint_command`` and publishes its :meth:`state` on
-``/<snake>/sim/joint_states``; tests hand it a ``p.DIRECT`` client.
+goals the driver sends on ``/<snake>/_sim/joint_command`` and publishes its :meth:`state` on
+``/<snake>/_sim/joint_states``; tests hand it a ``p.DIRECT`` client.
 
 Servo model: ``POSITION_CONTROL`` per joint with ``force`` = the servo's stall torque
 (:func:`requbis_ros.core.model.effort_limits`) and ``maxVelocity`` = its no-load speed

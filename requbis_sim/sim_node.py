@@ -5,18 +5,18 @@ attachment mechanism) on a ``p.DIRECT`` client (``p.GUI`` with ``gui:=true``) an
 snake, what the servo bus is to the real robot's driver (the topic-based pattern of
 ros-controls' topic_based_hardware_interfaces and Isaac Sim's joint bridge):
 
-- ``/<snake>/sim/joint_command`` (in, sensor_msgs/JointState): the servos' goal positions
+- ``/<snake>/_sim/joint_command`` (in, sensor_msgs/JointState): the servos' goal positions
   by joint name (all seven), optionally moving speeds in ``velocity`` (rad/s; empty = the
   no-load speed); ``header.stamp`` = the stamp of the state it answers. A goal is held
   until the next one, as a servo's goal register is; one outside the joint limits, not
   finite or naming other joints is refused whole (logged) and nothing changes.
-- ``/<snake>/sim/joint_states`` (out, sensor_msgs/JointState): what the servos measure
+- ``/<snake>/_sim/joint_states`` (out, sensor_msgs/JointState): what the servos measure
   (position, velocity, effort), stamped with sim time, every control period
   (``servo_rate``).
-- ``/<snake>/sim/attached`` (out, std_msgs/Bool, latched): the attachment joint exists.
-- ``/<snake>/sim/set_torque`` (std_srvs/SetBool): torque on (the servos hold their present
+- ``/<snake>/_sim/attached`` (out, std_msgs/Bool, latched): the attachment joint exists.
+- ``/<snake>/_sim/set_torque`` (std_srvs/SetBool): torque on (the servos hold their present
   positions) or off (limp).
-- ``/<snake>/sim/set_attachment`` (requbis_msgs/SetAttachment): deploy or retract the rack
+- ``/<snake>/_sim/set_attachment`` (requbis_msgs/SetAttachment): deploy or retract the rack
   (:class:`requbis_sim.servos.AttachmentRequest`); answers when the world has made or
   removed the joint, with the reason it refused, or after ``attachment_timeout`` sim s.
 
@@ -97,7 +97,7 @@ from requbis_ros import node_glue
 from requbis_ros.core import model
 from requbis_ros.core.echo import show
 from requbis_ros.joint_state_cdr import CdrError, JointStateCodec
-from requbis_ros.node_glue import LATCHED, PARAMETERS, RELIABLE, TableNode
+from requbis_ros.node_glue import LATCHED, PARAMETERS, RELIABLE, TableNode, sim_bus
 from requbis_ros.waiting import (
     SWITCH_INTERVAL,
     LatestMessage,
@@ -220,13 +220,13 @@ class SimNode(TableNode, Node):
             self.buses[s] = _Bus(
                 SnakeServos(self.client_id, self.world.bodies[s], names, lo, hi),
                 JointStateCodec(names, frame_id=self.identity),
-                self.create_publisher(JointState, f"/{s}/sim/joint_states", RELIABLE),
-                self.create_publisher(Bool, f"/{s}/sim/attached", LATCHED))
+                self.create_publisher(JointState, f"{sim_bus(s)}/joint_states", RELIABLE),
+                self.create_publisher(Bool, f"{sim_bus(s)}/attached", LATCHED))
             self._waiter.add(self.create_subscription(
-                JointState, f"/{s}/sim/joint_command", self._command_cb(s), RELIABLE,
+                JointState, f"{sim_bus(s)}/joint_command", self._command_cb(s), RELIABLE,
                 callback_group=manual, raw=True))
-            self.create_service(SetBool, f"/{s}/sim/set_torque", self._torque_cb(s))
-            self.create_service(SetAttachment, f"/{s}/sim/set_attachment",
+            self.create_service(SetBool, f"{sim_bus(s)}/set_torque", self._torque_cb(s))
+            self.create_service(SetAttachment, f"{sim_bus(s)}/set_attachment",
                                 self._attachment_cb(s))
         self.create_service(Trigger, "/sim/align_snakes", self._on_align)
         self._watch_for_another_sim(prm["discovery_wait"])
@@ -456,7 +456,7 @@ class SimNode(TableNode, Node):
             return
         bus.foreign_ids.add(other)
         self.get_logger().error(
-            f"{snake}: goals on /{snake}/sim/joint_command for another sim (identity "
+            f"{snake}: goals on {sim_bus(snake)}/joint_command for another sim (identity "
             f"{show(other)}, this sim's is {self.identity}) ignored: a second suite's driver "
             f"on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')}? (counted as "
             "foreign_goals on /diagnostics; logged once per identity)")

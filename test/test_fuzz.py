@@ -21,7 +21,7 @@ and checks, from what the nodes publish:
 - every malformed trajectory is refused with a line in its driver's log, one each (valid
   ones may be refused as late, see there);
 - no goal outside the joint limits is ever written to the servos (every goal the drivers
-  send on ``/<snake>/sim/joint_command``), and the sim refused none;
+  send on ``/<snake>/_sim/joint_command``), and the sim refused none;
 - no joint moves faster than its no-load speed (the measured joint states);
 - the control loop never stops for more than 3 periods: in lockstep a driver that stalls
   holds the sim (up to ``lockstep_timeout``, then the sim steps on without it and counts a
@@ -285,7 +285,7 @@ def test_ten_thousand_random_and_malformed_inputs(suite):
     node = robot.node
     seed_note = f"(FUZZ_SEED={SEED})"
     states = {s: rosproc.inbox(node, f"/{s}/joint_states", JointState, DEEP) for s in SNAKES}
-    goals = {s: rosproc.inbox(node, f"/{s}/sim/joint_command", JointState, DEEP)
+    goals = {s: rosproc.inbox(node, f"/{s}/_sim/joint_command", JointState, DEEP)
              for s in SNAKES}
     truth = {s: rosproc.inbox(node, f"/{s}/ground_truth", PoseStamped, 10) for s in SNAKES}
     mode_state = rosproc.inbox(node, "/mode_state", ModeState, LATCHED)

@@ -564,8 +564,8 @@ def test_a_second_sims_states_and_goals_are_not_used(system):
     assert f"following the sim '{ident}'" in system.driver.log_text(), system.driver.describe()
     diags = system.ros.subscribe("/diagnostics", DiagnosticArray)
     intruder = JointStateCodec(NAMES, "intruder")
-    states_pub = system.ros.publisher(f"/{SNAKE}/sim/joint_states", JointState)
-    goals_pub = system.ros.publisher(f"/{SNAKE}/sim/joint_command", JointState)
+    states_pub = system.ros.publisher(f"/{SNAKE}/_sim/joint_states", JointState)
+    goals_pub = system.ros.publisher(f"/{SNAKE}/_sim/joint_command", JointState)
     system.ros.wait_for_subscribers(states_pub, 1, START, system.procs)
     system.ros.wait_for_subscribers(goals_pub, 1, START, system.procs)
     n, driver_since, sim_since = system.states.count, system.driver.log_offset(), \
@@ -582,11 +582,11 @@ def test_a_second_sims_states_and_goals_are_not_used(system):
 
     system.spin_until(send_some, MOVE, "40 states and goals of another sim sent")
     system.driver.wait_for_log(
-        r"a second sim \(identity 'intruder'\) publishes on /snake_a/sim/joint_states on "
+        r"a second sim \(identity 'intruder'\) publishes on /snake_a/_sim/joint_states on "
         r"ROS domain \d+: its states are not used; this driver follows the sim '"
         + ident + "'", MOVE, since=driver_since)
     system.sim.wait_for_log(
-        r"snake_a: goals on /snake_a/sim/joint_command for another sim \(identity "
+        r"snake_a: goals on /snake_a/_sim/joint_command for another sim \(identity "
         rf"'intruder', this sim's is {ident}\) ignored", MOVE, since=sim_since)
 
     def counted():  # foreign goals counted by the sim, none applied (not all 40 need be:
@@ -623,7 +623,7 @@ def test_a_driver_given_another_sims_identity_takes_none_of_its_states(system):
     text = proc.log_text()
     ident = _sim_identity(system.sim)
     assert ("no joint states of the sim other-suite (sim_identity) on "
-            "/snake_a/sim/joint_states within 3 s;") in text, text
+            "/snake_a/_sim/joint_states within 3 s;") in text, text
     assert f"of another sim ({ident}) on ROS domain" in text, text
     assert "following the sim" not in text, text
 
@@ -635,7 +635,7 @@ def test_driver_without_sim_exits_nonzero(system):
     rc = proc.wait_exit(START)
     # exit 1, not an abort at exit (a service thread left spinning: "terminate called")
     assert rc == 1, proc.describe()
-    assert "no joint states on /snake_a/sim/joint_states within 0.5 s" in proc.log_text()
+    assert "no joint states on /snake_a/_sim/joint_states within 0.5 s" in proc.log_text()
     assert "Fatal Python error" not in proc.log_text(), proc.describe()
 
 
@@ -671,7 +671,7 @@ def test_the_first_step_waits_for_the_drivers(system):
     ros = rosproc.RosClient("test_first_step", env=env)
     driver = None
     try:
-        raw = ros.subscribe(f"/{SNAKE}/sim/joint_states", JointState, QoSProfile(
+        raw = ros.subscribe(f"/{SNAKE}/_sim/joint_states", JointState, QoSProfile(
             depth=1000, reliability=ReliabilityPolicy.RELIABLE))
         sim.wait_for_log(f"waiting for the drivers of {SNAKE} to take part", START)
         ros.spin_until(lambda: raw.count >= 10, START, "the states of the first instant", [sim])

@@ -401,3 +401,46 @@ def test_tap_takes_latched_topics_reliable_and_the_others_as_asked():
     assert taken(best_effort=True) == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
                                        "/reliable": (R.BEST_EFFORT, D.VOLATILE),
                                        "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
+
+
+def test_tap_leaves_hidden_and_excluded_topics_out_unless_asked():
+    """rosbag2's ``record -a`` rule: hidden topics (a name part starting with ``_``, the
+    sim bridge's) are not taken unless ``include_hidden``; ``exclude`` always wins."""
+    from types import SimpleNamespace
+
+    from rclpy.qos import QoSProfile
+
+    from requbis_ros.node_glue import sim_bus
+    from requbis_ros.topic_tap import TopicTap
+
+    bridge = f"{sim_bus('snake_a')}/joint_states"
+    names = ["/snake_a/joint_states", bridge, "/_private/x", "/clock"]
+
+    class Node:
+        def __init__(self):
+            self.taken = set()
+
+        def get_topic_names_and_types(self):
+            return [(t, ["std_msgs/msg/String"]) for t in names]
+
+        def get_publishers_info_by_topic(self, topic):
+            return [SimpleNamespace(qos_profile=QoSProfile(depth=5), topic_type_hash="")]
+
+        def create_subscription(self, cls, topic, cb, qos, **kw):
+            self.taken.add(topic)
+            return object()
+
+        def count_publishers(self, topic):
+            return 1
+
+    def taken(**kw):
+        node = Node()
+        TopicTap(node, lambda t: None, lambda *a: None, logger=SimpleNamespace(
+            warning=print), **kw).discover(force=True)
+        return node.taken
+
+    assert bridge == "/snake_a/_sim/joint_states"
+    assert taken() == {"/snake_a/joint_states", "/clock"}
+    assert taken(include_hidden=True) == set(names)
+    assert taken(include_hidden=True, exclude=[bridge, "/clock"]) == {
+        "/snake_a/joint_states", "/_private/x"}

@@ -214,7 +214,7 @@ def test_either_rack_holds_the_same_joint(make_world):
 
 def attach(world: World, engage: bool, snake: str = "snake_a",
            timeout: float = 3.0) -> tuple[bool, str]:
-    """What ``/<snake>/sim/set_attachment`` answers: the request, the world stepped as the
+    """What ``/<snake>/_sim/set_attachment`` answers: the request, the world stepped as the
     sim node steps it (a look after each tick of 2 steps) until it is over."""
     request = AttachmentRequest(world.client_id, world.bodies, snake, engage, world.sim_time,
                                 timeout)

@@ -2,10 +2,10 @@
 
 The sim (:mod:`requbis_sim.sim_node`, another process) is to this backend what the servo
 bus is to the dynamixel backend. Per snake it publishes what the servos measure on
-``/<snake>/sim/joint_states`` every control period, takes goals on
-``/<snake>/sim/joint_command`` (sensor_msgs/JointState, names and positions; a goal is
-held until the next one), switches the torque with ``/<snake>/sim/set_torque``
-(std_srvs/SetBool) and moves the attachment rack with ``/<snake>/sim/set_attachment``.
+``/<snake>/_sim/joint_states`` every control period, takes goals on
+``/<snake>/_sim/joint_command`` (sensor_msgs/JointState, names and positions; a goal is
+held until the next one), switches the torque with ``/<snake>/_sim/set_torque``
+(std_srvs/SetBool) and moves the attachment rack with ``/<snake>/_sim/set_attachment``.
 
 - :meth:`read` returns the next state the sim publishes, waiting for it (up to
   ``state_timeout`` wall s, then BackendError): the sim's states pace the driver's control
@@ -52,7 +52,7 @@ from std_srvs.srv import SetBool
 
 from ..core.echo import show
 from ..joint_state_cdr import CdrError, JointStateCodec
-from ..node_glue import LATCHED, RELIABLE, check_identity
+from ..node_glue import LATCHED, RELIABLE, check_identity, sim_bus
 from ..waiting import ManualCallbackGroup, SpinThread, SubscriptionWaiter
 from .base import (
     ATTACHMENT_TIMEOUT,
@@ -91,7 +91,7 @@ class SimBridgeBackend(ServoBackend):
         self.state_timeout = float(state_timeout)
         self.service_timeout = float(service_timeout)
         self.attachment_timeout = float(attachment_timeout)
-        self.topic = f"/{snake}/sim"
+        self.topic = sim_bus(snake)
         self._index = {n: i for i, n in enumerate(self.joint_names)}
         self.fixed_identity = check_identity("sim_identity", sim_identity)
         self.identity = self.fixed_identity  # of the sim followed
