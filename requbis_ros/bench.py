@@ -185,6 +185,7 @@ def bench_realtime(seconds: float, samples: int) -> dict:
     from sensor_msgs.msg import JointState
     from trajectory_msgs.msg import JointTrajectory
 
+    from requbis_ros.node_glue import sim_bus
     from requbis_ros.waiting import ManualCallbackGroup, SubscriptionWaiter
 
     out = {}
@@ -218,7 +219,7 @@ def bench_realtime(seconds: float, samples: int) -> dict:
         waiter = SubscriptionWaiter(c.context)
         got: list = []
         waiter.add(c.node.create_subscription(
-            JointState, "/snake_a/_sim/joint_command", lambda msg: got.append(
+            JointState, f"{sim_bus('snake_a')}/joint_command", lambda msg: got.append(
                 (time.perf_counter(), msg.position[joint])),
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
             callback_group=ManualCallbackGroup()))
