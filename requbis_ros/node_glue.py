@@ -141,6 +141,7 @@ class Param:
     why: str = ""
     type: str = ""
     choices: tuple = ()  # the values a string (or each item of a list) may take
+    topics: bool = False  # a list of absolute topic names ('' items ignored)
 
     @property
     def kind(self) -> str:
@@ -170,6 +171,20 @@ class Param:
     def check(self, value):
         """``value`` as the node uses it (numbers as floats), within the range; ValueError
         with the reason."""
+        if value is None and self.kind.endswith("[]"):
+            value = []  # `-p name:=[]`: an empty list has no type in ROS, so no value
+        if self.topics:
+            from rclpy.exceptions import InvalidTopicNameException
+            from rclpy.validate_full_topic_name import validate_full_topic_name
+
+            for t in value:
+                try:
+                    if t:
+                        validate_full_topic_name(t)
+                except InvalidTopicNameException as e:
+                    raise ValueError(f"parameter {self.name}: {t!r} is not an absolute "
+                                     f"topic name (as /snake_a/joint_states): "
+                                     f"{str(e).splitlines()[0]}") from None
         if self.kind in NUMBER_TYPES:
             value = as_number(self.name, value)
             if isinstance(value, list) and self.kind == "double":
@@ -282,7 +297,7 @@ _PRIORITY = Param("thread_priority", 50, "SCHED_FIFO priority of the control loo
                   "rtprio limit (docs/real_robot.md); without it a warning and the normal "
                   "scheduler", low=0, high=98, why="it is applied at start")
 _TAP = [  # the recorder's and the live view's
-    Param("exclude", [""], "topics not to take"),
+    Param("exclude", [""], "topics not to take (absolute names)", topics=True),
     Param("include_hidden", False, "also take the hidden topics (a name part starting with "
           "_: the sim bridge's /<snake>/_sim/*, 120 Hz each way), as rosbag2's "
           "--include-hidden-topics"),

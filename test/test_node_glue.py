@@ -133,6 +133,12 @@ def test_checks_and_their_reasons():
     with pytest.raises(ValueError, match=r"settle_time must be a number, got \[1.0, 2.0\]"):
         mm["settle_time"].check([1, 2])
     assert PARAMETERS["sim"]["lateral_friction"].check(0.7) == 0.7  # one for all links
+    exclude = PARAMETERS["recorder"]["exclude"]
+    assert exclude.check(None) == []  # `-p exclude:=[]`: ROS gives an empty list no type
+    assert exclude.check(["", "/snake_a/_sim/joint_states"]) == ["", "/snake_a/_sim/joint_states"]
+    for relative_or_pattern in ("snake_a/joint_states", "/snake_a/_sim/*"):
+        with pytest.raises(ValueError, match="is not an absolute topic name"):
+            PARAMETERS["live_view"]["exclude"].check([relative_or_pattern])
     with pytest.raises(ValueError, match=r"port must be >= 0 and <= 65535, got 70000"):
         PARAMETERS["live_view"]["port"].check(70000)
     assert find("gait", "gaits.rolling.ax_deg").name == "gaits.<gait>.<key>"

@@ -299,3 +299,10 @@ def test_unwritable_directory_is_refused_at_start(env, tmp_path):
     assert proc.wait_exit(START) == 1
     assert proc.find_log(r"refused: .*run\.mcap exists")
     assert sorted(p.name for p in existing.iterdir()) == ["run.mcap"]
+    # a topic name to leave out that could never match: refused before anything is made
+    proc = rosproc.start_node("recorder", params={"dir": str(tmp_path / "new"),
+                                                  "exclude": ["/snake_a/_sim/*"]},
+                              log_dir=tmp_path, env=env)
+    assert proc.wait_exit(START) == 1
+    assert proc.find_log(r"'/snake_a/_sim/\*' is not an absolute topic name")
+    assert not (tmp_path / "new").exists()
