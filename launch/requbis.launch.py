@@ -15,9 +15,9 @@ manager, on sim time; empty real_time_factor / lockstep keep the values of the y
 files. Real robot: no sim, a dynamixel driver (config/driver_dynamixel.yaml) for each
 snake with a non-empty port_<snake>, gait for those snakes and the mode manager when both
 have one, use_sim_time false; empty latency_timer keeps the yaml's. record:=true adds the
-recorder (a bag of every topic in record_dir, default output/bags/requbis_<date>-<time>),
-foxglove:=true the live view. If any node but those two exits, the launch shuts down, as
-bringup does.
+recorder (a bag of every topic but the hidden ones in record_dir, default
+output/bags/requbis_<date>-<time>), foxglove:=true the live view. If any node but those
+two exits, the launch shuts down, as bringup does.
 """
 
 import os
@@ -116,7 +116,8 @@ def generate_launch_description():
                               description="real: ms USB latency the driver's timeouts assume "
                                           "(1.0 with the FTDI udev rule); empty: the yaml"),
         DeclareLaunchArgument("record", default_value="false",
-                              description="also record every topic into a bag (recorder)"),
+                              description="also record every topic (not the hidden ones) "
+                                          "into a bag (recorder)"),
         DeclareLaunchArgument("record_dir", default_value="",
                               description="the bag directory; empty: "
                                           "output/bags/requbis_<date>-<time>"),

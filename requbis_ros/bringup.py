@@ -19,9 +19,10 @@ launch/requbis.launch.py; each node gets ``--ros-args``, the installed config fi
 <prefix of requbis_ros>/lib/requbis_ros; when the package is not installed,
 ``python -m <module>`` from this source tree.
 
-``--record [DIR]`` also starts the recorder (a bag of every topic in DIR, default
-output/bags/requbis_<date>-<time>), ``--foxglove [PORT]`` the live view (default 8765);
-both are checked before anything starts (a directory that cannot be written or already
+``--record [DIR]`` also starts the recorder (a bag of every topic but the hidden ones in
+DIR, default output/bags/requbis_<date>-<time>), ``--foxglove [PORT]`` the live view
+(default 8765), ``--record-param`` / ``--foxglove-param NAME:=VALUE`` more of their
+parameters; both are checked before anything starts (a directory that cannot be written or already
 holds a bag, a port that is taken: refused, exit 2), and if one of them exits later the
 robot's nodes run on.
 
@@ -362,10 +363,14 @@ def main(argv=None) -> int:
                     help="start only these nodes (labels: sim, driver_<snake>, gait, "
                          "mode_manager, recorder, live_view)")
     ap.add_argument("--record", nargs="?", const="", metavar="DIR",
-                    help="also record every topic into a bag in DIR (default "
-                         "output/bags/requbis_<date>-<time>)")
+                    help="also record every topic (not the hidden ones: the sim's bus) into a "
+                         "bag in DIR (default output/bags/requbis_<date>-<time>)")
     ap.add_argument("--foxglove", nargs="?", const=8765, type=int, metavar="PORT",
                     help="also serve the live view for the Foxglove app (default port 8765)")
+    ap.add_argument("--record-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="another recorder parameter, e.g. include_hidden:=true")
+    ap.add_argument("--foxglove-param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="another live view parameter, e.g. include_hidden:=true")
     ap.add_argument("--stop-timeout", type=float, default=10.0, metavar="S",
                     help="seconds to wait after SIGINT before SIGKILL (default 10)")
     ap.add_argument("--dry-run", action="store_true", help="print the commands and exit")
@@ -380,7 +385,17 @@ def main(argv=None) -> int:
         overrides = {table: checked_overrides(flag, table, given) for flag, table, given in (
             ("--sim-param", "sim", args.sim_param), ("--driver-param", "driver",
                                                      args.driver_param),
-            ("--gait-param", "gait", args.gait_param))}
+            ("--gait-param", "gait", args.gait_param),
+            ("--record-param", "recorder", args.record_param),
+            ("--foxglove-param", "live_view", args.foxglove_param))}
+        for flag, table, on, needs, own in (
+                ("--record-param", "recorder", args.record, "--record", "dir"),
+                ("--foxglove-param", "live_view", args.foxglove, "--foxglove", "port")):
+            if overrides[table] and on is None:
+                raise ValueError(f"{flag} needs {needs}")
+            for name in (own, "snakes"):
+                if name in overrides[table]:
+                    raise ValueError(f"{flag} {name}: bringup sets it")
         if not args.real:
             check_sim_rates(overrides["sim"])
         specs = node_specs(gui=True if args.gui else None,
@@ -399,7 +414,9 @@ def main(argv=None) -> int:
                           else check_record_dir(record_dir))
         if args.foxglove is not None and not args.dry_run:
             check_port(args.foxglove)
-        specs = with_observers(specs, record_dir=record_dir, foxglove_port=args.foxglove)
+        specs = with_observers(specs, record_dir=record_dir, foxglove_port=args.foxglove,
+                               record_overrides=overrides["recorder"],
+                               view_overrides=overrides["live_view"])
     except ValueError as e:
         ap.error(str(e))
     if args.only:

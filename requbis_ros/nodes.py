@@ -144,24 +144,29 @@ def node_specs(*, gui: bool | None = None, real_time_factor: float | None = None
 
 
 def with_observers(specs: list[NodeSpec], *, record_dir: str | None = None,
-                   foxglove_port: int | None = None) -> list[NodeSpec]:
+                   foxglove_port: int | None = None, record_overrides: dict | None = None,
+                   view_overrides: dict | None = None) -> list[NodeSpec]:
     """``specs`` (of :func:`node_specs`) with the nodes that watch the others:
-    ``record_dir``: the recorder, first (it subscribes before the others publish), writing
-    a bag there; ``foxglove_port``: the live view on that port, last. Neither is
-    ``required``: if one exits, the robot runs on. ValueError on a bad value."""
+    ``record_dir``: the recorder, first (up before the others, it subscribes to each topic
+    within half a second of its first publisher), writing a bag there;
+    ``foxglove_port``: the live view on that port, last; ``record_overrides`` and
+    ``view_overrides``: more of their parameters. Neither is ``required``: if one exits,
+    the robot runs on. ValueError on a bad value."""
     snakes = [s.parameters["snake"] for s in specs if s.executable == "driver"]
     out = list(specs)
     if record_dir is not None:
         if not str(record_dir).strip():
             raise ValueError("empty record directory")
         out.insert(0, NodeSpec("recorder", "recorder", "requbis_ros.recorder_node", "", "",
-                               {"dir": str(record_dir), "snakes": snakes}, required=False))
+                               {**(record_overrides or {}), "dir": str(record_dir),
+                                "snakes": snakes}, required=False))
     if foxglove_port is not None:
         if isinstance(foxglove_port, bool) or int(foxglove_port) != foxglove_port \
                 or not 0 < int(foxglove_port) <= 65535:
             raise ValueError(f"foxglove port must be 1..65535, got {foxglove_port!r}")
         out.append(NodeSpec("live_view", "live_view", "requbis_ros.live_view", "", "",
-                            {"port": int(foxglove_port), "snakes": snakes}, required=False))
+                            {**(view_overrides or {}), "port": int(foxglove_port),
+                             "snakes": snakes}, required=False))
     return out
 
 

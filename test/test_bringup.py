@@ -166,6 +166,28 @@ def test_gait_parameters_reach_the_gait_node():
                                    "plan_cache_dir": "/tmp/plans"}
 
 
+
+def test_recorder_and_live_view_parameters_reach_them_and_bad_ones_are_refused(tmp_path):
+    out = run_bringup("--dry-run", "--record", str(tmp_path / "bag"), "--record-param",
+                      "include_hidden:=true", "--foxglove", "8770", "--foxglove-param",
+                      "exclude:=[/clock]")
+    assert out.returncode == 0, out.stderr
+    (rec,) = [line for line in out.stdout.splitlines() if "/recorder " in line]
+    (view,) = [line for line in out.stdout.splitlines() if "/live_view " in line]
+    assert "-p include_hidden:=true" in rec and "include_hidden" not in view
+    assert "exclude:=[/clock]" in view and "exclude" not in rec
+    for args, says in ((["--record-param", "include_hidden:=true"], "needs --record"),
+                       (["--foxglove-param", "best_effort:=true"], "needs --foxglove"),
+                       (["--record", "--record-param", "dir:=/elsewhere"], "dir: bringup sets"),
+                       (["--foxglove", "--foxglove-param", "port:=1"], "port: bringup sets"),
+                       (["--record", "--record-param", "incl_hidden:=true"],
+                        "the recorder node has no such parameter"),
+                       (["--record", "--record-param", "exclude:=[clock]"],
+                        "not an absolute topic name")):
+        out = run_bringup("--dry-run", *args)
+        assert out.returncode == 2 and says in out.stderr, (args, out.stderr)
+
+
 # --- the real robot -----------------------------------------------------------------------
 
 def test_node_specs_real():
