@@ -333,6 +333,7 @@ class SimNode(TableNode, Node):
                 period = 1.0 / self.servo_rate
                 self._spin_bus(period, until=time.monotonic() + period)
                 next_step = time.monotonic()
+                window = (next_step, world.sim_time)  # the real-time factor from the start
                 continue
             if self.lockstep:
                 self._wait_for_answers(stamp_ns)
