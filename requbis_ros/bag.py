@@ -876,7 +876,7 @@ def main(argv=None) -> int:
     p = sub.add_parser("csv", help="one topic as CSV")
     p.add_argument("bag")
     p.add_argument("topic")
-    p.add_argument("-o", "--output", help="CSV file (default: standard output)")
+    p.add_argument("-o", "--output", help="CSV file (default, or -: standard output)")
     p = sub.add_parser("recover", help="a closed copy of a bag whose writer did not close it")
     p.add_argument("bag")
     p.add_argument("out_dir")
@@ -885,7 +885,7 @@ def main(argv=None) -> int:
         if args.cmd == "info":
             print_info(read_info(args.bag))
         elif args.cmd == "csv":
-            if args.output:
+            if args.output and args.output != "-":
                 with open(args.output, "w", newline="", encoding="utf-8") as f:
                     n = export_csv(args.bag, args.topic, f)
                 print(f"{n} messages of {args.topic} written to {args.output}", file=sys.stderr)

@@ -164,7 +164,7 @@ def _write_bag(directory, n=400, chunk_bytes=20_000, close=True):
     return w, (w.close() if close else None), sent
 
 
-def test_bag_reads_back_with_rosbags_and_mcap(tmp_path):
+def test_bag_reads_back_with_rosbags_and_mcap(tmp_path, monkeypatch, capsys):
     from mcap.reader import make_reader
     from rosbags.rosbag2 import Reader
 
@@ -201,6 +201,10 @@ def test_bag_reads_back_with_rosbags_and_mcap(tmp_path):
                                       "header.stamp.nanosec", "header.frame_id"]
     assert float(rows[1].split(",")[rows[0].split(",").index("position.3")]) == \
         pytest.approx(sent[0][3])
+    # the command line: -o - is standard output, as no -o is (a review: it made a file "-")
+    monkeypatch.chdir(tmp_path)
+    assert bag.main(["csv", str(tmp_path / "b"), "/snake_a/joint_states", "-o", "-"]) == 0
+    assert capsys.readouterr().out.splitlines() == rows and not (tmp_path / "-").exists()
 
 
 def test_bag_refuses_what_it_cannot_write(tmp_path):
