@@ -155,6 +155,9 @@ class RecorderNode(TableNode, Node):
         for t in self.writer.topics.values():  # given to the bag / in chunks on disk
             values[f"count {t.name}"] = t.count
             values[f"flushed {t.name}"] = t.flushed
+        for t in self.tap.topics.values():
+            if t.lost:
+                values[f"lost {t.name}"] = t.lost
         msg = DiagnosticArray(status=[DiagnosticStatus(
             level=level, name="recorder: bag", hardware_id="recorder", message=text,
             values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])])

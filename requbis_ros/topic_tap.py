@@ -163,6 +163,7 @@ class Topic:
     count: int = 0
     lost: int = 0  # gaps in the publisher's sequence numbers (one publisher only)
     last_seq: int | None = None
+    mixed: bool = False  # numbers went back: another publisher's, until publishers are counted
     key: object = None  # the owner's handle (bag topic id, Foxglove channel)
 
 
@@ -274,7 +275,10 @@ class TopicTap:
 
     def count_publishers(self) -> None:
         for t in self.topics.values():
-            t.publishers = self.node.count_publishers(t.name)
+            n = self.node.count_publishers(t.name)
+            if n != t.publishers or t.mixed:  # other publishers: their numbers start anew
+                t.last_seq, t.mixed = None, False
+            t.publishers = n
 
     def take_all(self) -> int:
         """Take every message waiting; returns how many."""
@@ -296,7 +300,12 @@ class TopicTap:
                 data, info = got
                 seq = info.get("publication_sequence_number") or 0
                 last = topic.last_seq
-                if topic.publishers == 1 and last is not None and seq > last + 1:
+                if last is not None and seq <= last:
+                    # a second publisher came before the next count (rclpy gives no
+                    # publisher id to tell their numbers apart): no gaps counted till then
+                    topic.mixed = True
+                elif topic.publishers == 1 and not topic.mixed and last is not None \
+                        and seq > last + 1:
                     topic.lost += seq - last - 1
                 topic.last_seq = seq
                 topic.count += 1

@@ -448,3 +448,50 @@ def test_tap_leaves_hidden_and_excluded_topics_out_unless_asked():
     assert taken(include_hidden=True) == set(names)
     assert taken(include_hidden=True, exclude=[bridge, "/clock"]) == {
         "/snake_a/joint_states", "/_private/x"}
+
+
+def test_tap_counts_gaps_of_one_publisher_and_not_a_second_ones_numbers():
+    """``lost`` counts gaps in one publisher's sequence numbers. A second publisher that
+    comes and goes between two counts of the publishers (rclpy gives no publisher id)
+    makes the numbers go back: no gap is counted from them (a review saw 5363 "lost")."""
+    from types import SimpleNamespace
+
+    from requbis_ros.topic_tap import Topic, TopicTap
+
+    queue: list[int] = []
+
+    class Handle:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def take_message(self, cls, raw):
+            if not queue:
+                return None
+            return b"x", {"publication_sequence_number": queue.pop(0),
+                          "received_timestamp": 0, "source_timestamp": 0}
+
+    publishers = {"n": 1}
+    node = SimpleNamespace(count_publishers=lambda name: publishers["n"])
+    tap = TopicTap(node, lambda t: None, lambda *a: None, logger=SimpleNamespace())
+    topic = Topic("/t", "std_msgs/msg/String", [], "", "", False, publishers=1,
+                  subscription=SimpleNamespace(handle=Handle(), msg_type=None))
+    tap.topics["/t"] = topic
+
+    def take(*seqs):
+        queue.extend(seqs)
+        tap.take_all()
+
+    take(1, 2, 3, 5)  # 4 lost
+    assert (topic.lost, topic.count) == (1, 4)
+    take(1, 2, 6, 7)  # another publisher's 1, 2 before the count: not gaps
+    assert topic.lost == 1 and topic.mixed
+    tap.count_publishers()  # it has gone: counting starts again
+    take(8, 9, 12)  # 10, 11 lost
+    assert topic.lost == 3 and not topic.mixed
+    publishers["n"] = 2
+    tap.count_publishers()
+    take(13, 20, 1, 30)  # two publishers: no gaps counted
+    assert topic.lost == 3
