@@ -188,6 +188,32 @@ def test_bag_holds_every_topic_as_published_and_tf_is_the_fk(ros, env, tmp_path)
             assert m.publish_time <= m.log_time < m.publish_time + 5 * 10**9
 
 
+def test_hidden_topics_are_recorded_only_with_include_hidden(ros, env, tmp_path):
+    """The sim's bus (``/<snake>/_sim/*``) is hidden: left out, as ``ros2 bag record -a``
+    leaves it out, unless ``include_hidden``."""
+    from requbis_ros.node_glue import sim_bus
+
+    hidden = ros.publisher(f"{sim_bus(SNAKE)}/joint_states", JointState, 10)
+    shown = ros.publisher("/hidden_test/shown", String, 10)
+    for include in (False, True):
+        rec = Recorder(ros, tmp_path / f"bag_{include}", tmp_path, env,
+                       include_hidden=include)
+        # both publishers were up before it: its discovery that took one saw the other
+        ros.wait_for_subscribers(shown, 1, START, [rec.proc])
+        if include:
+            ros.wait_for_subscribers(hidden, 1, START, [rec.proc])
+        for k in range(5):
+            shown.publish(String(data=str(k)))
+            hidden.publish(joint_state(k, np.zeros(7)))
+        rec.wait_status(lambda s: int(s.get("count /hidden_test/shown", 0)) == 5 and (
+            not include or int(s.get(f"count {hidden.topic_name}", 0)) == 5),
+            "the messages in the bag")
+        assert rec.proc.stop() == 0
+        topics = bag.read_info(tmp_path / f"bag_{include}").topics
+        assert "/hidden_test/shown" in topics
+        assert (hidden.topic_name in topics) == include, sorted(topics)
+
+
 def test_killed_recorder_leaves_a_bag_readable_to_its_last_chunk(ros, env, tmp_path):
     from rosbags.rosbag2 import Reader
 
