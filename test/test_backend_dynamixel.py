@@ -1,8 +1,10 @@
 """The dynamixel backend against the in-process virtual bus (no ROS).
 
 Each test builds a fresh :class:`VirtualBus` (a pty in a thread of this process) and a
-:class:`DynamixelBackend` on it. Timeouts use ``latency_timer`` 20 ms (42 ms a missing
-reply): short enough for the silence tests, long enough for a loaded 2-core machine.
+:class:`DynamixelBackend` on it. Timeouts use ``latency_timer`` 60 ms (about 120 ms a
+missing reply): short enough for the silence tests, long enough for a loaded 2-core
+machine (at 20 ms, beside two busy processes, the emulator thread was once kept from a
+core for longer than a reply's deadline: an undamaged servo read as not fresh).
 Waits poll with deadlines; nothing sleeps a fixed time.
 """
 
@@ -26,7 +28,7 @@ from requbis_sim.virtual_bus import VirtualBus, default_servos
 
 NAMES = m.joint_names("snake_a")
 LO, HI = m.joint_limits()
-LATENCY_MS = 20.0
+LATENCY_MS = 60.0
 
 
 @pytest.fixture(autouse=True)
