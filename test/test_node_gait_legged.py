@@ -186,10 +186,18 @@ def test_a_silent_mode_manager_stops_the_walk_and_refuses_legged_gaits(robot):
     """A review: a mode manager stopped (SIGSTOP) went unnoticed. After MODES_SILENT s
     without /mode_state a walking biped stops at its next double support, and no legged
     gait starts until /mode_state comes again (nothing would watch its falls)."""
-    robot.since = {s: robot.trajs[s].count for s in SNAKES}
-    robot.q = {s: STANCE.copy() for s in SNAKES}
     robot.modes("biped", "biped")
-    robot.settle()
+    # the last test's stop can still deliver a trajectory after its /gait said stop (two
+    # topics, no order between them; a loaded run saw it): the stance, once a few rounds
+    # of it went out with no trajectory arriving meanwhile
+    for _ in range(20):
+        robot.since = {s: robot.trajs[s].count for s in SNAKES}
+        robot.q = {s: STANCE.copy() for s in SNAKES}
+        robot.settle()
+        if all(robot.trajs[s].count == robot.since[s] for s in SNAKES):
+            break
+    else:
+        raise AssertionError("trajectories keep coming while no gait runs")
     r = robot.call_when_planned("snake_b", "biped_walk")
     assert r.success, r.message
     robot.ros.spin_until(lambda: robot.gait["snake_b"] == "biped_walk", 10, "/snake_b/gait")
