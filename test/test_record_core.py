@@ -359,21 +359,14 @@ def test_deep_receive_port_profile_is_written_and_removed(monkeypatch):
     assert os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/somewhere/mine.xml"
 
 
-def test_tap_takes_latched_topics_reliable_and_the_others_as_asked():
-    """QoS of the tap's subscriptions: latched topics reliable and transient local; the
-    others reliable where every publisher is (rosbag2's rule), best effort with
-    ``best_effort=True`` (no acknowledgements for the publishers)."""
+def _tap_subscriptions(offers: dict, **tap_options) -> dict:
+    """{topic: (reliability, durability)} of what a TopicTap subscribes to on a fake graph
+    whose ``offers`` are {topic: [(reliability, durability) per publisher]}."""
     from types import SimpleNamespace
 
-    from rclpy.qos import DurabilityPolicy as D
     from rclpy.qos import QoSProfile
-    from rclpy.qos import ReliabilityPolicy as R
 
     from requbis_ros.topic_tap import TopicTap
-
-    offers = {"/latched": [(R.RELIABLE, D.TRANSIENT_LOCAL)],
-              "/reliable": [(R.RELIABLE, D.VOLATILE), (R.RELIABLE, D.VOLATILE)],
-              "/mixed": [(R.RELIABLE, D.VOLATILE), (R.BEST_EFFORT, D.VOLATILE)]}
 
     class Node:
         def __init__(self):
@@ -393,55 +386,44 @@ def test_tap_takes_latched_topics_reliable_and_the_others_as_asked():
         def count_publishers(self, topic):
             return len(offers[topic])
 
-    def taken(**kw):
-        node = Node()
-        TopicTap(node, lambda t: None, lambda *a: None, logger=SimpleNamespace(
-            warning=print), **kw).discover(force=True)
-        return node.qos
+    node = Node()
+    TopicTap(node, lambda t: None, lambda *a: None, logger=SimpleNamespace(
+        warning=print), **tap_options).discover(force=True)
+    return node.qos
 
-    assert taken() == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
-                       "/reliable": (R.RELIABLE, D.VOLATILE),
-                       "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
-    assert taken(best_effort=True) == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
-                                       "/reliable": (R.BEST_EFFORT, D.VOLATILE),
-                                       "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
+
+def test_tap_takes_latched_topics_reliable_and_the_others_as_asked():
+    """QoS of the tap's subscriptions: latched topics reliable and transient local; the
+    others reliable where every publisher is (rosbag2's rule), best effort with
+    ``best_effort=True`` (no acknowledgements for the publishers)."""
+    from rclpy.qos import DurabilityPolicy as D
+    from rclpy.qos import ReliabilityPolicy as R
+
+    offers = {"/latched": [(R.RELIABLE, D.TRANSIENT_LOCAL)],
+              "/reliable": [(R.RELIABLE, D.VOLATILE), (R.RELIABLE, D.VOLATILE)],
+              "/mixed": [(R.RELIABLE, D.VOLATILE), (R.BEST_EFFORT, D.VOLATILE)]}
+    assert _tap_subscriptions(offers) == {"/latched": (R.RELIABLE, D.TRANSIENT_LOCAL),
+                                          "/reliable": (R.RELIABLE, D.VOLATILE),
+                                          "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
+    assert _tap_subscriptions(offers, best_effort=True) == {
+        "/latched": (R.RELIABLE, D.TRANSIENT_LOCAL), "/reliable": (R.BEST_EFFORT, D.VOLATILE),
+        "/mixed": (R.BEST_EFFORT, D.VOLATILE)}
 
 
 def test_tap_leaves_hidden_and_excluded_topics_out_unless_asked():
     """rosbag2's ``record -a`` rule: hidden topics (a name part starting with ``_``, the
     sim bridge's) are not taken unless ``include_hidden``; ``exclude`` always wins."""
-    from types import SimpleNamespace
-
-    from rclpy.qos import QoSProfile
+    from rclpy.qos import DurabilityPolicy as D
+    from rclpy.qos import ReliabilityPolicy as R
 
     from requbis_ros.node_glue import sim_bus
-    from requbis_ros.topic_tap import TopicTap
 
     bridge = f"{sim_bus('snake_a')}/joint_states"
     names = ["/snake_a/joint_states", bridge, "/_private/x", "/clock"]
-
-    class Node:
-        def __init__(self):
-            self.taken = set()
-
-        def get_topic_names_and_types(self):
-            return [(t, ["std_msgs/msg/String"]) for t in names]
-
-        def get_publishers_info_by_topic(self, topic):
-            return [SimpleNamespace(qos_profile=QoSProfile(depth=5), topic_type_hash="")]
-
-        def create_subscription(self, cls, topic, cb, qos, **kw):
-            self.taken.add(topic)
-            return object()
-
-        def count_publishers(self, topic):
-            return 1
+    offers = {t: [(R.RELIABLE, D.VOLATILE)] for t in names}
 
     def taken(**kw):
-        node = Node()
-        TopicTap(node, lambda t: None, lambda *a: None, logger=SimpleNamespace(
-            warning=print), **kw).discover(force=True)
-        return node.taken
+        return set(_tap_subscriptions(offers, **kw))
 
     assert bridge == "/snake_a/_sim/joint_states"
     assert taken() == {"/snake_a/joint_states", "/clock"}
