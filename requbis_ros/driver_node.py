@@ -88,6 +88,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.serialization import deserialize_message
 from requbis_msgs.srv import SetAttachment
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool
@@ -112,9 +113,17 @@ from requbis_ros.core.trajectory import (
     parse_trajectory,
 )
 from requbis_ros.node_glue import LATCHED, TableNode
-from requbis_ros.waiting import SWITCH_INTERVAL, SpinThread
+from requbis_ros.waiting import (
+    SWITCH_INTERVAL,
+    ManualCallbackGroup,
+    SpinThread,
+    SubscriptionWaiter,
+    WaiterThread,
+)
 
 THROTTLE_S = 2.0  # s between repeats of the same backend error in the log
+TRAJECTORY_DEPTH = 10  # trajectories the subscription keeps, and the big ones that wait
+FAST_TRAJECTORY_BYTES = 65536  # serialized: parsed at the loop's priority up to this size
 READ_RETRY_S = 0.01  # wall s before a read that failed is tried again
 ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachment state
 LOOP_WINDOW = 2.0  # wall s over which the control loop's rate and missed ticks are judged
@@ -243,8 +252,19 @@ class DriverNode(TableNode, LifecycleNode):
             self.get_logger().warn(warning)
         self._state_pub = self.create_publisher(JointState, f"{prefix}joint_states", 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # taken by a thread of its own at the loop's priority, not by the executor, so
+        # that a trajectory that comes just before a tick plays in it (through the executor,
+        # at the normal scheduler beside the sim and the planners, 30 % of them missed it);
+        # a big one is parsed by the executor (_take_trajectory)
         self._traj_sub = self.create_subscription(
-            JointTrajectory, f"{prefix}joint_trajectory", self._on_trajectory, 10)
+            JointTrajectory, f"{prefix}joint_trajectory", self._take_trajectory,
+            TRAJECTORY_DEPTH, callback_group=ManualCallbackGroup(), raw=True)
+        self._big: collections.deque = collections.deque()  # serialized, for the executor
+        self._big_lock = threading.Lock()
+        self._big_wake = self.create_guard_condition(self._on_big_trajectories)
+        self._traj_thread = WaiterThread(
+            SubscriptionWaiter(self.context, [self._traj_sub]), self.get_logger(),
+            "driver-trajectories", setup=node_glue.realtime_thread)
         self._rearm_srv = self.create_service(Trigger, f"{prefix}rearm", self._on_rearm)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_timer = self.create_timer(1.0 / diag_rate, self._publish_diagnostics,
@@ -401,6 +421,36 @@ class DriverNode(TableNode, LifecycleNode):
         return self.get_clock().now().nanoseconds * 1e-9
 
     # -- callbacks --
+
+    def _take_trajectory(self, raw: bytes) -> None:
+        """A trajectory as it comes (serialized), in the trajectory thread: one of up to
+        FAST_TRAJECTORY_BYTES is parsed here at once, a bigger one (and any that comes while
+        one waits, to keep their order) by the executor's thread, at the normal scheduler:
+        a burst of big ones would take a core at a real-time priority."""
+        with self._big_lock:
+            if self._big or len(raw) > FAST_TRAJECTORY_BYTES:
+                if len(self._big) >= TRAJECTORY_DEPTH:
+                    self.get_logger().error(
+                        f"trajectory refused: {len(self._big)} big trajectories wait to be "
+                        "parsed", throttle_duration_sec=THROTTLE_S)
+                    return
+                self._big.append(raw)
+                self._big_wake.trigger()
+                return
+        self._on_trajectory(deserialize_message(raw, JointTrajectory))
+
+    def _on_big_trajectories(self) -> None:
+        """The executor's part of :meth:`_take_trajectory`: the waiting ones in order."""
+        while True:
+            with self._big_lock:
+                if not self._big:
+                    return
+                raw = self._big[0]
+            try:
+                self._on_trajectory(deserialize_message(raw, JointTrajectory))
+            finally:
+                with self._big_lock:
+                    self._big.popleft()
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         if not self.active:
@@ -727,15 +777,16 @@ class DriverNode(TableNode, LifecycleNode):
             # SIGINT shut the context down while a tick was running: nothing to publish to
 
     def destroy_node(self) -> None:
-        self._attach_thread.stop(timeout=5.0)  # before the node goes: it holds handles
+        self._traj_thread.stop(timeout=5.0)  # before the node goes: they hold its handles
+        self._attach_thread.stop(timeout=5.0)
         self._attach_node.destroy_node()
         super().destroy_node()
 
 
 def _spin(node: DriverNode) -> None:
     """Configure and activate (``autostart``), then spin the node's executor (its
-    trajectories, lifecycle, parameters, rearm and diagnostics; the ticks have a thread of
-    their own)."""
+    lifecycle, parameters, rearm and diagnostics; the ticks and the trajectories have a
+    thread each of their own)."""
     executor = SingleThreadedExecutor()
     try:
         if node.autostart:

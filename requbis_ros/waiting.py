@@ -176,3 +176,38 @@ class SpinThread:
             return False
         self.executor.shutdown(timeout_sec=1.0)
         return True
+
+
+class WaiterThread:
+    """Runs the callbacks of ``waiter`` (a :class:`SubscriptionWaiter`) in a daemon thread
+    of its own, ``setup`` called first in it (its scheduling, say), until :meth:`stop` or
+    the context shuts down. A callback that raises is logged and the thread waits on."""
+
+    def __init__(self, waiter: SubscriptionWaiter, logger, name: str, setup=None):
+        self.waiter, self.name = waiter, name
+        self._logger, self._setup = logger, setup
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        if self._setup is not None:
+            self._setup()
+        while self.waiter.context.ok() and not self._stop.is_set():
+            try:
+                self.waiter.spin_once(1.0)
+            except Exception as e:  # noqa: BLE001
+                if not self.waiter.context.ok() or self._stop.is_set():
+                    return
+                self._logger.error(f"{self.name}: a callback failed: {e!r}")
+
+    def stop(self, timeout: float = 5.0) -> bool:
+        """End the thread (waiting up to ``timeout`` s for a callback that runs), then let
+        the wait set go. False if the thread is still in a callback."""
+        self._stop.set()
+        self.waiter.wake()
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            return False
+        self.waiter.destroy()
+        return True

@@ -401,6 +401,28 @@ def test_oversized_trajectories_are_refused_before_they_stall_the_loop(at_rest):
     assert np.max(np.diff(stamps)) <= 3 * PERIOD + 1e-6, np.max(np.diff(stamps))
 
 
+def test_a_big_trajectory_and_a_small_one_after_it_play_in_their_order(at_rest):
+    """A small trajectory is parsed by the trajectory thread at once, a big one (more than
+    FAST_TRAJECTORY_BYTES serialized) by the executor; one that comes after a big one plays
+    after it, as sent: the small one's goal is where the joint ends."""
+    from rclpy.serialization import serialize_message
+
+    from requbis_ros.driver_node import FAST_TRAJECTORY_BYTES
+
+    system = at_rest
+    n = 2000
+    big = trajectory(NAMES, [(2.0 * (i + 1) / n, [0.0, 0.0, 0.3 * (i + 1) / n, 0.0, 0.0, 0.0,
+                                                   0.0]) for i in range(n)])
+    assert len(serialize_message(big)) > FAST_TRAJECTORY_BYTES
+    small = trajectory(NAMES[2:3], [(1.0, [-0.3])])
+    assert len(serialize_message(small)) <= FAST_TRAJECTORY_BYTES
+    system.send(big)
+    system.send(small)
+    system.wait_reached([-0.3], joints=[2])
+    for msg in system.window(2.5):  # the big one's 2 s do not come back after it
+        assert abs(msg.position[2] + 0.3) < TOL
+
+
 def test_malformed_trajectory_leaves_the_running_one_running(system):
     system.home()
     system.send(trajectory(NAMES[2:3], [(1.5, [0.7])]))
