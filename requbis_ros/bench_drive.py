@@ -556,49 +556,43 @@ def bench_quadruped(runs: int, log=print) -> dict:
     return out
 
 
-def biped_measure(world, drive, twist, cycles: int = 1):
-    from requbis_ros.core import biped_drive as bd
-    from requbis_ros.core import odometry as odo
-    from requbis_sim import drive_world as dw
+# cycles of each biped velocity measurement: a cycle's scatter (1-1.6 mm, up to 1 deg,
+# docs/drive.md) is up to half of the twisting walk's 3-4 mm a cycle at half speed
+VELOCITY_CYCLES = 3
 
+
+def biped_measure(drive, twist, cycles: int = VELOCITY_CYCLES) -> tuple[np.ndarray, object]:
+    """(the base's mean twist, the plan) of a command: the plan's gait at its speed from a
+    fresh nominal world after a lead-in cycle (:func:`biped_cycles`, as the calibration
+    measures), over ``cycles`` cycles (a world played on from the last measurement walked
+    15 % farther or shorter for the same command, by what it played before)."""
     plan = drive.plan(twist)
     if plan.refused:
         raise ValueError(plan.refused)
-    c0 = bd.gait(plan.gait, 1, False)[0]
-    r = dw.play_biped(world, list(plan.sequences) * cycles, c0, speed=plan.speed)
-    d = odo.relative(r.truth[0], r.truth[-1])
-    d[2] = r.truth[-1][2] - r.truth[0][2]
-    return _velocity(d, r.times[-1] - r.times[0]), plan, r
+    per = biped_cycles(plan.gait, plan.sign, plan.speed, cycles, log=lambda *_: None)
+    seconds = plan.duration / plan.speed  # a cycle, wall s
+    return np.mean([_velocity(world, seconds) for world, _ in per], axis=0), plan
 
 
 def bench_biped(runs: int, log=print, slip: bool = True) -> dict:
-    """The biped's figures; ``slip``: the course's odometry corrected by drive.yaml's
-    biped slip (False: the leg odometry alone, as before 2026-12-20)."""
+    """The biped's figures; ``slip``: the planner's velocities and the course's odometry
+    corrected by drive.yaml's biped slip (False: the model's velocities, as before
+    2026-12-21, and the leg odometry alone, as before 2026-12-20)."""
     from requbis_ros.core import biped_drive as bd
     from requbis_ros.core import odometry as odo
     from requbis_sim import drive_world as dw
 
     cal = dv.Calibration.load() if slip else None
     out = {}
-    d = bd.BipedDrive(check=False)
-    c = p.connect(p.DIRECT)
-    try:
-        w = dw.biped_ready(c)
-        for axis, k, key in (("angular.z", 2, "wz"), ("linear.x", 0, "vx"),
-                             ("linear.y", 1, "vy")):
-            big = dv.Twist(*[1.0 if i == k else 0.0 for i in range(3)])
-            got, plan, r = biped_measure(w, d, big)
-            v = float(got[k])
-            unit = "dps" if k == 2 else "mps"
-            out[f"drive.biped.{key}_max_{unit}"] = math.degrees(v) if k == 2 else v
-            half = plan.expected.as_tuple()[k] / 2
-            got, _, r = biped_measure(w, d, dv.Twist(*[half if i == k else 0.0
-                                                       for i in range(3)]))
-            out[f"drive.biped.{key}_half_ratio"] = float(got[k] / half)
-            if r.fell:
-                log(f"biped fell measuring {axis}: {r.fall_reason}")
-    finally:
-        p.disconnect(c)
+    d = bd.BipedDrive(check=False, slip=cal.biped_slip if slip else None)
+    for k, key in ((2, "wz"), (0, "vx"), (1, "vy")):
+        got, plan = biped_measure(d, dv.Twist(*[1.0 if i == k else 0.0 for i in range(3)]))
+        v = float(got[k])
+        unit = "dps" if k == 2 else "mps"
+        out[f"drive.biped.{key}_max_{unit}"] = math.degrees(v) if k == 2 else v
+        half = plan.expected.as_tuple()[k] / 2
+        got, _ = biped_measure(d, dv.Twist(*[half if i == k else 0.0 for i in range(3)]))
+        out[f"drive.biped.{key}_half_ratio"] = float(got[k] / half)
     rng = np.random.default_rng(SEED)
     errs = []
     for k in range(runs + 1):
@@ -667,7 +661,7 @@ def main(argv=None) -> int:
     b.add_argument("--runs", type=int, default=2, help="runs with friction and masses varied")
     b.add_argument("--out", default=str(RESULTS))
     b.add_argument("--no-biped-slip", action="store_true",
-                   help="the biped's odometry without drive.yaml's slip correction")
+                   help="the biped's planner and odometry without drive.yaml's slip")
     args = ap.parse_args(argv)
     if args.cmd == "calibrate":
         if args.no_biped and args.biped_only:

@@ -69,10 +69,12 @@ def noise_rates(cal, linear: str, lateral: str) -> dict:
             "quadruped": QUAD_NOISE}
 
 
-def plan_worker(conn, cache_dir: str | None) -> None:
+def plan_worker(conn, cache_dir: str | None, calibration=None) -> None:
     """The drive's planning process: receives (agent, kind, twist tuple), plans the latest
     request per agent, sends (agent, kind, twist tuple, plan, sequence, error). The biped's
-    checked gaits are kept in ``cache_dir`` across runs (None: not kept)."""
+    checked gaits are kept in ``cache_dir`` across runs (None: not kept); ``calibration``
+    (:class:`requbis_ros.core.drive.Calibration`): the biped's planner plans with its slip
+    (the world's velocities; None: the model's)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     from requbis_ros.core import biped, quad_turn
     from requbis_ros.core.biped_drive import BipedDrive
@@ -81,7 +83,8 @@ def plan_worker(conn, cache_dir: str | None) -> None:
     from requbis_ros.core.quad_drive import QuadDrive
 
     cache = PlanCache(cache_dir)
-    bd, qdr, entry = BipedDrive(check=True, cache=cache), QuadDrive(), None
+    slip = None if calibration is None else calibration.biped_slip
+    bd, qdr, entry = BipedDrive(check=True, cache=cache, slip=slip), QuadDrive(), None
     while True:
         try:
             reqs = [conn.recv()]

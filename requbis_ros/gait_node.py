@@ -868,7 +868,8 @@ class GaitNode(TableNode, Node):
         if self._planner is None:
             ctx = multiprocessing.get_context("spawn")
             mine, theirs = ctx.Pipe(duplex=True)
-            proc = ctx.Process(target=drive_ros.plan_worker, args=(theirs, self._plan_cache),
+            proc = ctx.Process(target=drive_ros.plan_worker,
+                               args=(theirs, self._plan_cache, self._calibration),
                                name="plan_drive", daemon=True)
             proc.start()
             theirs.close()

@@ -96,3 +96,27 @@ def test_plan_sidestep_twist_walk_and_refusals(drive):
     (lim,) = [lm for lm in back.limits if lm.axis == "angular.z"]
     assert lim.applied == 0.0 and "do not compose" in lim.reason
     assert drive.plan(Twist()).gait == "stop"
+
+
+def test_plan_with_the_calibrated_slip_gives_the_worlds_velocities(drive):
+    # a slip that scales the turn by 1.2 and the walk's translation by its speed factor:
+    # by hand, wz = 1.2 * speed * D(10) / 8.5, vx = speed * speed * (the model's vx at 1)
+    def slip(name, sign, speed):
+        if name == "turn":
+            return odo.BipedSlip(yaw=1.2)
+        return odo.BipedSlip(translation=max(speed, 1e-3))
+
+    slipped = bd.BipedDrive(check=False, slip=slip)
+    plan = slipped.plan(Twist(0.0, 0.0, 0.01))
+    assert plan.speed == pytest.approx(0.01 / (1.2 * D(10) / 8.5), rel=1e-6)
+    assert plan.expected.wz == pytest.approx(0.01)
+    assert slipped.reach("angular.z") == pytest.approx(1.2 * D(10) / 8.5)
+    top = drive.plan(Twist(1.0, 0.0, 0.0)).expected.vx  # the model's at speed 1
+    assert slipped.reach("linear.x") == pytest.approx(top)
+    plan = slipped.plan(Twist(top / 4, 0.0, 0.0))
+    assert plan.gait == "twist_walk" and plan.speed == pytest.approx(0.5, abs=1e-6)
+    assert plan.expected.vx == pytest.approx(top / 4, rel=1e-5)
+    assert drive.plan(Twist(top / 4, 0.0, 0.0)).speed == pytest.approx(0.25)  # no slip
+    plan = slipped.plan(Twist(0.0, 0.0, -1.0))  # past the reach: speed 1, said
+    assert plan.speed == 1.0 and plan.expected.wz == pytest.approx(-1.2 * D(10) / 8.5)
+    assert any(lm.axis == "angular.z" and "at most" in lm.reason for lm in plan.limits)

@@ -20,8 +20,13 @@ that one follows another at a cycle's end, each checked on the model
   in the world it makes about half the model's progress (docs/drive.md).
 
 The gaits do not compose: of two or three axes the one with the largest share of its
-reach is kept, the others limited to 0 with the reason. The expected velocities are the
-model's (the leg odometry over the planned cycle, no slip).
+reach is kept, the others limited to 0 with the reason. The velocities (the speed a
+command needs, the reach, the expected Twist) are the world's when the planner has the
+calibrated slip (``slip``: config/drive.yaml's ``biped:`` by speed, what the world did
+beyond the leg odometry, :class:`requbis_ros.core.odometry.BipedSlip`), else the model's
+(the leg odometry over the planned cycle, no slip): the world turns about 16 % more than
+the model and walks about half as far, so without the slip a command's units say what
+the model does, not what the robot does.
 """
 
 from __future__ import annotations
@@ -105,23 +110,53 @@ def gait(name: str, sign: int = 1, check: bool = True):
 class BipedDrive:
     """Twist -> :class:`BipedPlan` for one biped (module doc). ``check``: run the model
     checks of a gait the first time it is planned (seconds; kept in memory, and across
-    runs in ``cache``, a :class:`requbis_ros.core.plan_cache.PlanCache`)."""
+    runs in ``cache``, a :class:`requbis_ros.core.plan_cache.PlanCache`). ``slip``:
+    ``(gait, sign, speed) -> BipedSlip`` (:meth:`requbis_ros.core.drive.Calibration.
+    biped_slip`): the velocities are then the world's; None: the model's."""
 
-    def __init__(self, check: bool = True, cache=None):
+    def __init__(self, check: bool = True, cache=None, slip=None):
         self.check = check
         self.cache = cache
+        self.slip = slip
 
-    def _rate(self, name: str, sign: int) -> tuple[np.ndarray, tuple]:
+    def _gait(self, name: str, sign: int) -> tuple:
         args = (name, sign, self.check)
-        c0, seqs, motion, duration = (gait(*args) if self.cache is None else
-                                      self.cache.get("biped_gait", args, lambda: gait(*args)))
-        return np.asarray(motion) / duration, (c0, seqs, motion, duration)
+        return gait(*args) if self.cache is None else self.cache.get(
+            "biped_gait", args, lambda: gait(*args))
+
+    def rate(self, name: str, sign: int, speed: float = 1.0) -> np.ndarray:
+        """(vx, vy, wz) of the base playing gait ``name`` in direction ``sign`` at
+        ``speed``: its cycle's motion (with the slip at that speed, when there is one) per
+        wall second (a cycle of ``duration`` s at speed 1 takes duration / speed)."""
+        _, _, motion, duration = self._gait(name, sign)
+        if self.slip is not None:
+            motion = odo.apply_slip(np.zeros(3), np.zeros(3), motion,
+                                    self.slip(name, sign, speed), duration)
+        return speed * np.asarray(motion, float) / duration
+
+    def _speed(self, name: str, sign: int, k: int, want: float) -> float:
+        """The speed in (0, 1] at which component ``k`` of the gait's rate is ``want`` in
+        size (``want`` at most the size at speed 1): proportional without the slip; with
+        it (the factors change with speed) the first crossing on a grid, then halving."""
+        def size(s):
+            return abs(float(self.rate(name, sign, s)[k]))
+
+        top = size(1.0)
+        if self.slip is None or want >= top:
+            return min(1.0, want / top)
+        grid = np.linspace(0.0, 1.0, 101)
+        i = next(i for i, s in enumerate(grid) if s > 0 and size(s) >= want)
+        lo, hi = float(grid[i - 1]), float(grid[i])
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if size(mid) < want else (lo, mid)
+        return hi
 
     def reach(self, axis: str) -> float:
-        """The largest |velocity| along ``axis`` (the model's, at speed 1)."""
+        """The largest |velocity| along ``axis`` (at speed 1, its positive direction)."""
         name = {"linear.x": "twist_walk", "linear.y": "sidestep", "angular.z": "turn"}[axis]
         k = {"linear.x": 0, "linear.y": 1, "angular.z": 2}[axis]
-        return abs(float(self._rate(name, 1)[0][k]))
+        return abs(float(self.rate(name, 1)[k]))
 
     def plan(self, twist: Twist) -> BipedPlan:
         if twist.is_zero():
@@ -143,14 +178,14 @@ class BipedDrive:
                 "only (biped.py); send linear.y > 0 or turn round (angular.z)"))
         name = ("twist_walk", "sidestep", "turn")[k]
         sign = 1 if w > 0 else -1
-        rate, (c0, seqs, motion, duration) = self._rate(name, sign)
-        speed = abs(w) / abs(rate[k])
-        if speed > 1.0:
-            limits.append(Limit(axes[k], w, float(rate[k]), (
-                f"the {name} gives at most {abs(rate[k]):.4g} at the checked timing "
+        _, seqs, motion, duration = self._gait(name, sign)
+        top = self.rate(name, sign)[k]
+        if abs(w) > abs(top):
+            limits.append(Limit(axes[k], w, float(top), (
+                f"the {name} gives at most {abs(top):.4g} at the checked timing "
                 "(speed 1)")))
-            speed = 1.0
-        exp = Twist(*(float(v) * speed for v in rate))
+        speed = self._speed(name, sign, k, abs(w))
+        exp = Twist(*(float(v) for v in self.rate(name, sign, speed)))
         for i, a in enumerate(axes):  # what else the gait does (the turn's pivot drift)
             tol = 0.005 if a == "angular.z" else 2e-4
             if i != k and abs(exp.as_tuple()[i]) > tol:
