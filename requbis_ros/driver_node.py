@@ -254,7 +254,7 @@ class DriverNode(TableNode, LifecycleNode):
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # taken by a thread of its own at the loop's priority, not by the executor, so
         # that a trajectory that comes just before a tick plays in it (through the executor,
-        # at the normal scheduler beside the sim and the planners, 30 % of them missed it);
+        # at the normal scheduler beside the sim and the planners, 30-43 % missed it);
         # a big one is parsed by the executor (_take_trajectory)
         self._traj_sub = self.create_subscription(
             JointTrajectory, f"{prefix}joint_trajectory", self._take_trajectory,
