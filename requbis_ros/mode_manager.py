@@ -150,6 +150,7 @@ class _Snake:
     gait_count: int = 0  # /<snake>/gait messages (the gait node's heartbeat) taken so far
     gait_gone: bool = False  # the gait node's heartbeat stopped (a stop is then moot)
     judged: bool = False  # its pose was compared with the mode this node started with
+    start_pose: tuple | None = None  # (q, truth) as first known: what that compares
     attached: bool | None = None  # its driver's /<snake>/attached (None: not heard)
     seen: dict = field(default_factory=dict)  # peer -> count at the watchdog's last look
     inputs: list = field(default_factory=list)  # LatestMessage of joint states, ground truth
@@ -372,7 +373,9 @@ class ModeManager(TableNode, Node):
         gait can take it for what it is not. A biped stands on its feet; a snake stands so
         only near the known biped motions and, since the model alone takes a crawl's arch
         for a stance, only where ground truth agrees (the real robot: initial_mode is
-        trusted)."""
+        trusted). What is judged is the pose (and ground truth) first known: a /set_gait
+        that comes at once moves the snake while the rack's state is awaited, and a
+        crawl's arch, judged a second later, was once taken for a biped's stance."""
         if self.state.mode(s.name) not in ("snake", "biped"):
             s.judged = True  # left the initial mode already (or the quadruped's: not judged)
             return
@@ -380,11 +383,16 @@ class ModeManager(TableNode, Node):
             return
         truth = self._truth(s)
         waited = time.monotonic() - self._started
-        if truth is None and self._sim_time() and waited < self.p["peer_timeout"] or \
-                s.attached is None and waited < RACK_WAIT:
-            return  # the ground truth, or the rack's state, may still come
+        if truth is None and self._sim_time() and waited < self.p["peer_timeout"]:
+            return  # the ground truth may still come
+        if s.start_pose is None:  # the pose as it was when first known: a gait started
+            s.start_pose = (s.q.copy(), truth)  # meanwhile moves it (a crawl's arch,
+            #                                     judged later, looked like a stance)
+        if s.attached is None and waited < RACK_WAIT:
+            return  # the rack's state may still come
         s.judged = True
-        stands = self._stands([s.name], joined=False)
+        q, truth = s.start_pose
+        stands = truth_checks.stands([q], [truth], self._fall, False)
         said = f"this node started with initial_mode {self.state.mode(s.name)}"
         if s.attached:  # joined: the quadruped (its way down also detaches them)
             self._fault(None, [s.name], f"{s.name}'s rack is deployed (/{s.name}/attached) "
@@ -396,7 +404,7 @@ class ModeManager(TableNode, Node):
             why = (f"{s.name} does not stand on its feet ({said}): set_mode snake lays it "
                    "straight")
         elif self.state.mode(s.name) == "snake" and stands and truth is not None and \
-                self._planner(False).nearest({kf.DEFAULT_SNAKE: s.q})[0][0] <= \
+                self._planner(False).nearest({kf.DEFAULT_SNAKE: q})[0][0] <= \
                 recovery.TOLERANCE:
             why = (f"{s.name} stands on its feet as a biped ({said}): set_mode snake lays "
                    "it down (or start this node with initial_mode biped)")

@@ -647,6 +647,29 @@ def test_a_restarted_node_over_a_standing_biped_reports_a_fault(tmp_path):
         bot.ros.close()
 
 
+def test_the_start_is_judged_on_the_pose_first_known_not_one_a_gait_moved_to(tmp_path):
+    """The start judgment waits for the rack's state (RACK_WAIT; this fake robot publishes
+    none); a gait started at once moves the snake meanwhile. What is judged is the pose
+    first known, lying straight: no fault, though the snake stands as a biped when the
+    wait ends (a crawl's arch, judged a second into the crawl, was taken for a stance)."""
+    from requbis_ros.mode_manager import RACK_WAIT
+
+    def lying(bot):
+        bot.truth["snake_a"] = bot.truth["snake_b"] = (0.0, 0.0, 0.0, 1.0)
+    bot = start_robot(tmp_path, setup=lying)
+    try:
+        bot.q["snake_a"] = STAND.copy()  # what a gait made of it meanwhile
+        pose = kf.base_for_stance(STAND, "both_feet")
+        bot.truth["snake_a"] = _quat(model.link_frames(STAND, pose.base)[model.CENTRE_LINK][:3, :3])
+        t0 = time.monotonic()
+        bot.run_until(lambda: time.monotonic() - t0 > RACK_WAIT + 2.0, RACK_WAIT + 20)
+        assert bot.modes() == {"snake_a": "snake", "snake_b": "snake"}, \
+            bot.state.last.last_result
+    finally:
+        bot.proc.stop()
+        bot.ros.close()
+
+
 def test_a_restarted_node_over_the_joined_quadruped_reports_a_fault(tmp_path):
     """A mode manager (re)started with initial_mode snake over the joined quadruped (the
     drivers' /<snake>/attached true): /mode_state said two snakes, not attached, and a
