@@ -813,15 +813,17 @@ def test_stale_states_are_not_published_and_a_restarted_sim_is_survived(own_pair
     errors = pair.driver.log_text()[first.start():].count("read failed")
     assert errors <= 3, f"{errors} read errors logged: not throttled"
     assert pair.driver.alive()
-    since = pair.driver.log_offset()
+    since, old_states = pair.driver.log_offset(), pair.states.count
     pair.sim = rosproc.start_node("sim", label="sim_restarted", log_dir=pair.logs,
                                   env=pair.env, params={"real_time_factor": 1.0, **SIM_WAITS})
     pair.procs = [pair.sim, pair.driver]
     pair.driver.wait_for_log("the sim restarted", START, since=since)
     pair.driver.wait_for_log("trajectory cancelled, holding the present positions", MOVE,
                              since=since)
-    # the new world's snake lies straight, and the driver holds that (not joint 2 at 0.5)
-    pair.wait_rest()
+    # the new world's snake lies straight, and the driver holds that (not joint 2 at 0.5);
+    # judged on the new world's states (the old world's last ten rested at 0.5 too: a
+    # loaded fresh-clone run took them for the new world's, 2026-12-21)
+    pair.wait_rest(since=old_states)
     assert abs(pair.q()[2]) < STILL * 3, pair.q()
     pair.send(trajectory(NAMES, [(0.4, goal)]))
     pair.wait_reached(goal)
