@@ -497,6 +497,8 @@ class GaitNode(TableNode, Node):
     def _on_set_gait(self, req: SetGait.Request, res: SetGait.Response) -> SetGait.Response:
         start_ns = req.start.sec * 1_000_000_000 + req.start.nanosec
         res.success, res.message = self._set_gait(req.snake, req.gait, req.speed, start_ns)
+        if res.success and req.gait in STOP_WORDS:
+            res.stops_in = self._stops_in(req.snake)
         at = f" at {start_ns * 1e-9:.3f} s" if start_ns else ""
         text = (f"/set_gait {show(req.snake)} {show(req.gait)} {req.speed:g}{at}: "
                 f"{res.message}")
@@ -506,6 +508,18 @@ class GaitNode(TableNode, Node):
         else:
             self.get_logger().warning(text)
         return res
+
+    def _stops_in(self, name: str) -> float:
+        """s of this node's clock until the stopped motion of snake ``name`` has ended: a
+        legged gait's at its double support, a legged drive's at its cycle's end."""
+        snake, now = self._snakes.get(name), self._now()
+        if snake is None or now is None:
+            return 0.0
+        agent = self._agents.get(snake.driven_by) if snake.driven_by is not None else None
+        ends = [m.end for m in (snake.legged, agent.legged.motion if agent is not None and
+                                agent.legged is not None else None)
+                if m is not None and m.end is not None]
+        return max([0.0] + [end - now[1] for end in ends])
 
     def _set_gait(self, snake_name: str, gait: str, speed: float,
                   start_ns: int = 0) -> tuple[bool, str]:

@@ -174,7 +174,7 @@ class _Run:
     seq: kf.KeyframeSequence | None = None
     seq_start: float | None = None  # node clock s at which the keyframes start
     check: object = None  # concurrent.futures.Future of the sequence's model check
-    stop_by: float | None = None  # node clock s by which the gaits must have stopped
+    stop_by: tuple | None = None  # (node clock s by which the gaits must have stopped, s)
     targets: dict = field(default_factory=dict)  # snake -> last keyframe q
 
     def describe(self) -> str:
@@ -709,12 +709,17 @@ class ModeManager(TableNode, Node):
         if step.kind == "stop_gait" and any(self.snakes[n].gait not in (None, "stop")
                                             and not self.snakes[n].gait_gone
                                             for n in step.snakes):
-            # a legged gait stops at its next double support: seconds of the node clock
+            # a legged gait stops at its next double support, a legged drive at its
+            # cycle's end (the answer's stops_in): seconds of the node clock, and as long
+            # again as service_timeout for the news to come
             if run.stop_by is None:
-                run.stop_by = self._now() + self.p["service_timeout"]
-            if self._now() > run.stop_by:
+                wait = self.p["service_timeout"] + max(
+                    [0.0] + [f.result().stops_in for f in run.futures
+                             if f.result() is not None and math.isfinite(f.result().stops_in)])
+                run.stop_by = (self._now() + wait, wait)
+            if self._now() > run.stop_by[0]:
                 raise StepFailed(f"{step}: the gait did not stop within "
-                                 f"{self.p['service_timeout']:.0f} s")
+                                 f"{run.stop_by[1]:.0f} s")
             return False
         for f in run.futures:
             r = f.result()

@@ -5,6 +5,7 @@ The node runs on the wall clock; this test plays the drivers (joint states that 
 published trajectories) and the mode manager (a latched /mode_state, sent again every second).
 """
 
+import re
 import time
 
 import numpy as np
@@ -145,6 +146,9 @@ def test_biped_walk_plays_the_checked_steps_and_stops_at_a_double_support(robot)
     assert r.success and "already plays biped_walk" in r.message
     r = robot.call("snake_b", "stop")
     assert r.success and "stops at its next double support" in r.message
+    # the answer's stops_in: the seconds the message says (a caller waits that long)
+    said = float(re.search(r"in ([0-9.]+) s", r.message).group(1))
+    assert r.stops_in == pytest.approx(said, abs=0.051)
     r = robot.call("snake_b", "biped_walk")  # while it walks to its stop
     assert not r.success and "plays biped_walk: stop it first" in r.message
     robot.ros.spin_until(lambda: robot.gait["snake_b"] == "stop", 20, "the stop")

@@ -64,6 +64,7 @@ class FakeRobot:
         self.silent: set = set()  # snakes whose joint states stop
         self.partial: dict = {}  # snake -> joint index its joint states leave out
         self.gait_calls: list = []
+        self.stops_in = 0.0  # what /set_gait stop answers: s until the motion has ended
         self.attach_calls: list = []
         self.attach_answer = (True, "attached")
         self.truth: dict = {}  # snake -> quaternion to publish as ground truth
@@ -88,7 +89,7 @@ class FakeRobot:
 
     def _on_gait(self, req, res):
         self.gait_calls.append((req.snake, req.gait))
-        res.success, res.message = True, "stopped"
+        res.success, res.message, res.stops_in = True, "stopped", self.stops_in
         return res
 
     def _on_attach(self, snake):
@@ -493,6 +494,27 @@ def test_the_gait_node_killed_mid_step_is_noticed_and_the_biped_comes_down(walk_
     assert robot.proc.find_log(r"biped->snake \[snake_b\].*keyframes biped_to_snake from "
                                r"the present pose of snake_b: .*static margin.*; way down: "
                                r"biped_walk")
+
+
+def test_a_stop_that_takes_longer_than_the_service_timeout_is_waited_for(robot):
+    """A legged cmd_vel drive stops at its cycle's end, 20 s away at a slow speed (a
+    review: biped->snake was refused, 'the gait did not stop within 10 s'). /set_gait
+    stop says how long (stops_in); the mode manager waits that and service_timeout more."""
+    assert robot.request("biped", ["snake_a"]).accepted
+    robot.wait_modes({"snake_a": "biped"}, 120)
+    robot.gait_beat["snake_a"] = "drive_twist_walk"
+    wall = time.monotonic()
+    robot.run_until(lambda: time.monotonic() - wall > 1.2, 10)  # its heartbeat is heard
+    robot.stops_in = 14.0
+    calls = len(robot.gait_calls)
+    assert robot.request("snake", ["snake_a"]).accepted
+    robot.run_until(lambda: ("snake_a", "stop") in robot.gait_calls[calls:], 10, "the stop")
+    t_stop = robot.t
+    robot.run_until(lambda: robot.t - t_stop > 12.0, 60, "12 s of the drive's cycle")
+    assert robot.modes()["snake_a"] == "transition", robot.state.last.last_result
+    robot.gait_beat["snake_a"] = "stop"  # the cycle's end
+    m = robot.wait_modes({"snake_a": "snake"}, 120)
+    assert "biped->snake done" in m.last_result
 
 
 def test_fifty_callers_at_once_all_get_an_answer(robot):
