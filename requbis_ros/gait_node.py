@@ -979,8 +979,8 @@ class GaitNode(TableNode, Node):
 
     def _drive_mode_changed(self) -> None:
         for agent in self._agents.values():
-            if agent.mode is None:
-                continue
+            if agent.mode is None or agent.twist is None:
+                continue  # none, or a legged one already stopping at its cycle's end
             mode, why = self._drive_mode(agent)
             if mode != agent.mode:
                 self._drive_stop(agent, f"mode changed: {why or mode}")
