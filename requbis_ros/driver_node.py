@@ -124,6 +124,8 @@ from requbis_ros.waiting import (
 THROTTLE_S = 2.0  # s between repeats of the same backend error in the log
 TRAJECTORY_DEPTH = 10  # trajectories the subscription keeps, and the big ones that wait
 FAST_TRAJECTORY_BYTES = 65536  # serialized: parsed at the loop's priority up to this size
+FAST_PARSE_SHARE = 0.05  # of a core the trajectory thread may parse at that priority
+FAST_PARSE_BURST = 0.02  # CPU s of it that may be spent at once (a gait stream: 2 ms a s)
 READ_RETRY_S = 0.01  # wall s before a read that failed is tried again
 ATTACHED_POLL_S = 0.5  # s (steady clock) between looks at the backend's attachment state
 LOOP_WINDOW = 2.0  # wall s over which the control loop's rate and missed ticks are judged
@@ -261,6 +263,7 @@ class DriverNode(TableNode, LifecycleNode):
             TRAJECTORY_DEPTH, callback_group=ManualCallbackGroup(), raw=True)
         self._big: collections.deque = collections.deque()  # serialized, for the executor
         self._big_lock = threading.Lock()
+        self._fast_budget, self._fast_at = FAST_PARSE_BURST, time.monotonic()  # CPU s
         self._big_wake = self.create_guard_condition(self._on_big_trajectories)
         self._traj_thread = WaiterThread(
             SubscriptionWaiter(self.context, [self._traj_sub]), self.get_logger(),
@@ -424,20 +427,31 @@ class DriverNode(TableNode, LifecycleNode):
 
     def _take_trajectory(self, raw: bytes) -> None:
         """A trajectory as it comes (serialized), in the trajectory thread: one of up to
-        FAST_TRAJECTORY_BYTES is parsed here at once, a bigger one (and any that comes while
-        one waits, to keep their order) by the executor's thread, at the normal scheduler:
-        a burst of big ones would take a core at a real-time priority."""
+        FAST_TRAJECTORY_BYTES is parsed here at once while this thread's parsing stays
+        within FAST_PARSE_SHARE of a core; a bigger one, one past that budget (a flood),
+        and any that comes while one waits (to keep their order) is parsed by the
+        executor's thread, at the normal scheduler: a flood at a real-time priority would
+        take a core from everything else (and the runaway guard would drop the loop's
+        priority for good)."""
+        now = time.monotonic()
         with self._big_lock:
-            if self._big or len(raw) > FAST_TRAJECTORY_BYTES:
+            self._fast_budget = min(FAST_PARSE_BURST, self._fast_budget + FAST_PARSE_SHARE * (
+                now - self._fast_at))
+            self._fast_at = now
+            if self._big or len(raw) > FAST_TRAJECTORY_BYTES or self._fast_budget <= 0.0:
                 if len(self._big) >= TRAJECTORY_DEPTH:
                     self.get_logger().error(
-                        f"trajectory refused: {len(self._big)} big trajectories wait to be "
-                        "parsed", throttle_duration_sec=THROTTLE_S)
+                        f"trajectory refused: {len(self._big)} trajectories wait to be parsed "
+                        "(more than this driver takes in: slow down)",
+                        throttle_duration_sec=THROTTLE_S)
                     return
                 self._big.append(raw)
                 self._big_wake.trigger()
                 return
-        self._on_trajectory(deserialize_message(raw, JointTrajectory))
+        t0 = time.thread_time()
+        self._parse_trajectory(raw)
+        with self._big_lock:
+            self._fast_budget -= time.thread_time() - t0
 
     def _on_big_trajectories(self) -> None:
         """The executor's part of :meth:`_take_trajectory`: the waiting ones in order."""
@@ -447,10 +461,22 @@ class DriverNode(TableNode, LifecycleNode):
                     return
                 raw = self._big[0]
             try:
-                self._on_trajectory(deserialize_message(raw, JointTrajectory))
+                self._parse_trajectory(raw)
             finally:
                 with self._big_lock:
                     self._big.popleft()
+
+    def _parse_trajectory(self, raw: bytes) -> None:
+        """Deserialize and take a trajectory; one that is no JointTrajectory (a raw
+        publisher's bytes) is refused with the reason."""
+        try:
+            msg = deserialize_message(raw, JointTrajectory)
+        except Exception as e:  # noqa: BLE001 - rclpy raises RMWError and others
+            self.get_logger().error(f"trajectory refused: {len(raw)} bytes that are no "
+                                    f"JointTrajectory ({type(e).__name__})",
+                                    throttle_duration_sec=THROTTLE_S)
+            return
+        self._on_trajectory(msg)
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         if not self.active:

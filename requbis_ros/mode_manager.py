@@ -366,7 +366,7 @@ class ModeManager(TableNode, Node):
         self._publish_diagnostics(changed_only=True)  # a driver heard first, or lost
 
     def _judge_start(self, s: _Snake) -> None:
-        """Once, when its pose is known (and ground truth, in simulation, or peer_timeout
+        """Once, when its pose is known (and ground truth, in simulation, or RACK_WAIT
         after this node started; and its driver's /<snake>/attached, or RACK_WAIT): a
         snake whose pose contradicts the mode this node started in (``initial_mode``; a
         restarted node over a standing biped) is put in fault, with the reason, before a
@@ -383,8 +383,9 @@ class ModeManager(TableNode, Node):
             return
         truth = self._truth(s)
         waited = time.monotonic() - self._started
-        if truth is None and self._sim_time() and waited < self.p["peer_timeout"]:
-            return  # the ground truth may still come
+        if truth is None and self._sim_time() and waited < RACK_WAIT:
+            return  # the ground truth may still come (after a restart, discovery under load
+            #         took longer than peer_timeout: a standing biped went unjudged)
         if s.start_pose is None:  # the pose as it was when first known: a gait started
             s.start_pose = (s.q.copy(), truth)  # meanwhile moves it (a crawl's arch,
             #                                     judged later, looked like a stance)

@@ -423,6 +423,25 @@ def test_a_big_trajectory_and_a_small_one_after_it_play_in_their_order(at_rest):
         assert abs(msg.position[2] + 0.3) < TOL
 
 
+def test_bytes_that_are_no_trajectory_are_refused_and_the_driver_runs_on(at_rest):
+    """A raw publisher's bytes on joint_trajectory (rclpy publishes bytes as they are), a
+    big lot and a small lot behind a big trajectory: refused with the reason (a review:
+    the big ones, parsed by the executor, ended the driver and, on the bus, the torque)."""
+    system = at_rest
+    garbage = b"\x00\x01\x00\x00" + b"\xff" * 69_996
+    big = trajectory(NAMES, [(2.0 * (i + 1) / 2000, [0.0] * 7) for i in range(2000)])
+    since = system.driver.log_offset()
+    for msg in (garbage, big, garbage[:200]):  # (the refusal's log line is throttled)
+        system.pub.publish(msg)
+    system.driver.wait_for_log("trajectory refused: .* bytes that are no JointTrajectory",
+                               MOVE, since=since)
+    goal = [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0]
+    system.send(trajectory(NAMES, [(0.5, goal)]))
+    system.wait_reached(goal)
+    assert system.driver.alive()
+    assert "Traceback" not in system.driver.log_text()
+
+
 def test_malformed_trajectory_leaves_the_running_one_running(system):
     system.home()
     system.send(trajectory(NAMES[2:3], [(1.5, [0.7])]))

@@ -191,5 +191,5 @@ class BipedDrive:
             if i != k and abs(exp.as_tuple()[i]) > tol:
                 limits = [lm for lm in limits if lm.axis != a]
                 limits.append(Limit(a, want[i], exp.as_tuple()[i],
-                                    f"the {name} moves this way too (the model's plan)"))
+                                    f"the {name} moves this way too (its plan)"))
         return BipedPlan(name, seqs, speed, motion, duration, exp, tuple(limits), sign=sign)
