@@ -42,7 +42,7 @@ def test_child_process_imports_rclpy():
 @pytest.mark.parametrize('srv, request_fields, response_fields', [
     ('SetGait', {'snake': 'string', 'gait': 'string', 'speed': 'double',
                  'start': 'builtin_interfaces/Time'},
-     {'success': 'boolean', 'message': 'string'}),
+     {'success': 'boolean', 'message': 'string', 'stops_in': 'double'}),
     ('SetMode', {'mode': 'string', 'snakes': 'sequence<string>'},
      {'accepted': 'boolean', 'message': 'string'}),
     ('SetAttachment', {'engage': 'boolean'},
